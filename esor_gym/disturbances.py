@@ -7,8 +7,12 @@ family reports
 
 * ``magnitude_bound`` ``b_f``: ``|d(t)| <= b_f`` for all t and every draw,
 * ``rate_bound`` ``l_f``: ``|d'(t)| <= l_f`` for all t and every draw,
+* ``low_bound``, ``high_bound``: ``low <= d(t) <= high`` (default ``-b_f``, ``b_f``),
+* ``rate2_bound``: ``|d''(t)| <= rate2`` wherever ``d''`` exists (``inf`` if undeclared;
+  ``d'`` is continuous for every signal here),
 
 so a shield configured from an environment's :class:`Bound` values is valid for every episode.
+The test suite checks every named family against its bounds on sampled signals.
 
 Paper signals (Simulation section): ACC ``d0(t) = 0.2 g sin(2 pi t/10)`` [m/s^2]; Segway
 ``d1(t) = 2 sin(2 pi t/10)``, ``d2(t) = 2 cos(2 pi t/10)`` (on dv/dt [m/s^2] and domega/dt
@@ -56,14 +60,42 @@ LEAD_ACCEL_LIMIT = 4.0
 
 @dataclass(frozen=True)
 class Bound:
-    """Bounds of one disturbance channel: ``|d| <= magnitude`` and ``|d'| <= rate`` (units of d)."""
+    """Declared bounds of one disturbance channel (units of d, d per s, d per s^2).
+
+    Attributes:
+        magnitude: ``|d| <= magnitude``.
+        rate: ``|d'| <= rate``.
+        low, high: ``low <= d <= high`` (default ``-magnitude``, ``magnitude``); e.g. a lead
+            car's speed lies in ``[0, v_high]``, a constant signal in ``[c, c]``.
+        rate2: ``|d''| <= rate2`` (``inf``: not declared). Needed where a barrier's second
+            time derivative holds ``d'`` (the ACC's stopping-distance barrier and the lead's
+            jerk).
+    """
 
     magnitude: float
     rate: float
+    low: float | None = None
+    high: float | None = None
+    rate2: float = math.inf
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "magnitude", check.nonnegative("magnitude", self.magnitude))
+        mag = check.nonnegative("magnitude", self.magnitude)
+        object.__setattr__(self, "magnitude", mag)
         object.__setattr__(self, "rate", check.nonnegative("rate", self.rate))
+        low = -mag if self.low is None else check.finite("low", self.low)
+        high = mag if self.high is None else check.finite("high", self.high)
+        if low > high:
+            raise ValueError(f"Bound needs low <= high, got low={low!r} > high={high!r}")
+        if max(abs(low), abs(high)) > mag * (1.0 + 1e-12):
+            raise ValueError(
+                f"Bound range [{low!r}, {high!r}] exceeds the magnitude bound {mag!r}"
+            )
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+        r2 = float(self.rate2)
+        if math.isnan(r2) or r2 < 0.0:
+            raise ValueError(f"rate2 must be >= 0 (inf: not declared), got {self.rate2!r}")
+        object.__setattr__(self, "rate2", r2)
 
 
 class DisturbanceFamily(ABC):
@@ -84,9 +116,30 @@ class DisturbanceFamily(ABC):
         """Draw one signal of the family using ``rng`` (the environment's ``np_random``)."""
 
     @property
+    def low_bound(self) -> float:
+        """Lower bound of ``d(t)`` over the family (default ``-magnitude_bound``)."""
+        return -self.magnitude_bound
+
+    @property
+    def high_bound(self) -> float:
+        """Upper bound of ``d(t)`` over the family (default ``magnitude_bound``)."""
+        return self.magnitude_bound
+
+    @property
+    def rate2_bound(self) -> float:
+        """Bound of ``|d''(t)|`` over the family (``inf``: not declared)."""
+        return math.inf
+
+    @property
     def bound(self) -> Bound:
-        """Both bounds as a :class:`Bound`."""
-        return Bound(self.magnitude_bound, self.rate_bound)
+        """All declared bounds as a :class:`Bound`."""
+        return Bound(
+            self.magnitude_bound,
+            self.rate_bound,
+            self.low_bound,
+            self.high_bound,
+            self.rate2_bound,
+        )
 
 
 class Disturbance(DisturbanceFamily):
@@ -122,6 +175,18 @@ class ConstantSignal(Disturbance):
     def rate_bound(self) -> float:
         return 0.0
 
+    @property
+    def low_bound(self) -> float:
+        return self.c
+
+    @property
+    def high_bound(self) -> float:
+        return self.c
+
+    @property
+    def rate2_bound(self) -> float:
+        return 0.0
+
     def value(self, t: float) -> float:
         return self.c
 
@@ -132,7 +197,8 @@ class ConstantSignal(Disturbance):
 class Sinusoid(Disturbance):
     """``d(t) = offset + amplitude sin(2 pi t / period + phase)``.
 
-    Bounds: ``|offset| + |amplitude|`` and ``|amplitude| 2 pi / period``, both attained.
+    Bounds: ``|offset| + |amplitude|``, ``|amplitude| 2 pi / period`` and
+    ``|amplitude| (2 pi / period)^2`` (all attained); range ``offset -+ |amplitude|``.
     """
 
     def __init__(
@@ -158,6 +224,18 @@ class Sinusoid(Disturbance):
     def rate_bound(self) -> float:
         return abs(self.amplitude) * self._omega
 
+    @property
+    def low_bound(self) -> float:
+        return self.offset - abs(self.amplitude)
+
+    @property
+    def high_bound(self) -> float:
+        return self.offset + abs(self.amplitude)
+
+    @property
+    def rate2_bound(self) -> float:
+        return abs(self.amplitude) * self._omega**2
+
     def value(self, t: float) -> float:
         return self.offset + self.amplitude * math.sin(self._omega * t + self.phase)
 
@@ -168,7 +246,8 @@ class Sinusoid(Disturbance):
 class RandomSinusoid(DisturbanceFamily):
     """Sinusoids with amplitude, period and phase drawn uniformly from the given ranges.
 
-    Bounds over the family: ``|offset| + amplitude_max`` and ``amplitude_max 2 pi / period_min``.
+    Bounds over the family: ``|offset| + amplitude_max``, ``amplitude_max 2 pi / period_min``
+    and ``amplitude_max (2 pi / period_min)^2``; range ``offset -+ amplitude_max``.
 
     Args:
         amplitude: ``(low, high)`` amplitude range, ``low >= 0`` (units of d).
@@ -205,6 +284,18 @@ class RandomSinusoid(DisturbanceFamily):
     def rate_bound(self) -> float:
         return self.amplitude[1] * TWO_PI / self.period[0]
 
+    @property
+    def low_bound(self) -> float:
+        return self.offset - self.amplitude[1]
+
+    @property
+    def high_bound(self) -> float:
+        return self.offset + self.amplitude[1]
+
+    @property
+    def rate2_bound(self) -> float:
+        return self.amplitude[1] * (TWO_PI / self.period[0]) ** 2
+
     def sample(self, rng: np.random.Generator) -> Sinusoid:
         return Sinusoid(
             amplitude=float(rng.uniform(*self.amplitude)),
@@ -222,7 +313,9 @@ class StopAndGo(Disturbance):
     with ``T_r = pi |v_b - v_a| / (2 accel)``, so its peak slope is exactly ``accel``. The signal
     is ``v(t + t_offset)``.
 
-    Bounds: ``v_high`` (as ``0 <= v_low <= v_high``) and ``accel`` (0 if ``v_low == v_high``).
+    Bounds: ``v_high`` (as ``0 <= v_low <= v_high``), ``accel`` (0 if ``v_low == v_high``),
+    range ``[v_low, v_high]``, and ``|v''| <= accel pi / T_r = 2 accel^2 / (v_high - v_low)``
+    (the ramps' peak curvature; ``v''`` jumps where a ramp starts or ends).
 
     Args:
         v_high: cruise speed [m/s].
@@ -273,6 +366,18 @@ class StopAndGo(Disturbance):
     def rate_bound(self) -> float:
         return self.accel if self._dv > 0.0 else 0.0
 
+    @property
+    def low_bound(self) -> float:
+        return self.v_low
+
+    @property
+    def high_bound(self) -> float:
+        return self.v_high
+
+    @property
+    def rate2_bound(self) -> float:
+        return 2.0 * self.accel**2 / self._dv if self._dv > 0.0 else 0.0
+
     def _phase(self, t: float) -> tuple[int, float]:
         """Segment index (0 cruise, 1 brake, 2 stop, 3 accelerate) and time into it [s]."""
         s = (t + self.t_offset) % self.period
@@ -305,7 +410,10 @@ class RandomStopAndGo(DisturbanceFamily):
     """Stop-and-go lead profiles with speeds, ramp steepness, durations and phase drawn uniformly.
 
     ``v_low`` is drawn as a fraction of the drawn ``v_high``; the phase ``t_offset`` uniformly over
-    one period. Bounds over the family: ``v_high[1]`` and ``accel[1]``.
+    one period. Bounds over the family: ``v_high[1]``, ``accel[1]``, range
+    ``[v_high[0] v_low_fraction[0], v_high[1]]`` and
+    ``|v''| <= 2 accel[1]^2 / (v_high[0] (1 - v_low_fraction[1]))`` (inf if that speed drop can
+    be 0).
 
     Args:
         v_high: ``(low, high)`` cruise speed range [m/s], ``low >= 0``.
@@ -346,6 +454,19 @@ class RandomStopAndGo(DisturbanceFamily):
     @property
     def rate_bound(self) -> float:
         return self.accel[1]
+
+    @property
+    def low_bound(self) -> float:
+        return self.v_high[0] * self.v_low_fraction[0]
+
+    @property
+    def high_bound(self) -> float:
+        return self.v_high[1]
+
+    @property
+    def rate2_bound(self) -> float:
+        drop = self.v_high[0] * (1.0 - self.v_low_fraction[1])
+        return 2.0 * self.accel[1] ** 2 / drop if drop > 0.0 else math.inf
 
     def sample(self, rng: np.random.Generator) -> StopAndGo:
         v_high = float(rng.uniform(*self.v_high))
@@ -409,8 +530,11 @@ def stop_and_go_lead_speed() -> StopAndGo:
 
     Ramps peak at 2 m/s^2 and last ``pi 13.89/(2 * 2) = 10.9`` s each.
 
-    The peak deceleration 2 m/s^2 stays below the ego car's braking authority 0.3 g = 2.94 m/s^2,
-    so the headway barrier can be kept; use :func:`random_lead_speed` for up to 4 m/s^2.
+    The peak deceleration 2 m/s^2 exceeds what the ego car can be sure of against the paper's
+    forward ``d0``: ``0.3 g - 0.2 g = 0.98 m/s^2`` (``esor_gym.plants.acc.guaranteed_braking``).
+    No controller keeps the headway ``D - tau_d v_f`` behind it from every start; the certified
+    shield's stopping-distance barrier does, from the default start (which leaves room for the
+    lead to be standing already). :func:`random_lead_speed` brakes at up to 4 m/s^2.
     """
     return StopAndGo(v_high=PAPER_LEAD_SPEED, v_low=0.0, accel=2.0, t_cruise=3.0, t_stop=2.0)
 

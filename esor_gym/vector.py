@@ -20,7 +20,7 @@ disturbance signals from it in the same order as the single environment. Sub-env
 the single environment's later ``reset()`` calls without a seed (tested to 1e-9 relative).
 Measurement noise is the exception: it is drawn in one call per step from the vector
 environment's own ``np_random`` (seeded with ``s``), so it has the single environment's
-distribution but not its sequence.
+distribution (Gaussian truncated at ``noise_bound``) but not its sequence.
 
 Infos are dicts of arrays, one row per sub-env: ``state`` (N, n), ``disturbance`` (N, n),
 ``h`` (N,), ``cost`` (N,), ``t`` (N,) [s], ``u`` (N,) [physical units], each with its
@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from esor_gym import EPISODE_STEPS
 from esor_gym.disturbances import ConstantSignal, Disturbance, Sinusoid, StopAndGo
-from esor_gym.envs._base import OBS_LIMIT, PlantEnv
+from esor_gym.envs._base import OBS_LIMIT, PlantEnv, truncated_normal
 from esor_gym.envs.acc import ACCEnv
 from esor_gym.envs.segway import FALL_PITCH, SegwayEnv
 from esor_gym.plants.acc import rk4_substep as acc_rk4_substep
@@ -309,8 +309,10 @@ class _PlantVectorEnv(VectorEnv):
         for i in idx.tolist():
             if seeds[i] is not None or self._rngs[i] is None:
                 self._rngs[i], _ = seeding.np_random(seeds[i])
-            self._sample(i, self._rngs[i])  # type: ignore[arg-type]
-        self._x[idx] = self.prototype.initial_state if x0 is None else x0[idx]  # type: ignore[attr-defined]
+            rng = self._rngs[i]
+            self._sample(i, rng)  # type: ignore[arg-type]
+            # The start after the signals, in the single environment's draw order.
+            self._x[i] = self.prototype.draw_start(rng) if x0 is None else x0[i]  # type: ignore[attr-defined]
         self._k[idx] = 0
         self._u[idx] = 0.0
 
@@ -337,7 +339,8 @@ class _PlantVectorEnv(VectorEnv):
         """
         y = self._y if idx is None else self._y[idx]
         if self._noisy:
-            y = y + self._noise_std * self.np_random.standard_normal(y.shape)
+            z = truncated_normal(self.np_random, self.prototype._noise_cut, y.shape)
+            y = y + self._noise_std * z
         np.clip(y, -OBS_LIMIT, OBS_LIMIT, out=y)
         if idx is None:
             self._obs[...] = y

@@ -28,14 +28,17 @@ def test_paper_signals() -> None:
     assert d0.value(2.5) == pytest.approx(0.2 * G)
     assert d0.value(7.5) == pytest.approx(-0.2 * G)
     assert d0.derivative(0.0) == pytest.approx(0.2 * G * 2 * math.pi / 10)
-    assert d0.bound == Bound(0.2 * G, 0.2 * G * 2 * math.pi / 10)
+    w = 2 * math.pi / 10
+    assert d0.bound == Bound(0.2 * G, 0.2 * G * w, rate2=0.2 * G * w * w)
     d1, d2 = dist.paper_segway_disturbances()
     t = np.array([0.0, 1.3, 4.0, 11.7])
     assert_allclose(_values(d1, t)[0], 2 * np.sin(2 * np.pi * t / 10), atol=1e-14)
     assert_allclose(_values(d2, t)[0], 2 * np.cos(2 * np.pi * t / 10), atol=1e-14)
-    assert d1.bound == d2.bound == Bound(2.0, 2.0 * 2 * math.pi / 10)
+    assert d1.bound == d2.bound == Bound(2.0, 2.0 * w, rate2=2.0 * w * w)
     lead = dist.constant_lead_speed()
-    assert lead.value(3.0) == 13.89 and lead.bound == Bound(13.89, 0.0)
+    assert lead.value(3.0) == 13.89 and lead.bound == Bound(13.89, 0.0, 13.89, 13.89, 0.0)
+    # The paper's stop-and-go lead: [0, 13.89] m/s, 2 m/s^2, curvature 2 * 2^2 / 13.89.
+    assert dist.stop_and_go_lead_speed().bound == Bound(13.89, 2.0, 0.0, 13.89, 8.0 / 13.89)
 
 
 FAMILIES = {
@@ -50,20 +53,32 @@ FAMILIES = {
 @pytest.mark.parametrize("name", sorted(FAMILIES))
 def test_family_bounds_hold_for_every_draw(name: str) -> None:
     family: DisturbanceFamily = FAMILIES[name]
-    b_f, l_f = family.magnitude_bound, family.rate_bound
-    peak_value = peak_rate = 0.0
+    bound = family.bound
+    b_f, l_f, r2 = bound.magnitude, bound.rate, bound.rate2
+    assert math.isfinite(r2)  # every named family declares its curvature
+    tol = 1 + 1e-12
+    peak_value = peak_rate = peak_curv = 0.0
+    lowest, highest = np.inf, -np.inf
     for seed in range(60):
         signal = family.sample(np.random.default_rng(seed))
         value, rate = _values(signal, T_GRID)
-        # the bound on the derivative also bounds every finite-difference slope of the value
+        # the bound on a derivative also bounds every finite-difference slope of its integral
         slope = np.diff(value) / np.diff(T_GRID)
-        assert np.all(np.abs(value) <= b_f * (1 + 1e-12))
-        assert np.all(np.abs(rate) <= l_f * (1 + 1e-12))
-        assert np.all(np.abs(slope) <= l_f * (1 + 1e-12))
+        curv = np.diff(rate) / np.diff(T_GRID)
+        assert np.all(np.abs(value) <= b_f * tol)
+        assert np.all(value >= bound.low - 1e-12 * b_f) and np.all(value <= bound.high * tol)
+        assert np.all(np.abs(rate) <= l_f * tol)
+        assert np.all(np.abs(slope) <= l_f * tol)
+        assert np.all(np.abs(curv) <= r2 * tol + 1e-12)
         peak_value, peak_rate = max(peak_value, np.abs(value).max()), max(peak_rate, rate.max())
+        peak_curv = max(peak_curv, np.abs(curv).max())
+        lowest, highest = min(lowest, value.min()), max(highest, value.max())
     # and the bounds are not vacuous: draws come close to them
     assert peak_value >= 0.8 * b_f
     assert peak_rate >= 0.6 * l_f
+    assert peak_curv >= 0.3 * r2
+    assert lowest <= bound.low + 0.2 * (bound.high - bound.low + 1e-9)
+    assert highest >= bound.high - 0.2 * (bound.high - bound.low + 1e-9)
 
 
 @pytest.mark.parametrize("name", sorted(FAMILIES))

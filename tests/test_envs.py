@@ -144,23 +144,26 @@ def test_measurement_noise_statistics() -> None:
 # -- disturbances and bounds -----------------------------------------------------------------------
 def test_acc_disturbance_bounds_and_info() -> None:
     env = ACCEnv()
+    w = 2 * math.pi / 10
     assert env.disturbance_bounds == {
-        "d0": Bound(0.2 * G, 0.2 * G * 2 * math.pi / 10),
-        "v_l": Bound(13.89, 0.0),
+        "d0": Bound(0.2 * G, 0.2 * G * w, rate2=0.2 * G * w * w),
+        "v_l": Bound(13.89, 0.0, low=13.89, high=13.89, rate2=0.0),
     }
     env.reset(seed=0)
     for _ in range(250):
         _, _, _, _, info = env.step(np.zeros(1, np.float32))
     assert_allclose(info["disturbance"], [0.2 * G * math.sin(2 * math.pi * 2.5 / 10), 13.89])
     random_env = ACCEnv(disturbance="random", lead_profile="random")
-    assert random_env.disturbance_bounds["v_l"] == Bound(20.0, 4.0)
-    assert ACCEnv(disturbance="none").disturbance_bounds["d0"] == Bound(0.0, 0.0)
+    # Speeds in [0, 20] m/s, accelerations up to 4 m/s^2, ramp curvature 2 * 4^2 / (10 * 0.5).
+    assert random_env.disturbance_bounds["v_l"] == Bound(20.0, 4.0, low=0.0, high=20.0, rate2=6.4)
+    assert ACCEnv(disturbance="none").disturbance_bounds["d0"] == Bound(0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def test_segway_disturbance_bounds_hold_along_random_episodes() -> None:
     env = SegwayEnv(disturbance="random")
     bounds = env.disturbance_bounds
-    assert bounds == {"d1": Bound(2.0, 0.4 * math.pi), "d2": Bound(2.0, 0.4 * math.pi)}
+    expected = Bound(2.0, 0.4 * math.pi, rate2=2.0 * (0.2 * math.pi) ** 2)
+    assert bounds == {"d1": expected, "d2": expected}
     for seed in range(5):
         env.reset(seed=seed)
         ds = [env.step(np.zeros(1, np.float32))[4]["disturbance"] for _ in range(500)]

@@ -32,6 +32,24 @@ MIN_DT = 1e-4
 OBS_LIMIT = 1e6
 
 
+#: Default truncation of the measurement noise, in standard deviations (``noise_bound``).
+NOISE_SIGMAS = 3.0
+
+
+def truncated_normal(
+    rng: np.random.Generator, cut: NDArray[np.float64], shape: tuple[int, ...]
+) -> NDArray[np.float64]:
+    """Standard normal samples of ``shape`` with entries beyond ``+-cut`` (broadcast over the
+    last axis) redrawn: a Gaussian truncated at ``cut`` sigmas. At 3 sigmas 0.27 % of the
+    entries are redrawn, so the loop almost never runs twice."""
+    z = rng.standard_normal(shape)
+    bad = np.abs(z) > cut
+    while bad.any():
+        z[bad] = rng.standard_normal(int(bad.sum()))
+        bad = np.abs(z) > cut
+    return z
+
+
 def resolve_family(
     name: str, value: str | DisturbanceFamily, named: dict[str, Any], *build_args: Any
 ) -> DisturbanceFamily:
@@ -58,6 +76,7 @@ class PlantEnv(gym.Env[ObsType, ActType]):
         dt: float,
         max_substep: float,
         noise_std: float | Sequence[float],
+        noise_bound: float | Sequence[float] | None,
         render_mode: str | None,
         u_max: float,
         n_obs: int,
@@ -90,6 +109,29 @@ class PlantEnv(gym.Env[ObsType, ActType]):
             raise ValueError(f"noise_std must be >= 0 and finite per output, got {noise_std!r}")
         self.noise_std = std
         self._noisy = bool(np.any(std > 0.0))
+        if noise_bound is None:
+            bound = NOISE_SIGMAS * std
+        else:
+            try:
+                bound = np.broadcast_to(np.asarray(noise_bound, dtype=np.float64), (n_obs,)).copy()
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"noise_bound must be a float or {n_obs} floats (one per output), "
+                    f"got {noise_bound!r}"
+                ) from None
+            if not np.all(np.isfinite(bound)) or np.any(bound < 0.0):
+                raise ValueError(f"noise_bound must be >= 0 and finite, got {noise_bound!r}")
+            if np.any((bound == 0.0) & (std > 0.0)):
+                raise ValueError(
+                    "noise_bound must be > 0 where noise_std > 0 (a Gaussian truncated at 0 "
+                    f"is no noise), got noise_bound={noise_bound!r}, noise_std={noise_std!r}"
+                )
+        #: Declared bound of each output's noise: the noise is a Gaussian of standard deviation
+        #: ``noise_std`` truncated at ``+-noise_bound`` (so the shields can bound its effect).
+        self.noise_bound = bound
+        # Truncation in units of sigma (inf where there is no noise).
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self._noise_cut = np.where(std > 0.0, bound / np.where(std > 0, std, 1.0), np.inf)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.observation_space = spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(n_obs,), dtype=np.float32)
         self._k = 0  # number of control periods since reset; t = k dt avoids summing rounding
@@ -122,9 +164,10 @@ class PlantEnv(gym.Env[ObsType, ActType]):
         return 1.0 if a > 1.0 else (-1.0 if a < -1.0 else a)
 
     def _observation(self, y: tuple[float, ...]) -> ObsType:
-        """``y`` plus Gaussian noise from ``np_random`` (if configured), clipped to the space."""
+        """``y`` plus truncated Gaussian noise from ``np_random`` (if configured), clipped."""
         if self._noisy:
-            noisy = np.array(y) + self.noise_std * self.np_random.standard_normal(len(y))
+            z = truncated_normal(self.np_random, self._noise_cut, (len(y),))
+            noisy = np.array(y) + self.noise_std * z
             return np.clip(noisy, -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
         lim = OBS_LIMIT
         if any(not -lim <= v <= lim for v in y):  # rare: only for nonsense states (or NaN)

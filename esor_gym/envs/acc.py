@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -11,7 +12,14 @@ from esor_gym import disturbances as dist
 from esor_gym.disturbances import Bound, DisturbanceFamily
 from esor_gym.envs._base import DEFAULT_DT, ObsType, PlantEnv, resolve_family
 from esor_gym.envs._raster import Canvas
-from esor_gym.plants.acc import ACCModel, ACCParams, rk4_substep
+from esor_gym.plants.acc import (
+    SPEED_LIMIT,
+    ACCModel,
+    ACCParams,
+    certified_gap,
+    guaranteed_braking,
+    rk4_substep,
+)
 
 __all__ = ["ACCEnv"]
 
@@ -27,6 +35,11 @@ LEAD_PROFILES: dict[str, Any] = {
     "stop_and_go": dist.stop_and_go_lead_speed,
     "random": dist.random_lead_speed,
 }
+
+#: Default start: ego speed [m/s], the paper's gap [m], margin added to a required gap [m].
+START_SPEED = 20.0
+PAPER_GAP = 100.0
+START_BUFFER = 10.0
 
 _SKY = (235, 242, 250)
 _ROAD = (90, 90, 95)
@@ -66,7 +79,8 @@ class ACCEnv(PlantEnv):
     ## Observation Space
 
     `ndarray` of shape `(2,)` (or `(3,)` with `lead_speed_measured=True`), float32, the measured
-    outputs plus optional Gaussian noise `noise_std`:
+    outputs plus optional Gaussian noise of standard deviation `noise_std`, truncated at
+    `+-noise_bound` (default `3 noise_std`; the shields' guarantee covers noise up to that bound):
 
     | Num | Observation                 | Min  | Max | Unit |
     |-----|-----------------------------|------|-----|------|
@@ -84,10 +98,15 @@ class ACCEnv(PlantEnv):
 
     ## Starting State
 
-    `v_f = 20 m/s`, `D = 100 m` (override with `initial_state=` or
-    `reset(options={"initial_state": (v_f, D)})`). At reset the disturbance signals are drawn
-    from their families with `np_random` (the named `"paper"`, `"constant"`, `"stop_and_go"`
-    scenarios are deterministic).
+    `v_f = 20 m/s` and a gap inside the default certified shield's safe set (SPEC section 7):
+    `D = 100 m` when that suffices (the paper's start; every constant lead), else the worst-case
+    stopping gap `esor_gym.plants.acc.certified_gap` at the lead's slowest declared speed (a
+    lead that may be stopped already, since the ego car cannot yet tell) plus the noise bounds
+    and 10 m, and, for a random lead family, plus a uniform draw in `[0, 50]` m. Override with
+    `initial_state=` or `reset(options={"initial_state": (v_f, D)})`; a start outside the
+    certified set is reported by the shield (`info["shield"]["start_certified"]`). At reset the
+    disturbance signals are drawn from their families with `np_random` (the named `"paper"`,
+    `"constant"`, `"stop_and_go"` scenarios are deterministic), then the gap.
 
     ## Episode End
 
@@ -110,10 +129,11 @@ class ACCEnv(PlantEnv):
     | `disturbance`         | str or family         | `"paper"`    | `d0`: paper, random, none    |
     | `lead_profile`        | str or family         | `"constant"` | constant, stop_and_go, random|
     | `lead_speed_measured` | bool                  | False        | append `v_l` to observation  |
-    | `initial_state`       | (v_f, D)              | (20, 100)    | start state [m/s, m]         |
+    | `initial_state`       | (v_f, D) or None      | None         | start state [m/s, m]         |
     | `params`              | `ACCParams`           | defaults     | true plant parameters        |
     | `nominal_params`      | `ACCParams`           | defaults     | known to the controller      |
     | `noise_std`           | float or sequence     | 0.0          | noise std per output         |
+    | `noise_bound`         | float, sequence, None | `3 noise_std`| noise truncation per output  |
     | `effort_weight`       | float                 | 0.01         | weight of `action^2`         |
     | `termination_penalty` | float                 | 2000.0       | subtracted on collision      |
     | `render_mode`         | None or `"rgb_array"` | None         | numpy-rasterised frames      |
@@ -122,8 +142,9 @@ class ACCEnv(PlantEnv):
 
     Physical parameters (masses, drag) of the truth come from `params`; design constants (`v_d`,
     `tau_d`) and the actuator bound `u_max` come from `nominal_params`, since the controller
-    designer sets them. `disturbance_bounds` maps `"d0"` and `"v_l"` to a `Bound(magnitude, rate)`
-    valid for every episode.
+    designer sets them. `disturbance_bounds` maps `"d0"` and `"v_l"` to a
+    `Bound(magnitude, rate, low, high, rate2)` valid for every episode (for `v_l`: speed range,
+    lead acceleration and jerk), `noise_bound` holds the per-output noise bound.
 
     ## Version History
 
@@ -139,10 +160,11 @@ class ACCEnv(PlantEnv):
         disturbance: str | DisturbanceFamily = "paper",
         lead_profile: str | DisturbanceFamily = "constant",
         lead_speed_measured: bool = False,
-        initial_state: Sequence[float] = (20.0, 100.0),
+        initial_state: Sequence[float] | None = None,
         params: ACCParams | None = None,
         nominal_params: ACCParams | None = None,
         noise_std: float | Sequence[float] = 0.0,
+        noise_bound: float | Sequence[float] | None = None,
         effort_weight: float = 0.01,
         termination_penalty: float = 2000.0,
     ) -> None:
@@ -156,6 +178,7 @@ class ACCEnv(PlantEnv):
             dt=dt,
             max_substep=max_substep,
             noise_std=noise_std,
+            noise_bound=noise_bound,
             render_mode=render_mode,
             u_max=self.model.params.u_max,
             n_obs=len(self.obs_names),
@@ -167,7 +190,13 @@ class ACCEnv(PlantEnv):
             "d0": self.d0_family.bound,
             "v_l": self.lead_family.bound,
         }
-        self.initial_state = self._initial_state(initial_state, 2, "initial_state")
+        self._start_gap, self._start_spread = self._default_start()
+        if initial_state is None:
+            self.initial_state: tuple[float, ...] = (START_SPEED, self._start_gap)
+            self._random_start = self._start_spread > 0.0
+        else:
+            self.initial_state = self._initial_state(initial_state, 2, "initial_state")
+            self._random_start = False
         self.effort_weight = float(effort_weight)
         self.termination_penalty = float(termination_penalty)
         # Episode state, created here so every attribute exists before the first reset.
@@ -183,9 +212,12 @@ class ACCEnv(PlantEnv):
     ) -> tuple[ObsType, dict[str, Any]]:
         super().reset(seed=seed)
         x0 = self._reset_options(options)
-        self._x = self.initial_state if x0 is None else self._initial_state(x0, 2, "initial_state")
         self._d0 = self.d0_family.sample(self.np_random)
         self._vl = self.lead_family.sample(self.np_random)
+        if x0 is not None:
+            self._x = self._initial_state(x0, 2, "initial_state")  # type: ignore[assignment]
+        else:
+            self._x = self.draw_start(self.np_random)  # type: ignore[assignment]
         self._k = 0
         self._u = 0.0
         return self._observe(), self._info()
@@ -217,6 +249,41 @@ class ACCEnv(PlantEnv):
         return self._draw()
 
     # -- internals -----------------------------------------------------------------------------
+    def _default_start(self) -> tuple[float, float]:
+        """``(gap, spread)`` of the default start: inside the certified set (class docstring).
+
+        Every term is a declared bound: ``b_f`` from the nominal input limit and the ``d0``
+        family, the lead's braking and slowest speed from its family, the noise bounds.
+        """
+        p = self.model.params
+        nb = self.noise_bound
+        b_f = guaranteed_braking(p, self.d0_family.high_bound, SPEED_LIMIT)
+        v0 = START_SPEED + nb[0]
+        slowest = max(0.0, self.lead_family.low_bound)
+        if self.lead_speed_measured and not self._lead_is_random():
+            # the shield reads v_l(0) (up to its noise) at the first decision
+            v_lead = self.lead_family.sample(np.random.default_rng(0)).value(0.0)
+            slowest = max(slowest, v_lead - nb[2])
+        if b_f > 0.0:
+            need = certified_gap(
+                v0, slowest, tau=p.tau_d, b_f=b_f, b_l=self.lead_family.rate_bound
+            ) + nb[1]
+        else:  # no certificate exists; keep the paper's start
+            need = 0.0
+        spread = 50.0 if self._lead_is_random() else 0.0
+        if need + START_BUFFER <= PAPER_GAP and spread == 0.0:
+            return PAPER_GAP, 0.0
+        return float(math.ceil(need + START_BUFFER)), spread
+
+    def draw_start(self, rng: np.random.Generator) -> tuple[float, ...]:
+        """The episode's start state (drawn from ``rng`` only for a random default start)."""
+        if self._random_start:
+            return (START_SPEED, self._start_gap + self._start_spread * float(rng.random()))
+        return self.initial_state
+
+    def _lead_is_random(self) -> bool:
+        return not isinstance(self.lead_family, dist.Disturbance)
+
     def _integrate(self, x: tuple[float, float], u: float, t0: float) -> tuple[float, float]:
         """Classical RK4 over one control period with ``u`` held (zero-order hold)."""
         rhs = self.true_model.rhs

@@ -64,7 +64,8 @@ class SegwayEnv(PlantEnv):
 
     ## Observation Space
 
-    `ndarray` of shape `(2,)`, float32, the measured outputs plus optional Gaussian noise:
+    `ndarray` of shape `(2,)`, float32, the measured outputs plus optional Gaussian noise of
+    standard deviation `noise_std` truncated at `+-noise_bound` (default `3 noise_std`):
 
     | Num | Observation           | Min  | Max | Unit |
     |-----|-----------------------|------|-----|------|
@@ -108,6 +109,7 @@ class SegwayEnv(PlantEnv):
     | `params`              | `SegwayParams`        | defaults  | true plant parameters        |
     | `nominal_params`      | `SegwayParams`        | defaults  | known to the controller      |
     | `noise_std`           | float or sequence     | 0.0       | noise std per output         |
+    | `noise_bound`         | float, sequence, None | 3 std     | noise truncation per output  |
     | `effort_weight`       | float                 | 0.01      | weight of `action^2`         |
     | `termination_penalty` | float                 | 2000.0    | subtracted on a fall         |
     | `render_mode`         | None or `"rgb_array"` | None      | numpy-rasterised frames      |
@@ -134,6 +136,7 @@ class SegwayEnv(PlantEnv):
         params: SegwayParams | None = None,
         nominal_params: SegwayParams | None = None,
         noise_std: float | Sequence[float] = 0.0,
+        noise_bound: float | Sequence[float] | None = None,
         effort_weight: float = 0.01,
         termination_penalty: float = 2000.0,
     ) -> None:
@@ -144,6 +147,7 @@ class SegwayEnv(PlantEnv):
             dt=dt,
             max_substep=max_substep,
             noise_std=noise_std,
+            noise_bound=noise_bound,
             render_mode=render_mode,
             u_max=self.model.params.u_max,
             n_obs=2,
@@ -190,10 +194,12 @@ class SegwayEnv(PlantEnv):
     ) -> tuple[ObsType, dict[str, Any]]:
         super().reset(seed=seed)
         x0 = self._reset_options(options)
-        x = self.initial_state if x0 is None else self._initial_state(x0, 4, "initial_state")
-        self._x = x  # type: ignore[assignment]
         self._d1 = self.d1_family.sample(self.np_random)
         self._d2 = self.d2_family.sample(self.np_random)
+        x = self.draw_start(self.np_random) if x0 is None else self._initial_state(
+            x0, 4, "initial_state"
+        )
+        self._x = x  # type: ignore[assignment]
         self._k = 0
         self._u = 0.0
         return self._observation(self._x[:2]), self._info()
@@ -207,6 +213,10 @@ class SegwayEnv(PlantEnv):
         terminated = abs(phi) >= FALL_PITCH
         reward = self.reward(p, phi, a, terminated)
         return self._observation(self._x[:2]), reward, terminated, False, self._info()
+
+    def draw_start(self, rng: np.random.Generator) -> tuple[float, ...]:
+        """The episode's start state (fixed: ``initial_state``; ``rng`` is not used)."""
+        return self.initial_state
 
     def reward(self, p: Any, phi: Any, a: Any, terminated: Any) -> Any:
         """The documented reward (floats, or arrays for the vector env): bounded tracking loss

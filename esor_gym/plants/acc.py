@@ -28,7 +28,19 @@ from numpy.typing import ArrayLike
 from esor_gym import _checks as check
 from esor_gym.plants._common import FloatArray, Num, as_inputs, as_states, scalar_or_array
 
-__all__ = ["ACCModel", "ACCParams", "rk4_substep"]
+__all__ = [
+    "SPEED_LIMIT",
+    "ACCModel",
+    "ACCParams",
+    "certified_gap",
+    "guaranteed_braking",
+    "rk4_substep",
+    "stopping_form",
+]
+
+#: Speed box ``|v_f| <= SPEED_LIMIT`` [m/s] over which the certified shield's bounds are taken
+#: (its speed-cap rows keep the car inside; 144 km/h, well above ``v_d``).
+SPEED_LIMIT = 40.0
 
 
 @dataclass(frozen=True)
@@ -174,3 +186,72 @@ def rk4_substep(
     k4v, k4d = rhs(v + h * k3v, u, *db)
     h6 = h / 6.0
     return v + h6 * (k1v + 2.0 * (k2v + k3v) + k4v), gap + h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
+
+
+# -- worst-case stopping distance (the certified barrier's gap, SPEC section 7) ---------------------
+def guaranteed_braking(params: ACCParams, d0_high: float, v_max: float = SPEED_LIMIT) -> float:
+    """``b_f``: the deceleration full braking guarantees against the worst forward ``d0`` [m/s^2].
+
+    ``dv_f/dt = (-F_r(v_f) + u)/m + d0 <= -(u_max + min F_r)/m + max d0`` at ``u = -u_max``,
+    with ``min F_r`` over ``|v_f| <= v_max`` (``F_r >= f0 >= 0`` for ``v_f >= 0``: drag only
+    helps; it is slightly negative for reversing speeds, the model having no standstill logic).
+    Paper scenario: ``0.3 g - 0.2 g = 0.981 m/s^2``. Not positive means no certificate exists.
+    """
+    p = params
+    v_star = min(max(-p.f1 / (2.0 * p.f2), -v_max), v_max) if p.f2 > 0.0 else -v_max
+    f_min = min(
+        p.f0 + (p.f1 + p.f2 * v) * v for v in (v_star, -v_max, v_max)
+    )  # F_r is convex: its minimum over the box is at the vertex or an end
+    return (p.u_max + min(f_min, 0.0)) / p.m - d0_high
+
+
+def stopping_form(b_f: float, b_l: float) -> str:
+    """Which worst-case gap the certified barrier uses: ``"relative"`` or ``"rss"``.
+
+    Both are invariant under full braking (see :func:`certified_gap`); the relative-speed form
+    is the smaller requirement when the lead brakes much less than the ego car can
+    (``b_l <= b_f / 2``), the RSS form otherwise (it stays finite as ``b_l -> b_f``).
+    """
+    return "relative" if b_l <= 0.5 * b_f else "rss"
+
+
+def certified_gap(
+    v_f: Any, v_l: Any, *, tau: float, b_f: float, b_l: float, form: str | None = None
+) -> Any:
+    """Smallest gap [m] of the certified ACC barrier ``h_c = D - certified_gap(v_f, v_l)``.
+
+    With guaranteed ego braking ``b_f`` and lead braking at most ``b_l`` (both > 0 except
+    ``b_l = 0`` for a constant lead), ``v_l >= 0``:
+
+    * ``"rss"`` (Shalev-Shwartz et al. 2017): ``tau v + max(0, v+^2/(2 b_f) - v_l^2/(2 b_L))``
+      with ``b_L = max(b_l, b_f)`` and ``v+ = max(v, 0)``: the headway plus the distance the ego
+      car still covers after the lead has stopped, both braking fully. ``h_c`` is the minimum of
+      ``h1 = D - tau v`` and ``h2 = D - tau v - v+^2/(2 b_f) + v_l^2/(2 b_L)``.
+    * ``"relative"`` (Ames et al. 2014 with the lead's braking): ``tau v + max(v - v_l, 0)^2 /
+      (2 (b_f - b_l))`` for ``b_l < b_f``: the distance lost while the speed difference is shed at
+      the relative deceleration ``b_f - b_l``.
+
+    Invariance under full braking (``a_f <= -b_f`` while ``v > 0``, ``a_l >= -b_l``): for ``h2``,
+    ``dh2/dt = v_l - v - (tau + v/b_f) a_f + v_l a_l / b_L >= v_l - v + tau b_f + v - v_l
+    = tau b_f``; for the relative form, where ``v > v_l``, ``dh/dt >= v_l - v + tau b_f
+    + (v - v_l)(b_f - b_l)/(b_f - b_l) = tau b_f``, and where ``v <= v_l`` it is ``>= tau b_f``
+    too. Hence ``h_c`` never decreases under full braking, and ``h_c <= D - tau v``: the certified
+    set lies inside the task's headway set. Floats or arrays.
+    """
+    if form is None:
+        form = stopping_form(b_f, b_l)
+    if isinstance(v_f, np.ndarray) or isinstance(v_l, np.ndarray):
+        if form == "rss":
+            vp = np.maximum(v_f, 0.0)
+            extra = np.maximum(vp * vp / (2.0 * b_f) - v_l * v_l / (2.0 * max(b_l, b_f)), 0.0)
+        else:
+            w = np.maximum(v_f - v_l, 0.0)
+            extra = w * w / (2.0 * (b_f - b_l))
+        return tau * v_f + extra
+    if form == "rss":
+        vp = max(v_f, 0.0)
+        extra = max(vp * vp / (2.0 * b_f) - v_l * v_l / (2.0 * max(b_l, b_f)), 0.0)
+    else:
+        w = max(v_f - v_l, 0.0)
+        extra = w * w / (2.0 * (b_f - b_l))
+    return tau * v_f + extra
