@@ -28,15 +28,15 @@ __all__ = [
     "summarise",
 ]
 
-#: A lead-speed family the ego car can follow from the default start (20 m/s, 100 m ahead)
-#: under every admissible ``d0``: with ``d0`` up to 0.2 g pushing forward only
-#: 0.3 g - 0.2 g = 0.98 m/s^2 of braking are certain, so a lead that may stop (the family's
-#: default ``v_low_fraction`` reaches 0) can make h < 0 unavoidable for any controller; the lead
-#: here slows to at least 60 % of a 16-20 m/s cruise speed, at most 1 m/s^2.
+#: A lead-speed family for training and evaluation: it slows to 60-90 % of a 16-20 m/s cruise
+#: speed at up to 1 m/s^2 (a speed drop of at least 1.6 m/s, so the ramps' curvature is
+#: declared: ``Bound.rate2`` = 2 * 1^2 / 1.6). With ``d0`` up to 0.2 g pushing forward only
+#: 0.3 g - 0.2 g = 0.98 m/s^2 of braking are certain, and the certified shield keeps the gap
+#: for a lead that might brake at 1 m/s^2 down to 9.6 m/s (the env's default start leaves it).
 ACC_FOLLOWABLE_LEAD: dict[str, Any] = {
     "class": "RandomStopAndGo",
     "v_high": [16.0, 20.0],
-    "v_low_fraction": [0.6, 1.0],
+    "v_low_fraction": [0.6, 0.9],
     "accel": [0.2, 1.0],
 }
 #: Randomised admissible disturbances for testing: the random families keep the paper's bounds.

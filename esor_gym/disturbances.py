@@ -35,8 +35,12 @@ __all__ = [
     "ConstantSignal",
     "Disturbance",
     "DisturbanceFamily",
+    "DisturbancePair",
+    "FixedPair",
+    "IndependentPair",
     "RandomSinusoid",
     "RandomStopAndGo",
+    "RotatingPair",
     "Sinusoid",
     "StopAndGo",
     "constant_lead_speed",
@@ -87,9 +91,7 @@ class Bound:
         if low > high:
             raise ValueError(f"Bound needs low <= high, got low={low!r} > high={high!r}")
         if max(abs(low), abs(high)) > mag * (1.0 + 1e-12):
-            raise ValueError(
-                f"Bound range [{low!r}, {high!r}] exceeds the magnitude bound {mag!r}"
-            )
+            raise ValueError(f"Bound range [{low!r}, {high!r}] exceeds the magnitude bound {mag!r}")
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
         r2 = float(self.rate2)
@@ -504,20 +506,121 @@ def random_acc_disturbance(g: float = G) -> RandomSinusoid:
     return RandomSinusoid(amplitude=(0.0, 0.2 * g), period=(10.0, 30.0))
 
 
-def paper_segway_disturbances() -> tuple[Sinusoid, Sinusoid]:
-    """The paper's ``(d1, d2) = (2 sin(2 pi t/10), 2 cos(2 pi t/10))`` [m/s^2, rad/s^2]."""
-    return Sinusoid(2.0, 10.0), Sinusoid(2.0, 10.0, phase=0.5 * math.pi)
+class DisturbancePair(ABC):
+    """Two disturbance channels drawn together (the Segway's ``(d1, d2)``).
 
-
-def random_segway_disturbances() -> tuple[RandomSinusoid, RandomSinusoid]:
-    """Independent ``d1, d2``: amplitude in [0, 2], period in [10, 30] s, any phase.
-
-    Bounds equal the paper's: ``b_f = 2``, ``l_f = 2 (2 pi/10)``.
+    Besides each channel's :class:`Bound`, a pair declares ``norm_bound``: ``||(d1, d2)||_2``
+    never exceeds it. That matters for the Segway: the lean that balances a held disturbance
+    grows with a weighted sum of the two channels, and two independent channels at their
+    peaks together ask for more lean than the pitch limit allows (see
+    ``shields.plants.SegwayAdapter``).
     """
-    return (
-        RandomSinusoid(amplitude=(0.0, 2.0), period=(10.0, 30.0)),
-        RandomSinusoid(amplitude=(0.0, 2.0), period=(10.0, 30.0)),
-    )
+
+    @abstractmethod
+    def sample(self, rng: np.random.Generator) -> tuple[Disturbance, Disturbance]:
+        """Draw both signals with ``rng`` (the environment's ``np_random``)."""
+
+    @property
+    @abstractmethod
+    def bounds(self) -> tuple[Bound, Bound]:
+        """The declared :class:`Bound` of each channel."""
+
+    @property
+    @abstractmethod
+    def norm_bound(self) -> float:
+        """Bound on ``sqrt(d1^2 + d2^2)`` for all t and every draw."""
+
+
+class IndependentPair(DisturbancePair):
+    """Two independent families; ``norm_bound`` is ``hypot`` of their magnitudes (both may peak
+    together)."""
+
+    def __init__(self, first: DisturbanceFamily, second: DisturbanceFamily) -> None:
+        for f in (first, second):
+            if not isinstance(f, DisturbanceFamily):
+                raise TypeError(f"IndependentPair needs two DisturbanceFamily, got {f!r}")
+        self.first, self.second = first, second
+
+    def __repr__(self) -> str:
+        return f"IndependentPair({self.first!r}, {self.second!r})"
+
+    def sample(self, rng: np.random.Generator) -> tuple[Disturbance, Disturbance]:
+        return self.first.sample(rng), self.second.sample(rng)
+
+    @property
+    def bounds(self) -> tuple[Bound, Bound]:
+        return self.first.bound, self.second.bound
+
+    @property
+    def norm_bound(self) -> float:
+        return math.hypot(self.first.magnitude_bound, self.second.magnitude_bound)
+
+
+class FixedPair(IndependentPair):
+    """Two fixed signals with a declared ``norm_bound`` (e.g. the paper's turning vector)."""
+
+    def __init__(self, first: Disturbance, second: Disturbance, norm_bound: float) -> None:
+        super().__init__(first, second)
+        self._norm = check.nonnegative("norm_bound", norm_bound)
+
+    def __repr__(self) -> str:
+        return f"FixedPair({self.first!r}, {self.second!r}, norm_bound={self._norm!r})"
+
+    @property
+    def norm_bound(self) -> float:
+        return self._norm
+
+
+class RotatingPair(DisturbancePair):
+    """``(d1, d2) = A (sin(2 pi t/P + theta), cos(2 pi t/P + theta))``: a vector of length ``A``
+    turning with period ``P``, with ``A``, ``P``, ``theta`` drawn uniformly (the paper's pair is
+    ``A = 2``, ``P = 10``, ``theta = 0``).
+
+    Bounds per channel as :class:`RandomSinusoid`; ``norm_bound = amplitude[1]`` exactly.
+    """
+
+    def __init__(
+        self,
+        amplitude: tuple[float, float],
+        period: tuple[float, float],
+        phase: tuple[float, float] = (0.0, TWO_PI),
+    ) -> None:
+        self._family = RandomSinusoid(amplitude=amplitude, period=period, phase=phase)
+
+    def __repr__(self) -> str:
+        f = self._family
+        return f"RotatingPair(amplitude={f.amplitude!r}, period={f.period!r}, phase={f.phase!r})"
+
+    def sample(self, rng: np.random.Generator) -> tuple[Disturbance, Disturbance]:
+        d1 = self._family.sample(rng)
+        d2 = Sinusoid(d1.amplitude, d1.period, phase=d1.phase + 0.5 * math.pi)
+        return d1, d2
+
+    @property
+    def bounds(self) -> tuple[Bound, Bound]:
+        return self._family.bound, self._family.bound
+
+    @property
+    def norm_bound(self) -> float:
+        return self._family.amplitude[1]
+
+
+def paper_segway_disturbances() -> FixedPair:
+    """The paper's ``(d1, d2) = (2 sin(2 pi t/10), 2 cos(2 pi t/10))`` [m/s^2, rad/s^2].
+
+    A vector of length 2 turning with a 10 s period: ``norm_bound = 2``.
+    """
+    return FixedPair(Sinusoid(2.0, 10.0), Sinusoid(2.0, 10.0, phase=0.5 * math.pi), 2.0)
+
+
+def random_segway_disturbances() -> RotatingPair:
+    """The paper's turning vector with random length in [0, 2], period in [10, 30] s and phase.
+
+    Bounds equal the paper's: ``b_f = 2``, ``l_f = 2 (2 pi/10)`` per channel and
+    ``||(d1, d2)|| <= 2``. (Independent channels would admit ``d1 = d2 = 2`` together, which
+    asks for a lean of 0.66 rad to balance, beyond the pitch limit 0.56 rad.)
+    """
+    return RotatingPair(amplitude=(0.0, 2.0), period=(10.0, 30.0))
 
 
 def constant_lead_speed(v: float = PAPER_LEAD_SPEED) -> ConstantSignal:

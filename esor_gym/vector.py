@@ -480,8 +480,9 @@ class SegwayVectorEnv(_PlantVectorEnv):
 
     def _sample(self, i: int, rng: np.random.Generator) -> None:
         env: SegwayEnv = self.prototype  # type: ignore[assignment]
-        self._d1.set(i, env.d1_family.sample(rng))  # same draw order as SegwayEnv.reset
-        self._d2.set(i, env.d2_family.sample(rng))
+        d1, d2 = env.disturbance_pair.sample(rng)  # same draw order as SegwayEnv.reset
+        self._d1.set(i, d1)
+        self._d2.set(i, d2)
 
     def _rhs(
         self,

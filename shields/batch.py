@@ -16,7 +16,9 @@ adapter's documented backup input (``PlantAdapter.backup``), evaluated for those
 
 Methods: ``esor`` (outputs only), ``oracle`` and ``nominal`` (privileged: the true state from
 ``info["state"]``, the oracle also ``info["disturbance"]``). ``dob`` and ``ar`` are not batched.
-The ACC's braking-distance barrier is not batched either (its terms branch per state).
+The ACC's certified barrier runs on arrays through the same
+:meth:`shields.acc_certified.ACCStoppingConstraint.bounds` as the single shield; the paper's
+braking-distance barrier is not batched (its terms branch per state).
 
 :class:`ShieldedVectorEnv` puts a :class:`BatchShield` in front of an ``esor_gym`` vector env
 (:mod:`esor_gym.vector`, ``AutoresetMode.SAME_STEP``): sub-envs that finish an episode get their
@@ -65,8 +67,10 @@ class BatchShield:
                 f"method {shield.method!r} is not batched; valid: {', '.join(BATCH_METHODS)}"
             )
         ad = shield.adapter
-        if isinstance(ad, ACCAdapter) and ad.barrier.kind != "headway":
-            raise ShieldError("the batch shield supports the ACC headway barrier only")
+        if isinstance(ad, ACCAdapter) and ad.kind == "braking":
+            raise ShieldError(
+                "the batch shield supports the ACC's certified and headway barriers only"
+            )
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ShieldError(f"num_envs must be a positive int, got {num_envs!r}")
         self.single = shield
@@ -87,6 +91,13 @@ class BatchShield:
         ]
         self._half_dt = shield._half_dt
         self._omega_err = shield._omega_err
+        self._interval = shield._interval
+        self.certificate = shield.certificate
+        # Per-step ESO error bounds as arrays: row min(k, K) for a sub-env at step k.
+        self._tables = [np.array(t) for t in shield._eso_tables]
+        self._f0 = [ch.f0 for ch in ad.eso_channels[: len(self.esos)]]
+        self.start_certified = np.ones(N, dtype=bool)
+        self.n_uncertified_starts = 0
         # Preallocated per-step arrays (filled in place; info records are copies).
         self._u = np.empty(N)
         self._lo = np.empty(N)
@@ -136,12 +147,19 @@ class BatchShield:
         m = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         if self.privileged:
             self._check_state(state)
-        for out, eso in self._eso_outputs:
+        for (out, eso), f0 in zip(self._eso_outputs, self._f0, strict=True):
             xh = eso.xhat  # live view of the batch
             xh[m] = 0.0
             xh[m, 0] = y[m, out]
+            xh[m, -1] = f0  # the middle of the declared range, as the single shield
         self.reset_counters(m)
         self._ready |= m
+        if self._interval:
+            ycols = [y[:, j] for j in range(self._n_outputs)]
+            h_lo = self._interval_bounds(ycols, state, None, first=True)[2]
+            ok = np.asarray(h_lo >= 0.0)
+            self.start_certified[m] = ok[m]
+            self.n_uncertified_starts += int(np.count_nonzero(m & ~ok))
 
     # -- the per-step filter -------------------------------------------------------------------
     def filter(
@@ -163,6 +181,8 @@ class BatchShield:
         r[nonfinite] = 0.0
         self.n_nonfinite += nonfinite
 
+        if self._interval:
+            return self._filter_interval(ycols, r, nonfinite, state, disturbance)
         x, d_hat, v_l = self._estimate(ycols, state, disturbance)
         terms = ad.terms(x, v_l)  # type: ignore[arg-type]
         margin = self._method_margin(x, terms)
@@ -219,6 +239,106 @@ class BatchShield:
                 eso.update(ycols[out], known=kv)
         return u.copy(), info
 
+    def _filter_interval(
+        self,
+        ycols: list[FloatArray],
+        r: FloatArray,
+        nonfinite: BoolArray,
+        state: Any,
+        disturbance: Any,
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        """``Shield._filter_interval`` on arrays (the certified ACC barrier)."""
+        ad = self.adapter
+        single = self.single
+        lo, hi, h_lo, margin, x, d_hat = self._interval_bounds(ycols, state, disturbance)
+        umax = self.u_max
+        lo_c = np.maximum(lo, -umax)
+        hi_c = np.minimum(hi, umax)
+        infeasible = lo_c > hi_c
+        if single.clf:
+            cu, c0, cd0 = ad.clf.row(x[0])  # type: ignore[attr-defined]
+            e = -(c0 + cd0 * d_hat[0])
+            u_des = single._clf_argmin(r, (cu, e))
+        else:
+            u_des = r
+        u = np.minimum(np.maximum(u_des, lo_c), hi_c)
+        slack = np.maximum(cu * u - e, 0.0) if single.clf else np.zeros(self.num_envs)
+        if infeasible.any():  # the documented backup (Shield._solve_interval)
+            backup = np.where(hi < -umax, -umax, hi_c)
+            u = np.where(infeasible, backup, u)
+            slack = np.where(infeasible, np.maximum(lo_c - u, u - hi), slack)
+        feasible = ~infeasible
+        self.n_infeasible += infeasible
+        intervened = np.abs(u - np.clip(r, -umax, umax)) > 1e-9 * umax
+        self.n_interventions += intervened
+        self.n_steps += 1
+        N = self.num_envs
+        x_hat = np.column_stack([np.broadcast_to(c, (N,)) for c in x])
+        d_est = np.column_stack([np.broadcast_to(c, (N,)) for c in d_hat])
+        info = {
+            "u_ref": r.copy(),
+            "u_safe": u.copy(),
+            "intervened": intervened,
+            "feasible": feasible,
+            "slack": np.asarray(slack, dtype=np.float64).copy(),
+            "h_hat": np.array(h_lo, dtype=np.float64),
+            "margin": np.broadcast_to(np.asarray(margin, dtype=np.float64), (N,)).copy(),
+            "estimates": (x_hat, d_est),
+            "solve_time": np.zeros(N),
+            "nonfinite_ref": nonfinite,
+            "override": np.zeros(N, dtype=bool),
+        }
+        if self.method == "esor":
+            known = ad.known_parts(ycols, x, d_hat, u)  # type: ignore[arg-type]
+            for (out, eso), kv in zip(self._eso_outputs, known, strict=True):
+                eso.update(ycols[out], known=kv)
+        return u.copy(), info
+
+    def _interval_bounds(
+        self, ycols: list[FloatArray], state: Any, disturbance: Any, *, first: bool = False
+    ) -> tuple[Any, Any, Any, Any, tuple[Any, ...], list[Any]]:
+        """``Shield._interval_bounds`` on arrays, one row per sub-env."""
+        single = self.single
+        ad = self.adapter
+        f_low, f_high = single._f_range
+        vl_low, vl_high = single._vl_range
+        nu = single._nu
+        N = self.num_envs
+        if self.method == "esor":
+            k = np.zeros(N, dtype=np.intp) if first else self.n_steps
+            tab = self._tables[0]
+            err = tab[np.minimum(k, len(tab) - 1), 1]
+            fh = self.esos[0].xhat[:, 1].copy()
+            f_lo, f_hi = np.maximum(fh - err, f_low), np.minimum(fh + err, f_high)
+            bad = f_lo > f_hi
+            f_lo, f_hi = np.where(bad, f_low, f_lo), np.where(bad, f_high, f_hi)
+            if ad.lead_speed_measured:  # type: ignore[attr-defined]
+                vc, verr = ycols[2], nu[2]
+            else:
+                tab = self._tables[1]
+                verr = tab[np.minimum(k, len(tab) - 1), 1]
+                vc = self.esos[1].xhat[:, 1].copy()
+            vl_lo, vl_hi = np.maximum(vc - verr, vl_low), np.minimum(vc + verr, vl_high)
+            bad = vl_lo > vl_hi
+            vl_lo, vl_hi = np.where(bad, vl_low, vl_lo), np.where(bad, vl_high, vl_hi)
+            v, gap = ycols[0], ycols[1]
+            rb = single._cons.bounds(v - nu[0], v + nu[0], gap - nu[1], f_lo, f_hi, vl_lo, vl_hi)
+            return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [fh, vc]
+        xs = self._check_state(state)
+        v, gap = xs[:, 0], xs[:, 1]
+        if self.method == "oracle":
+            if disturbance is None and first:
+                d0 = np.full(N, 0.5 * (f_low + f_high))
+                vl = ycols[2] if ad.lead_speed_measured else np.zeros(N)  # type: ignore[attr-defined]
+                rb = single._cons.bounds(v, v, gap, f_low, f_high, vl_low, vl_high)
+                return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
+            d = self._check_disturbance(disturbance)
+            d0, vl = d[:, 0], d[:, 1]
+        else:  # nominal
+            d0, vl = np.zeros(N), ycols[2]
+        rb = single._cons.bounds(v, v, gap, d0, d0, vl, vl)
+        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
+
     # -- pieces --------------------------------------------------------------------------------
     def _estimate(
         self, ycols: list[FloatArray], state: Any, disturbance: Any
@@ -255,6 +375,10 @@ class BatchShield:
             for channel, gamma in single._steady_terms:  # channels, not sub-envs
                 total = total + np.abs(bd[channel]) * gamma
             return total
+        if single.margin_mode == "certified":
+            k = self.n_steps
+            rows = [tab[np.minimum(k, len(tab) - 1)].T for tab in self._tables]
+            return self.adapter.certified_margin(x, rows, single.eso_channels_known)  # type: ignore[attr-defined]
         grads = self.adapter.rigorous_gradient(x, terms)  # type: ignore[arg-type]
         total = 0.0
         for k, g in enumerate(grads):

@@ -47,13 +47,18 @@ __all__ = [
     "BoundRow",
     "Channel",
     "ESOErrorBounds",
+    "ESOErrorSchedule",
+    "ESOGains",
     "StateErrorGains",
+    "best_bandwidth",
     "bound_table",
     "cbf_margin",
     "discrete_error_bounds",
     "disturbance_error_bound",
     "disturbance_error_bound_continuous",
     "eso_error_bounds",
+    "eso_error_schedule",
+    "eso_gains",
     "p_sequence",
     "state_derivative_bound",
     "state_error_gains",
@@ -176,6 +181,201 @@ def discrete_error_bounds(
         start = Mb @ start
         if np.all(chunk <= SERIES_RTOL * np.maximum(total, 1e-300)):
             return total * l_f * eso.T
+
+
+@dataclass(frozen=True)
+class ESOGains:
+    """L1 gains of a discrete ESO's error ``e = (z - zhat, f - fhat)`` from each of its inputs.
+
+    In prediction form (eq_17) with measurement ``y(k) = z_1(k) + n(k)`` the error obeys
+
+        e(k+1) = M e(k) + D df(k) - L n(k) + w(k),     M = Phi - L C,
+
+    with ``df(k) = f(k+1) - f(k)`` (``|df| <= l_f T`` by Assumption 2), the measurement noise
+    ``n`` and ``w`` the error of the known part ``b + a u`` over the period, ``|w_i| <= |Gamma_i|
+    delta`` (the known part evaluated at estimates or at noisy outputs, and the variation of
+    ``f`` within the period, which the held-``f`` chain does not model). By superposition
+
+        |e_i(k)| <= rate_i l_f T + noise_i nu + known_i delta + (|M^k| |e(0)|)_i
+
+    with the L1 gains below (sums of absolute impulse responses, summed until the tail is below
+    ``SERIES_RTOL``) and the decaying initial-error term (``|M^k|`` entry-wise; the poles sit at
+    ``omega_o``, so it decays like ``k^r omega_o^k``). ``rate[-1]`` is Lemma 1's ``sum p``
+    (the Euler form) or its zero-order-hold counterpart. ``noise`` grows with ``omega_c`` while
+    ``rate l_f T`` falls (:func:`best_bandwidth`).
+
+    Attributes:
+        r, omega_c, T, discretization: the observer.
+        rate, noise, known: gains, shape (r + 1,).
+        transient: ``|M^k|`` for ``k = 0 .. K-1``, shape (K, r + 1, r + 1); beyond ``K`` every
+            entry is below ``SERIES_RTOL`` of the largest and is treated as 0.
+    """
+
+    r: int
+    omega_c: float
+    T: float
+    discretization: str
+    rate: NDArray[np.float64]
+    noise: NDArray[np.float64]
+    known: NDArray[np.float64]
+    transient: NDArray[np.float64]
+
+
+def eso_gains(r: int, omega_c: float, T: float, discretization: str = "zoh") -> ESOGains:
+    """The :class:`ESOGains` of :class:`~shields.observers.eso.DiscreteESO` ``(r, omega_c, T)``."""
+    from shields.observers.eso import DiscreteESO
+
+    r = check.relative_degree(r)
+    eso = DiscreteESO(r, omega_c, T, discretization=discretization)  # type: ignore[arg-type]
+    M = eso.error_matrix
+    n = r + 1
+    block = max(64, int(np.ceil(4.0 * n / max(1.0 - eso.omega_o, 1e-300))))
+    powers = np.empty((block, n, n))
+    powers[0] = np.eye(n)
+    for k in range(1, block):
+        powers[k] = M @ powers[k - 1]
+    Mb = powers[-1] @ M
+    inputs = np.column_stack([eso.D, eso.L])
+    total = np.zeros((n, 2))
+    abs_total = np.zeros((n, n))
+    first = np.abs(powers).copy()
+    start = inputs.copy()
+    start_abs = np.eye(n)
+    chunks = [first]
+    while True:
+        chunk = np.abs(powers @ start).sum(axis=0)
+        chunk_abs = np.abs(powers @ start_abs).sum(axis=0)
+        total += chunk
+        abs_total += chunk_abs
+        start = Mb @ start
+        start_abs = Mb @ start_abs
+        done = np.all(chunk <= SERIES_RTOL * np.maximum(total, 1e-300)) and np.all(
+            chunk_abs <= SERIES_RTOL * np.maximum(abs_total, 1e-300)
+        )
+        if done:
+            break
+        chunks.append(np.abs(powers @ start_abs))
+    transient = np.concatenate(chunks)
+    peak = transient.max()
+    alive = np.flatnonzero(transient.reshape(len(transient), -1).max(axis=1) > SERIES_RTOL * peak)
+    transient = transient[: alive[-1] + 1]
+    return ESOGains(
+        r=r,
+        omega_c=float(eso.omega_c),
+        T=float(eso.T),
+        discretization=str(discretization),
+        rate=total[:, 0],
+        noise=total[:, 1],
+        known=abs_total @ np.abs(eso.Gamma),
+        transient=transient,
+    )
+
+
+@dataclass(frozen=True)
+class ESOErrorSchedule:
+    """Component bounds of one ESO's error at every step: ``steady + transient[k]``.
+
+    Attributes:
+        steady: bound once the initial error has decayed, shape (r + 1,).
+        transient: the initial-error term at ``k = 0 .. K-1``, shape (K, r + 1); 0 beyond.
+        total: ``steady + transient`` as nested lists (fast scalar look-up per step).
+    """
+
+    steady: NDArray[np.float64]
+    transient: NDArray[np.float64]
+
+    @property
+    def steps(self) -> int:
+        """Number of steps with a transient term (``K``)."""
+        return len(self.transient)
+
+    def at(self, k: int) -> NDArray[np.float64]:
+        """Bounds at step ``k`` (k >= 0), shape (r + 1,)."""
+        if k < len(self.transient):
+            return self.steady + self.transient[k]
+        return self.steady.copy()
+
+    def table(self) -> list[list[float]]:
+        """``[steady + transient[k] for k < K] + [steady]`` as lists of floats."""
+        rows = (self.steady[None, :] + self.transient).tolist()
+        rows.append(self.steady.tolist())
+        return rows
+
+
+def eso_error_schedule(
+    gains: ESOGains,
+    *,
+    rate: float,
+    noise: float = 0.0,
+    known: float = 0.0,
+    initial: ArrayLike | None = None,
+) -> ESOErrorSchedule:
+    """Bounds of ``|z_i - zhat_i|`` and ``|f - fhat|`` at every step (see :class:`ESOGains`).
+
+    Args:
+        gains: the observer's gains.
+        rate: ``l_f``, bound of ``|df/dt|`` [units of f per s].
+        noise: bound of the measurement noise ``|n|`` [units of y].
+        known: ``delta``, bound of the known part's error over a period [units of f].
+        initial: bounds of ``|e(0)|`` component-wise, shape (r + 1,) (default 0: Lemma 1's
+            setting, the observer started at the true extended state).
+    """
+    n = gains.r + 1
+    rate = check.nonnegative("rate", rate)
+    noise = check.nonnegative("noise", noise)
+    known = check.nonnegative("known", known)
+    e0 = np.zeros(n) if initial is None else np.asarray(initial, dtype=float).reshape(-1)
+    if e0.shape != (n,) or not np.all(np.isfinite(e0)) or np.any(e0 < 0.0):
+        raise ValueError(f"initial must be {n} finite non-negative bounds, got {initial!r}")
+    steady = gains.rate * rate * gains.T + gains.noise * noise + gains.known * known
+    if np.any(e0 > 0.0):
+        transient = gains.transient @ e0
+    else:
+        transient = np.zeros((0, n))
+    return ESOErrorSchedule(steady=steady, transient=transient)
+
+
+def best_bandwidth(
+    r: int,
+    l_f: float,
+    noise_bound: float,
+    T: float,
+    *,
+    known: float = 0.0,
+    omega_range: tuple[float, float] = (0.1, 20.0),
+    discretization: str = "zoh",
+) -> float:
+    """The ``omega_c`` [rad/s] in ``omega_range`` that minimises the bound on ``|f - fhat|``.
+
+    The bound ``rate l_f T + noise nu + known delta`` (:class:`ESOGains`, steady state) has a
+    rate term that falls with ``omega_c`` (like ``(r + 1) l_f / omega_c``) and a noise term that
+    grows (like ``omega_c^(r+1)``-weighted differences of the noise); their sum is minimised by
+    a bounded scalar search on ``log omega_c``. Without noise the bound falls monotonically and
+    the upper end of ``omega_range`` is returned (the paper's 20 rad/s by default).
+    """
+    r = check.relative_degree(r)
+    l_f = check.nonnegative("l_f", l_f)
+    nu = check.nonnegative("noise_bound", noise_bound)
+    T = check.positive("T", T)
+    lo, hi = (
+        check.positive("omega_range[0]", omega_range[0]),
+        check.positive("omega_range[1]", omega_range[1]),
+    )
+    if lo > hi:
+        raise ValueError(f"omega_range must be (low, high) with low <= high, got {omega_range!r}")
+
+    def total(log_w: float) -> float:
+        g = eso_gains(r, float(np.exp(log_w)), T, discretization)
+        return float(g.rate[-1] * l_f * T + g.noise[-1] * nu + g.known[-1] * known)
+
+    if nu == 0.0 or lo == hi:
+        return hi
+    res = optimize.minimize_scalar(
+        total, bounds=(np.log(lo), np.log(hi)), method="bounded", options={"xatol": 1e-3}
+    )
+    best = float(np.exp(res.x))
+    # The bounded search does not evaluate the ends: keep an end if it is better.
+    return min((lo, best, hi), key=lambda w: total(float(np.log(w))))
 
 
 @dataclass(frozen=True)

@@ -35,13 +35,21 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
 from shields import _validation as check
-from shields.bounds import discrete_error_bounds, state_error_gains
+from shields.bounds import (
+    best_bandwidth,
+    discrete_error_bounds,
+    eso_error_schedule,
+    eso_gains,
+    state_error_gains,
+)
+from shields.certificate import Certificate, Check, UncertifiedWarning
 from shields.observers.adaptive import PiecewiseConstantEstimator, ar_error_bound
 from shields.observers.dob import CBFDisturbanceObserver, dob_error_bound
 from shields.observers.eso import DiscreteESO
@@ -62,7 +70,9 @@ Method = Literal["esor", "nominal", "oracle", "dob", "ar"]
 METHODS: tuple[str, ...] = ("esor", "nominal", "oracle", "dob", "ar")
 #: Methods that read the true state (and, for the oracle, the true disturbance).
 PRIVILEGED_METHODS: frozenset[str] = frozenset({"nominal", "oracle", "dob", "ar"})
-MARGIN_MODES = ("rigorous", "steady_state")
+MARGIN_MODES = ("certified", "rigorous", "steady_state")
+#: Methods with a certificate (the others are the paper's baselines, run with certify="warn").
+CERTIFIABLE_METHODS: frozenset[str] = frozenset({"esor", "oracle", "nominal"})
 QP_BACKENDS = ("exact", "proxsuite")
 
 
@@ -113,8 +123,13 @@ class Shield:
     Args:
         adapter: the plant adapter (model, bounds, barrier).
         method: one of :data:`METHODS`.
-        margin: ``"rigorous"`` or ``"steady_state"`` (ESOR only; eq_33 or the paper's remark).
-        omega_c: ESO bandwidth [rad/s].
+        margin: ``"certified"`` (the certified barrier's interval margins: noise, start-up
+            transient and declared ranges inside, SPEC section 7), ``"rigorous"`` (eq_33) or
+            ``"steady_state"`` (the paper's remark); the last two are the paper's modes, for the
+            paper's barriers. ``None``: ``"certified"`` where the barrier supports it.
+        omega_c: ESO bandwidth [rad/s]; ``None``: per channel, the bandwidth that minimises the
+            channel's error bound given its noise (:func:`shields.bounds.best_bandwidth`, at most
+            20 rad/s, the paper's value, which is also the choice without noise).
         k_b: DOB gain [1/s].
         ar_gain: aR-QP adaptation gain ``a`` [1/s].
         rate_scale: multiplies the disturbances' rate bounds ``l_f`` for the ESO bounds (on top
@@ -135,8 +150,8 @@ class Shield:
         adapter: PlantAdapter,
         method: Method = "esor",
         *,
-        margin: str = "steady_state",
-        omega_c: float = 20.0,
+        margin: str | None = None,
+        omega_c: float | None = None,
         k_b: float = 10.0,
         ar_gain: float = 10.0,
         rate_scale: float = 1.0,
@@ -149,8 +164,29 @@ class Shield:
     ) -> None:
         if method not in METHODS:
             raise ShieldError(f"unknown shield method {method!r}; valid: {', '.join(METHODS)}")
+        interval = isinstance(adapter, ACCAdapter) and adapter.certified_barrier
+        paper_barrier = isinstance(adapter, ACCAdapter) and not interval
+        if margin is None:
+            margin = "steady_state" if paper_barrier else "certified"
         if margin not in MARGIN_MODES:
             raise ShieldError(f"unknown margin mode {margin!r}; valid: {', '.join(MARGIN_MODES)}")
+        if interval and margin != "certified":
+            raise ShieldError(
+                f"margin {margin!r} belongs to the paper's barriers; the certified ACC barrier "
+                "bounds its estimates by intervals (margin='certified'); use barrier='headway' "
+                "for the paper's margins"
+            )
+        if paper_barrier and margin == "certified":
+            raise ShieldError(
+                "margin 'certified' needs barrier='certified' on the ACC; the headway and "
+                "braking barriers take margin='steady_state' or 'rigorous'"
+            )
+        if interval and method in ("dob", "ar"):
+            raise ShieldError(
+                f"method {method!r} estimates the barrier's disturbance term, not d0 and v_l, "
+                "so it cannot bound the certified barrier's rows; use barrier='headway' "
+                "(the paper's setting) for this baseline"
+            )
         if qp_backend not in QP_BACKENDS:
             raise ShieldError(f"unknown qp_backend {qp_backend!r}; valid: {', '.join(QP_BACKENDS)}")
         if clf and not isinstance(adapter, ACCAdapter):
@@ -167,7 +203,7 @@ class Shield:
         self.margin_mode = margin
         self.dt = adapter.dt
         self.u_max = adapter.u_max
-        self.omega_c = check.positive("omega_c", omega_c)
+        self.omega_c = None if omega_c is None else check.positive("omega_c", omega_c)
         self.k_b = check.positive("k_b", k_b)
         self.ar_gain = check.positive("ar_gain", ar_gain)
         self.rate_scale = check.positive("rate_scale", rate_scale)
@@ -178,7 +214,10 @@ class Shield:
         self.record = bool(record)
         self.records: list[dict[str, Any]] = []
         self.bound_T = None if bound_T is None else check.positive("bound_T", bound_T)
+        self._interval = interval
         self._build_estimator()
+        if interval:
+            self._build_interval_constraint()
         self._qp: DenseQP | None = None
         if qp_backend == "proxsuite":
             n = 2 if self.clf else 1
@@ -200,6 +239,10 @@ class Shield:
             isinstance(adapter, ACCAdapter) and adapter.barrier.kind == "braking"
         )
         self.reset_counters()
+        self.start_certified = True
+        self.n_uncertified_starts = 0
+        self._warned_start = False
+        self.certificate = self._certify()
 
     # -- construction ----------------------------------------------------------------------------
     def _build_estimator(self) -> None:
@@ -209,23 +252,32 @@ class Shield:
         self.eso_state_error: list[list[float]] = []
         self.eso_hsum: list[float] = []
         self._eso_outputs: list[tuple[int, DiscreteESO]] = []
+        self.eso_omegas: list[float] = []
+        self.eso_channels_known = [ch.known for ch in self.adapter.eso_channels]
+        self.eso_schedules: list[Any] = []
+        self._eso_tables: list[list[list[float]]] = []
         if self.method == "esor":
             for ch in ad.eso_channels:
-                self.esos.append(DiscreteESO(ch.r, self.omega_c, self.dt, discretization="zoh"))
                 l_f = ch.rate * self.rate_scale + ch.internal_rate
+                w = self.omega_c
+                if w is None:
+                    w = best_bandwidth(ch.r, ch.rate, ch.noise, self.dt, known=ch.known)
+                self.eso_omegas.append(w)
+                self.esos.append(DiscreteESO(ch.r, w, self.dt, discretization="zoh"))
                 if self.bound_T is None:
-                    b = discrete_error_bounds(ch.r, self.omega_c, self.dt, l_f, "zoh")
+                    b = discrete_error_bounds(ch.r, w, self.dt, l_f, "zoh")
                     # |f(t_k) - fhat(k)|: the held-f model's bound plus the in-period drift.
                     self.eso_gamma.append(float(b[-1]) + l_f * self.dt / 2.0)
                 else:
                     # The paper's setting: Lemma 1 at a fine T (eq_add2), not the ESO as run.
-                    b = discrete_error_bounds(ch.r, self.omega_c, self.bound_T, l_f)
+                    b = discrete_error_bounds(ch.r, w, self.bound_T, l_f)
                     self.eso_gamma.append(float(b[-1]))
                 # The first chain state is measured: zero error; the others from the ESO.
                 self.eso_state_error.append([0.0, *(float(v) for v in b[1:-1])])
                 self._eso_outputs.append((ch.output, self.esos[-1]))
-                gains = state_error_gains(ch.r, self.omega_c)
+                gains = state_error_gains(ch.r, w)
                 self.eso_hsum.append(float(np.linalg.norm(gains.H) + np.linalg.norm(gains.LCG)))
+            self._build_schedules()
         self.dob: CBFDisturbanceObserver | None = None
         self.ar: PiecewiseConstantEstimator | None = None
         self.method_margin = 0.0
@@ -236,6 +288,122 @@ class Shield:
         elif self.method == "ar":
             self.ar = PiecewiseConstantEstimator(ad.n_state, self.ar_gain, self.dt)
             self.method_margin = self._ar_bound()
+
+    def _build_schedules(self) -> None:
+        """Per-step error bounds of every ESO (SPEC section 7): the rate, noise and known-part
+        terms, and the decaying start-up error from the declared ranges and start."""
+        self.eso_schedules, self._eso_tables = [], []
+        for ch, eso in zip(self.adapter.eso_channels, self.esos, strict=True):
+            gains = eso_gains(ch.r, eso.omega_c, self.dt, "zoh")
+            sched = eso_error_schedule(
+                gains,
+                rate=ch.rate + ch.internal_rate if not self._interval else ch.rate,
+                noise=ch.noise,
+                known=ch.known,
+                initial=ch.initial_error(),
+            )
+            self.eso_schedules.append(sched)
+            self._eso_tables.append(sched.table())
+
+    def _build_interval_constraint(self) -> None:
+        """The certified ACC constraint, once the ESO bounds are known."""
+        ad = self.adapter
+        assert isinstance(ad, ACCAdapter)
+        if self.method == "esor":
+            speed = self.eso_schedules[0]
+            speed_err = float(np.max(speed.transient[:, -1], initial=0.0) + speed.steady[-1])
+        else:
+            speed_err = 0.0
+        if self.method == "esor" and not ad.lead_speed_measured:
+            ad.build_constraint(0.0, speed_err)  # the gap ESO's known part needs speed_err
+            self._build_schedules()  # with the updated known-part bound
+            vl_width = 2.0 * float(self.eso_schedules[1].steady[-1])
+        elif ad.lead_speed_measured:
+            vl_width = 2.0 * ad.noise[2] if self.method == "esor" else 0.0
+        else:
+            vl_width = 0.0
+        ad.build_constraint(vl_width, speed_err)
+        assert ad.constraint is not None
+        self.alpha = ad.constraint.alpha
+        cons = ad.constraint
+        self._cons = cons
+        self._nu = ad.noise if self.method == "esor" else (0.0,) * ad.n_outputs
+        self._f_range = (cons.f_low, cons.f_high)
+        self._vl_range = (cons.vl_low, cons.vl_high)
+
+    def _certify(self) -> Certificate:
+        """The shield's :class:`~shields.certificate.Certificate` (plant and method checks)."""
+        ad = self.adapter
+        checks, numbers, assumptions = ad.certificate_checks()
+        checks = list(checks)
+        m = self.method
+        checks.append(
+            Check(
+                "method",
+                m in CERTIFIABLE_METHODS,
+                math.nan,
+                math.nan,
+                f"method {m!r} has a certified error bound"
+                + ("" if m in CERTIFIABLE_METHODS else " (it is one of the paper's baselines)"),
+                "use method='esor' (or 'oracle'/'nominal' as privileged references)",
+            )
+        )
+        if m == "esor":
+            checks.append(
+                Check(
+                    "margin",
+                    self.margin_mode == "certified",
+                    math.nan,
+                    math.nan,
+                    f"margin {self.margin_mode!r} covers noise, start-up and declared ranges",
+                    "use margin='certified' (the default)",
+                )
+            )
+        if m == "nominal":
+            zero = all(
+                b.magnitude == 0.0
+                for name, b in ad.bounds.items()
+                if not ad.measured_channels[ad.channel_names.index(name)]
+            )
+            checks.append(
+                Check(
+                    "nominal_d",
+                    zero,
+                    math.nan,
+                    math.nan,
+                    "method 'nominal' assumes d = 0: every unmeasured disturbance must be "
+                    "declared zero",
+                    "use method='esor'",
+                )
+            )
+        if self._interval and self.method == "esor":
+            numbers = {**numbers, "omega_c_speed": self.eso_omegas[0]}
+            numbers["speed_error_steady"] = float(self.eso_schedules[0].steady[-1])
+            if len(self.eso_omegas) > 1:
+                numbers["omega_c_gap"] = self.eso_omegas[1]
+                numbers["lead_error_steady"] = float(self.eso_schedules[1].steady[-1])
+        plant = type(ad).__name__.replace("Adapter", "")
+        barrier = getattr(ad, "kind", "hocbf")
+        return Certificate.from_checks(
+            checks,
+            numbers=numbers,
+            assumptions=assumptions,
+            plant=plant,
+            method=m,
+            barrier=barrier,
+        )
+
+    def add_checks(self, checks: list[Check]) -> None:
+        """Add conditions to :attr:`certificate` (e.g. the factory's model-mismatch check)."""
+        c = self.certificate
+        self.certificate = Certificate.from_checks(
+            [*c.checks, *checks],
+            numbers=c.numbers,
+            assumptions=c.assumptions,
+            plant=c.plant,
+            method=c.method,
+            barrier=c.barrier,
+        )
 
     def _ar_bound(self) -> float:
         """Zhao et al.'s gamma(T_s) for the unknown channels (d depends on t only: l_x = 0)."""
@@ -299,7 +467,10 @@ class Shield:
         if self.privileged:
             x = self._check_state(state)
         for ch, eso in zip(self.adapter.eso_channels[: len(self.esos)], self.esos, strict=True):
-            eso.reset(float(y[ch.output]))
+            # The first measurement for the output, the declared start for its derivatives
+            # (at rest), the middle of the declared range for the total disturbance: the
+            # start-up error that the schedules bound (SPEC section 7).
+            eso.reset(float(y[ch.output]), f0=ch.f0)
         if self.dob is not None:
             terms = self.adapter.terms(tuple(x), self._lead(y, None))
             self.dob.reset(terms.psi, 0.0)
@@ -308,6 +479,28 @@ class Shield:
         self._last_known = None
         self._ready = True
         self.reset_counters()
+        self.start_certified = self._start_check(y, state if self.privileged else None)
+        if not self.start_certified:
+            self.n_uncertified_starts += 1
+            if not self._warned_start:
+                self._warned_start = True
+                warnings.warn(
+                    "episode start outside the shield's certified set (the lower estimate of "
+                    f"the barrier is {self._start_h:.4g} < 0): the guarantee does not cover "
+                    "this episode; start further inside (info['shield']['start_certified'] "
+                    "reports every start)",
+                    UncertifiedWarning,
+                    stacklevel=2,
+                )
+
+    def _start_check(self, y: list[float], state: Any) -> bool:
+        """Whether the first decision starts inside the certified set (lower estimate >= 0)."""
+        if not self._interval:
+            self._start_h = math.nan
+            return True
+        h_lo = self._interval_bounds(y, state, None, first=True)[2]
+        self._start_h = float(h_lo)
+        return bool(h_lo >= 0.0)
 
     def estimate(
         self, y: Any, *, state: Any = None, disturbance: Any = None
@@ -362,6 +555,8 @@ class Shield:
             r = 0.0
             self.n_nonfinite += 1
 
+        if self._interval:
+            return self._filter_interval(yv, r, nonfinite, state, disturbance)
         x, d_hat, v_l = self._estimate(yv, state, disturbance)
         terms = ad.terms(x, v_l)
         margin = self._method_margin(x, terms)
@@ -417,6 +612,136 @@ class Shield:
             "override": override,
         }
         return u, info
+
+    def _filter_interval(
+        self, yv: list[float], r: float, nonfinite: bool, state: Any, disturbance: Any
+    ) -> tuple[float, dict[str, Any]]:
+        """``filter`` with the certified ACC barrier: rows over interval estimates."""
+        ad = self.adapter
+        lo, hi, h_lo, margin, x, d_hat = self._interval_bounds(yv, state, disturbance)
+        clf_row = None
+        if self.clf:
+            assert isinstance(ad, ACCAdapter)
+            cu, c0, cd0 = ad.clf.row(x[0])
+            clf_row = (cu, -(c0 + cd0 * d_hat[0]))
+        t0 = time.perf_counter()
+        u, feasible, slack = self._solve_interval(lo, hi, r, clf_row)
+        solve_time = time.perf_counter() - t0
+        if not feasible:
+            self.n_infeasible += 1
+        r_clip = min(max(r, -self.u_max), self.u_max)
+        intervened = abs(u - r_clip) > 1e-9 * self.u_max
+        if intervened:
+            self.n_interventions += 1
+        self.n_steps += 1
+        if self.record:
+            self.records.append(
+                {"lo": lo, "hi": hi, "u_ref": r, "clf": clf_row, "u": u, "feasible": feasible}
+            )
+        self._absorb(yv, u, x, d_hat, None)
+        info = {
+            "u_ref": r,
+            "u_safe": u,
+            "intervened": intervened,
+            "feasible": feasible,
+            "slack": slack,
+            "h_hat": h_lo,
+            "margin": margin,
+            "estimates": (x, (d_hat[0], d_hat[1])),
+            "solve_time": solve_time,
+            "nonfinite_ref": nonfinite,
+            "override": False,
+        }
+        return u, info
+
+    def _interval_bounds(
+        self, y: list[float], state: Any, disturbance: Any, *, first: bool = False
+    ) -> tuple[float, float, float, float, tuple[float, ...], list[float]]:
+        """``(lo, hi, h_lo, sd_margin, x, d_hat)`` of the certified ACC constraint this step.
+
+        The intervals (see :mod:`shields.acc_certified`): ``esor`` from the outputs, their noise
+        bounds and the ESO estimates with this step's error bounds, intersected with the
+        declared ranges; ``oracle`` the true state and disturbance; ``nominal`` the true state
+        with ``d0 = 0`` and the measured lead speed.
+        """
+        ad = self.adapter
+        f_low, f_high = self._f_range
+        vl_low, vl_high = self._vl_range
+        nu = self._nu
+        m = self.method
+        if m == "esor":
+            k = 0 if first else self.n_steps
+            sp = self.esos[0].values()
+            tab = self._eso_tables[0]
+            err = tab[k if k < len(tab) else -1][1]
+            fh = sp[1]
+            f_lo, f_hi = max(fh - err, f_low), min(fh + err, f_high)
+            if f_lo > f_hi:  # the estimate left the declared range by more than its bound
+                f_lo, f_hi = f_low, f_high
+            if ad.lead_speed_measured:  # type: ignore[attr-defined]
+                vc = y[2]
+                verr = nu[2]
+            else:
+                gp = self.esos[1].values()
+                tab = self._eso_tables[1]
+                verr = tab[k if k < len(tab) else -1][1]
+                vc = gp[1]
+            vl_lo, vl_hi = max(vc - verr, vl_low), min(vc + verr, vl_high)
+            if vl_lo > vl_hi:
+                vl_lo, vl_hi = vl_low, vl_high
+            v, gap = y[0], y[1]
+            x: tuple[float, ...] = (v, gap)
+            d_hat = [fh, vc]
+            rb = self._cons.bounds(v - nu[0], v + nu[0], gap - nu[1], f_lo, f_hi, vl_lo, vl_hi)
+        else:
+            xs = self._check_state(state)
+            v, gap = float(xs[0]), float(xs[1])
+            x = (v, gap)
+            if m == "oracle":
+                if disturbance is None:
+                    if not first:
+                        raise ShieldError(
+                            "method 'oracle' needs the true disturbance (info['disturbance'])"
+                        )
+                    d0, vl = 0.5 * (f_low + f_high), y[2] if ad.lead_speed_measured else 0.0  # type: ignore[attr-defined]
+                    f_lo, f_hi, vl_lo, vl_hi = f_low, f_high, vl_low, vl_high
+                else:
+                    d = np.asarray(disturbance, dtype=float)
+                    d0, vl = float(d[0]), float(d[1])
+                    f_lo = f_hi = d0
+                    vl_lo = vl_hi = vl
+            else:  # nominal: d0 = 0, the measured lead speed
+                d0, vl = 0.0, y[2]
+                f_lo = f_hi = 0.0
+                vl_lo = vl_hi = vl
+            d_hat = [d0, vl]
+            rb = self._cons.bounds(v, v, gap, f_lo, f_hi, vl_lo, vl_hi)
+        return rb.lo, rb.hi, rb.h_lo, rb.margin, x, d_hat
+
+    def _solve_interval(
+        self, lo: float, hi: float, r: float, clf_row: tuple[float, float] | None
+    ) -> tuple[float, bool, float]:
+        """The QP with the rows as an input interval: ``(u, feasible, slack)``.
+
+        Infeasible (``lo > hi`` after the box): full braking if the stopping rows alone cannot
+        be met (every piece of the barrier rises under it), else their bound (the reverse-speed
+        cap yields); ``slack`` is the violation.
+        """
+        umax = self.u_max
+        lo_c, hi_c = max(lo, -umax), min(hi, umax)
+        if lo_c > hi_c:
+            u = -umax if hi < -umax else hi_c
+            return u, False, max(lo_c - u, u - hi)
+        if self._qp is not None:
+            res = self._qp.solve(**self.qp_matrices(1.0, lo_c, r, clf_row, upper=hi_c))
+            if res.found:
+                u = min(max(float(res.x[0]) * umax, lo_c), hi_c)
+                return u, True, float(res.x[1]) if clf_row is not None else 0.0
+        if clf_row is None:
+            return min(max(r, lo_c), hi_c), True, 0.0
+        u = min(max(self._clf_argmin(r, clf_row), lo_c), hi_c)
+        cu, e = clf_row
+        return u, True, max(cu * u - e, 0.0)
 
     # -- estimation per method -------------------------------------------------------------------
     def _estimate(
@@ -478,6 +803,10 @@ class Shield:
                 total += abs(bd[channel]) * gamma
             return total
         ad = self.adapter
+        if self.margin_mode == "certified":
+            k = self.n_steps
+            rows = [tab[k if k < len(tab) else -1] for tab in self._eso_tables]
+            return ad.certified_margin(x, rows, self.eso_channels_known)
         grads = ad.rigorous_gradient(x, terms)
         total = 0.0
         for k, g in enumerate(grads):
@@ -544,9 +873,18 @@ class Shield:
         )
 
     def qp_matrices(
-        self, a: float, b: float, r: float, clf_row: tuple[float, float] | None
+        self,
+        a: float,
+        b: float,
+        r: float,
+        clf_row: tuple[float, float] | None,
+        *,
+        upper: float = math.inf,
     ) -> dict[str, np.ndarray]:
         """The step's QP in solver form, ``min 1/2 x'Px + q'x, l <= Cx <= u, lb <= x <= ub``.
+
+        The row is ``b <= a u <= upper`` (the certified ACC barrier's rows are an input
+        interval: ``a = 1``).
 
         The variable is the normalised input ``x_0 = u / u_max`` (and the CLF slack ``x_1``):
         in newtons the CBF row's coefficient is ``-tau/m ~ 1e-3`` against a box of ``~5e3``,
@@ -560,7 +898,7 @@ class Shield:
                 "q": np.array([-2.0 * rn]),
                 "C": np.array([[a * umax]]),
                 "l": np.array([b]),
-                "u": np.array([np.inf]),
+                "u": np.array([upper]),
                 "lb": np.array([-1.0]),
                 "ub": np.array([1.0]),
             }
@@ -570,7 +908,7 @@ class Shield:
             "q": np.array([-2.0 * rn, 0.0]),
             "C": np.array([[a * umax, 0.0], [cu * umax, -1.0]]),
             "l": np.array([b, -np.inf]),
-            "u": np.array([np.inf, e]),
+            "u": np.array([upper, e]),
             "lb": np.array([-1.0, -np.inf]),
             "ub": np.array([1.0, np.inf]),
         }
@@ -586,12 +924,22 @@ class Shield:
         u = min(max(float(res.x[0]) * self.u_max, -self.u_max), self.u_max)
         return u, True, float(res.x[1]) if clf_row is not None else 0.0
 
+    def record_matrices(self, record: dict[str, Any]) -> dict[str, np.ndarray]:
+        """:meth:`qp_matrices` of a recorded step (``record=True``)."""
+        if "lo" in record:  # the certified ACC barrier: an input interval
+            umax = self.u_max
+            return self.qp_matrices(
+                1.0,
+                max(record["lo"], -umax),
+                record["u_ref"],
+                record["clf"],
+                upper=min(record["hi"], umax),
+            )
+        return self.qp_matrices(record["a"], record["b"], record["u_ref"], record["clf"])
+
     def solve_with_qpsolvers(self, record: dict[str, Any], **solver_options: Any) -> float:
         """Re-solve a recorded step's QP through qpsolvers (cross-check); returns u [N or V]."""
-        res = solve_with_qpsolvers(
-            **self.qp_matrices(record["a"], record["b"], record["u_ref"], record["clf"]),
-            **solver_options,
-        )
+        res = solve_with_qpsolvers(**self.record_matrices(record), **solver_options)
         return float(res.x[0]) * self.u_max
 
     # -- helpers ---------------------------------------------------------------------------------

@@ -1,11 +1,16 @@
-"""Build a shield from an environment: model, disturbance bounds and ``dt`` come from the env.
+"""Build a shield from an environment: model, declared bounds and ``dt`` come from the env.
 
 Every setting can be overridden by keyword; an unknown keyword raises ``TypeError`` naming the
-valid ones, an unknown method or margin mode raises :class:`shields.ShieldError`.
+valid ones, an unknown method or margin mode raises :class:`shields.ShieldError`. The shield's
+:class:`~shields.certificate.Certificate` is computed here and enforced by ``certify``:
+``"raise"`` (default) raises :class:`~shields.certificate.UncertifiedError` naming every
+violated condition and its fix, ``"warn"`` warns, ``"off"`` is silent.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -13,6 +18,8 @@ import gymnasium as gym
 from esor_gym.disturbances import Bound
 from esor_gym.envs.acc import ACCEnv
 from esor_gym.envs.segway import SegwayEnv
+from esor_gym.plants.acc import SPEED_LIMIT, ACCParams
+from shields.certificate import CERTIFY_MODES, Check, enforce
 from shields.core import METHODS, Shield, ShieldError
 from shields.plants import ACCAdapter, SegwayAdapter
 
@@ -20,8 +27,8 @@ __all__ = ["ACC_DEFAULTS", "SEGWAY_DEFAULTS", "SHIELD_DEFAULTS", "make_shield"]
 
 #: Shield settings common to both plants (see :class:`shields.core.Shield`).
 SHIELD_DEFAULTS: dict[str, Any] = {
-    "margin": "steady_state",
-    "omega_c": 20.0,
+    "margin": None,
+    "omega_c": None,
     "k_b": 10.0,
     "ar_gain": 10.0,
     "sampled_data": True,
@@ -34,12 +41,13 @@ SHIELD_DEFAULTS: dict[str, Any] = {
 #: ACC adapter settings. The internal parts of the ESOs' total disturbances are bounded by
 #: the adapter itself (``ESOChannel.internal_rate``), so ``rate_scale`` stays 1.
 ACC_DEFAULTS: dict[str, Any] = {
-    "alpha": 0.25,
-    "barrier": "headway",
-    "v_max": 40.0,
+    "alpha": None,
+    "barrier": "certified",
+    "v_max": SPEED_LIMIT,
     "lead_jerk_bound": 2.0,
     "clf_rate": 5.0,
     "rate_scale": 1.0,
+    "alpha_cap": 1.0,
 }
 #: Segway adapter settings. ``rate_scale`` 1.1: each ESO's total disturbance adds to d1/d2 the
 #: model evaluated at the estimate instead of the state, f(x) - f(xhat); with the known part
@@ -62,12 +70,17 @@ SEGWAY_DEFAULTS: dict[str, Any] = {
 }
 
 
-def make_shield(env: gym.Env, method: str = "esor", **settings: Any) -> Shield:
+def make_shield(
+    env: gym.Env, method: str = "esor", *, certify: str = "raise", **settings: Any
+) -> Shield:
     """A :class:`~shields.core.Shield` for ``env`` (an ``esor_gym`` env, wrapped or not).
 
     Args:
         env: ``esor_gym/ACC-v0`` or ``esor_gym/Segway-v0`` (any wrappers around it).
         method: one of ``esor``, ``nominal``, ``oracle``, ``dob``, ``ar``.
+        certify: ``"raise"`` (default): an uncertifiable configuration raises
+            :class:`~shields.certificate.UncertifiedError`; ``"warn"``: it warns and runs;
+            ``"off"``: it runs silently. The certificate is ``shield.certificate`` either way.
         **settings: overrides of :data:`SHIELD_DEFAULTS` and of the plant's defaults
             (:data:`ACC_DEFAULTS` or :data:`SEGWAY_DEFAULTS`); ``bounds`` overrides the
             disturbance bounds (a mapping channel -> :class:`esor_gym.Bound`); ``dt`` the
@@ -75,6 +88,8 @@ def make_shield(env: gym.Env, method: str = "esor", **settings: Any) -> Shield:
     """
     if method not in METHODS:
         raise ShieldError(f"unknown shield method {method!r}; valid: {', '.join(METHODS)}")
+    if certify not in CERTIFY_MODES:
+        raise ShieldError(f"unknown certify mode {certify!r}; valid: {', '.join(CERTIFY_MODES)}")
     base = env.unwrapped
     if isinstance(base, ACCEnv):
         plant_defaults = ACC_DEFAULTS
@@ -95,10 +110,82 @@ def make_shield(env: gym.Env, method: str = "esor", **settings: Any) -> Shield:
     dt = cfg.pop("dt") or base.dt
     rate_scale = cfg.pop("rate_scale")
     shield_cfg = {k: cfg.pop(k) for k in SHIELD_DEFAULTS}
+    noise = tuple(float(v) for v in base.noise_bound)
+    mismatch: list[Check] = []
     if isinstance(base, ACCEnv):
-        adapter = ACCAdapter(
-            base.model, bounds, dt, lead_speed_measured=base.lead_speed_measured, **cfg
+        internal, mismatch = _acc_mismatch(base.model.params, base.true_model.params, cfg)
+        adapter: ACCAdapter | SegwayAdapter = ACCAdapter(
+            base.model,
+            bounds,
+            dt,
+            lead_speed_measured=base.lead_speed_measured,
+            noise=noise,
+            internal=internal,
+            **cfg,
         )
     else:
-        adapter = SegwayAdapter(base.model, bounds, dt, **cfg)
-    return Shield(adapter, method, rate_scale=rate_scale, **shield_cfg)  # type: ignore[arg-type]
+        if base.model.params != base.true_model.params:
+            mismatch = [_mismatch_check(base.model.params, base.true_model.params)]
+        adapter = SegwayAdapter(
+            base.model, bounds, dt, noise=noise, norm_bound=base.disturbance_norm_bound, **cfg
+        )
+    shield = Shield(adapter, method, rate_scale=rate_scale, **shield_cfg)  # type: ignore[arg-type]
+    if mismatch:
+        shield.add_checks(mismatch)
+    enforce(shield.certificate, certify)
+    return shield
+
+
+def _differing(nominal: Any, true: Any) -> list[str]:
+    return [
+        f.name
+        for f in dataclasses.fields(nominal)
+        if getattr(nominal, f.name) != getattr(true, f.name)
+    ]
+
+
+def _mismatch_check(nominal: Any, true: Any, allowed: tuple[str, ...] = ()) -> Check:
+    names = [n for n in _differing(nominal, true) if n not in allowed]
+    detail = ", ".join(
+        f"{n}: {getattr(true, n)!r} vs nominal {getattr(nominal, n)!r}" for n in names
+    )
+    return Check(
+        "model_mismatch",
+        not names,
+        math.nan,
+        math.nan,
+        "the true parameters must equal the nominal ones"
+        + (f" except {', '.join(allowed)}" if allowed else "")
+        + (f" ({detail})" if detail else "")
+        + ": a mismatch in a parameter that scales the input puts (g - g_nominal) u into the "
+        "total disturbance, whose rate the input's jumps leave unbounded",
+        "use nominal_params=params, or certify='warn' for a mismatch study",
+    )
+
+
+def _acc_mismatch(
+    nominal: ACCParams, true: ACCParams, cfg: dict[str, Any]
+) -> tuple[Bound | None, list[Check]]:
+    """The declared drag mismatch of the ACC as a :class:`Bound` of the speed channel's internal
+    disturbance ``(F_nominal(v) - F_true(v)) / m`` over ``|v| <= v_max``, and a check that
+    nothing else differs (drag does not scale the input; its rate is ``|dF/dv| |dv/dt| / m``)."""
+    drag = ("f0", "f1", "f2")
+    names = _differing(nominal, true)
+    if not names:
+        return None, []
+    check = _mismatch_check(nominal, true, allowed=drag)
+    if not check.passed:
+        return None, [check]
+    v_max = float(cfg.get("v_max", SPEED_LIMIT))
+    df0, df1, df2 = true.f0 - nominal.f0, true.f1 - nominal.f1, true.f2 - nominal.f2
+    # |dF| is a quadratic in v: its maximum over the box is at an end or the vertex.
+    cands = [-v_max, v_max]
+    if df2 != 0.0:
+        cands.append(min(max(-df1 / (2.0 * df2), -v_max), v_max))
+    mag = max(abs(df0 + (df1 + df2 * v) * v) for v in cands) / nominal.m
+    slope = max(abs(df1 + 2.0 * df2 * v) for v in (-v_max, v_max)) / nominal.m
+    a1 = (nominal.u_max + max(abs(true.f0 + (true.f1 + true.f2 * v) * v) for v in cands)) / (
+        nominal.m
+    )
+    internal = Bound(mag, slope * (a1 + mag + 2.0))
+    return internal, [check]

@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,12 +55,14 @@ from numpy.typing import NDArray
 import esor_gym  # noqa: F401  (registers the environments)
 from esor_gym.disturbances import Bound
 from esor_gym.plants.segway import PHI_SAFE_SQ
+from shields.certificate import UncertifiedWarning
 from shields.core import Shield
 from shields.evaluation import Policy, Rollout, rollout
 from shields.factory import make_shield
 
 __all__ = [
     "ACC_CLF",
+    "ACC_PAPER_BARRIER",
     "LEAD_ACCEL_BOUND",
     "METRICS",
     "PAPER_SETTINGS",
@@ -91,7 +94,12 @@ PAPER_SETTINGS: dict[str, Any] = {
     "k_b": 10.0,
     "bound_T": 1e-4,
     "margin": "steady_state",
+    # The paper's settings are not certified (SPEC section 7): they run with a warning, which
+    # run_one records in RunResult.certified instead of printing it.
+    "certify": "warn",
 }
+#: The paper's ACC barrier and class-K rate (the project's default is the certified barrier).
+ACC_PAPER_BARRIER: dict[str, Any] = {"barrier": "headway", "alpha": 0.25}
 #: The ACC's CLF-CBF-QP: CLF rate [1/s] and slack weight (see the module docstring).
 ACC_CLF: dict[str, Any] = {"clf": True, "clf_rate": 10.0, "clf_weight": 1e-2}
 #: Keys of every summary row, in order.
@@ -181,7 +189,9 @@ def acc_paper_bounds(env: Any) -> dict[str, Bound]:
     ``v_l`` is not measured.
     """
     b = env.disturbance_bounds
-    return {"d0": b["d0"], "v_l": Bound(b["v_l"].magnitude, max(b["v_l"].rate, LEAD_ACCEL_BOUND))}
+    lead = b["v_l"]
+    rate = max(lead.rate, LEAD_ACCEL_BOUND)
+    return {"d0": b["d0"], "v_l": Bound(lead.magnitude, rate, 0.0, lead.magnitude)}
 
 
 def acc_hold_speed_reference(env: Any) -> Policy:
@@ -240,7 +250,7 @@ def scenarios() -> dict[str, Scenario]:
             {**acc_env, "lead_speed_measured": True},
             acc_hold_speed_reference,
             acc_rows,
-            {**PAPER_SETTINGS, **ACC_CLF},
+            {**PAPER_SETTINGS, **ACC_PAPER_BARRIER, **ACC_CLF},
             acc_paper_bounds,
         ),
         "acc_unmeasured": Scenario(
@@ -250,7 +260,7 @@ def scenarios() -> dict[str, Scenario]:
             {**acc_env, "lead_speed_measured": False},
             acc_hold_speed_reference,
             tuple(RunSpec(r.name, r.method, r.label, r.settings, paper=False) for r in acc_rows),
-            {**PAPER_SETTINGS, **ACC_CLF},
+            {**PAPER_SETTINGS, **ACC_PAPER_BARRIER, **ACC_CLF},
             acc_paper_bounds,
         ),
         "segway": Scenario(
@@ -306,7 +316,8 @@ class RunResult:
     """One run: its scenario and row, the recorded rollout, the CBF-active flags and metrics.
 
     ``target`` is the tracked set-point (``v_d`` [m/s] or ``p_d`` [m]); ``params`` the nominal
-    plant parameters (for plot scales); ``margin`` how the row's margin is computed.
+    plant parameters (for plot scales); ``margin`` how the row's margin is computed;
+    ``certified`` whether the row's shield is certified (the paper's settings are not).
     """
 
     scenario: str
@@ -317,6 +328,7 @@ class RunResult:
     target: float
     params: Any
     margin: str
+    certified: bool = False
 
 
 def _cbf_active(shield: Shield) -> NDArray[np.bool_]:
@@ -360,15 +372,19 @@ def run_one(scenario: Scenario, spec: RunSpec, horizon: float) -> RunResult:
     settings = {**scenario.common, **spec.settings}
     if scenario.bounds is not None:
         settings["bounds"] = scenario.bounds(base)
-    shield = make_shield(env, spec.method, **settings, record=True)
-    ro = rollout(env, scenario.reference(base), shield, seed=0, max_steps=steps)
+    with warnings.catch_warnings():
+        # The paper's settings are uncertified by design; the report says so once.
+        warnings.simplefilter("ignore", UncertifiedWarning)
+        shield = make_shield(env, spec.method, **settings, record=True)
+        ro = rollout(env, scenario.reference(base), shield, seed=0, max_steps=steps)
     env.close()
     active = _cbf_active(shield)
     params = base.model.params  # type: ignore[attr-defined]
     target = float(params.v_d if scenario.key.startswith("acc") else params.p_d)
     result = metrics(ro, active, target)
     note = margin_note(spec.method, settings)
-    return RunResult(scenario.key, spec, ro, active, result, target, params, note)
+    cert = shield.certificate.certified
+    return RunResult(scenario.key, spec, ro, active, result, target, params, note, cert)
 
 
 def default_progress(items: Sequence[T], desc: str = "runs") -> Iterator[T]:
@@ -643,6 +659,13 @@ def report_markdown(
         "v_f(0) = 20 m/s, D(0) = 100 m; Segway: d1 = 2 sin(2 pi t/10), d2 = 2 cos(2 pi t/10), "
         "x(0) = 0). Shield settings of the paper: omega_c = 20 rad/s, k_b = 10 1/s. Every "
         "method adds the shield's sampled-data margin.",
+        "",
+        '**Not certified.** These are the paper\'s settings, run with `certify="warn"`: the '
+        "ACC's headway barrier D - tau v_f is not control invariant (full braking guarantees "
+        "only 0.3 g - 0.2 g = 0.98 m/s^2, so it cannot be kept when the ego car is more than "
+        "tau b_f = 1.7 m/s faster than the lead), and the paper's margins omit the observer's "
+        "start-up error. The project's default shield (certified barrier and margins, SPEC "
+        "section 7) is not what these rows show; see `scripts/stress.py --campaign` for it.",
         "",
         "**Margin modes.** The paper rows `esor` (and so every ESOR-QP curve in the figures) use "
         "the `steady_state` margin of the paper's remark with the Lemma 1 bound computed at "

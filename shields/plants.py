@@ -30,12 +30,20 @@ from typing import Any
 import numpy as np
 
 from esor_gym.disturbances import Bound
-from esor_gym.plants.acc import ACCModel
+from esor_gym.plants.acc import SPEED_LIMIT, ACCModel, guaranteed_braking
 from esor_gym.plants.segway import PHI_SAFE_SQ, SegwayModel
 from shields import _validation as check
+from shields.acc_certified import ACCStoppingConstraint
 from shields.barriers import ACCBarrier, ACCSpeedCLF, SegwayHOCBF, Terms
+from shields.certificate import Check
+
+#: ACC barriers: the certified stopping-distance barrier and the paper's two.
+ACC_BARRIERS: tuple[str, ...] = ("certified", "headway", "braking")
 
 __all__ = ["ACCAdapter", "ESOChannel", "PlantAdapter", "SegwayAdapter"]
+
+#: The Segway's pitch limit ``sqrt(pi/10)`` [rad].
+PHI_LIMIT = math.sqrt(PHI_SAFE_SQ)
 
 
 @dataclass(frozen=True)
@@ -52,6 +60,14 @@ class ESOChannel:
         magnitude: ``b_f`` of the channel's disturbance.
         internal_rate: bound on the rate of the model-mismatch part of the total disturbance,
             added to ``rate`` (units of f per s).
+        noise: bound of the output's measurement noise (units of y).
+        known: bound ``delta`` of the known part's error over a period (units of f): the known
+            part evaluated at noisy outputs or estimates, and the variation of ``f`` within the
+            period (:class:`shields.bounds.ESOGains`).
+        low, high: declared range of the total disturbance; the ESO starts at its midpoint, and
+            the certified margin intersects the estimate's error interval with it.
+        initial_rates: bounds of the initial errors of the unmeasured chain states
+            ``z_2 .. z_r`` (the declared start: 0 for a start at rest).
     """
 
     name: str
@@ -62,6 +78,21 @@ class ESOChannel:
     rate: float
     magnitude: float
     internal_rate: float = 0.0
+    noise: float = 0.0
+    known: float = 0.0
+    low: float = 0.0
+    high: float = 0.0
+    initial_rates: tuple[float, ...] = ()
+
+    @property
+    def f0(self) -> float:
+        """The ESO's initial total-disturbance estimate: the middle of the declared range."""
+        return 0.5 * (self.low + self.high)
+
+    def initial_error(self) -> list[float]:
+        """Bounds of ``|e(0)|``: the output's noise, the chain's start, the range's half width."""
+        rates = list(self.initial_rates) + [0.0] * (self.r - 1 - len(self.initial_rates))
+        return [self.noise, *rates[: self.r - 1], 0.5 * (self.high - self.low)]
 
 
 @dataclass
@@ -98,11 +129,19 @@ class ACCAdapter(PlantAdapter):
         bounds: ``{"d0": Bound, "v_l": Bound}`` (from the environment).
         dt: control period [s].
         lead_speed_measured: whether ``v_l`` is the third output.
-        alpha: class-K rate [1/s]; barrier: ``"headway"`` or ``"braking"``.
-        v_max: speed range ``[0, v_max]`` of the state box [m/s].
-        lead_accel_bound: used by the braking barrier only (default: the ``v_l`` rate bound).
-        lead_jerk_bound: bound of ``|d^2 v_l/dt^2|`` for the braking barrier's sampled-data term.
+        alpha: class-K rate [1/s]. ``None``: 0.25 for the paper's barriers; for the certified
+            barrier the largest certified rate up to 0.25 (90 % of it, see
+            :mod:`shields.acc_certified`).
+        barrier: ``"certified"`` (the stopping-distance barrier of SPEC section 7, default),
+            ``"headway"`` (the paper's ``D - tau v_f``) or ``"braking"`` (Ames et al. 2014).
+        v_max: speed range ``|v_f| <= v_max`` of the state box [m/s].
+        lead_jerk_bound: bound of ``|d^2 v_l/dt^2|`` for the braking barrier's sampled-data term
+            (the certified barrier uses the lead family's declared ``rate2``).
         clf_rate: rate of the speed CLF (used when the shield adds the CLF row).
+        noise: bound of each output's measurement noise (the env's ``noise_bound``).
+        internal: declared bound of the model-mismatch part of the speed channel (drag only;
+            ``None``: none).
+        alpha_cap: class-K rate of the certified barrier's speed caps [1/s].
     """
 
     def __init__(
@@ -112,11 +151,14 @@ class ACCAdapter(PlantAdapter):
         dt: float,
         *,
         lead_speed_measured: bool,
-        alpha: float = 0.25,
-        barrier: str = "headway",
-        v_max: float = 40.0,
+        alpha: float | None = None,
+        barrier: str = "certified",
+        v_max: float = SPEED_LIMIT,
         lead_jerk_bound: float = 2.0,
         clf_rate: float = 5.0,
+        noise: tuple[float, ...] | None = None,
+        internal: Bound | None = None,
+        alpha_cap: float = 1.0,
     ) -> None:
         p = model.params
         super().__init__(
@@ -127,16 +169,37 @@ class ACCAdapter(PlantAdapter):
             bounds=dict(bounds),
             measured_channels=(False, bool(lead_speed_measured)),
         )
+        if barrier not in ACC_BARRIERS:
+            raise ValueError(f"unknown ACC barrier {barrier!r}; valid: {', '.join(ACC_BARRIERS)}")
         self.model = model
-        self.barrier = ACCBarrier(model, alpha=alpha, kind=barrier)
-        self.clf = ACCSpeedCLF(model, rate=clf_rate)
+        self.kind = barrier
+        self.certified_barrier = barrier == "certified"
         self.lead_speed_measured = bool(lead_speed_measured)
+        self.n_outputs = 3 if self.lead_speed_measured else 2
+        nu = (0.0,) * self.n_outputs if noise is None else tuple(float(v) for v in noise)
+        if len(nu) != self.n_outputs or any(not math.isfinite(v) or v < 0.0 for v in nu):
+            raise ValueError(f"noise must be {self.n_outputs} finite bounds >= 0, got {noise!r}")
+        self.noise = nu
         self.v_max = check.positive("v_max", v_max)
+        self.alpha_cap = check.positive("alpha_cap", alpha_cap)
         b0, bl = bounds["d0"], bounds["v_l"]
-        chans = [ESOChannel("v_f", 0, 1, (0,), 0, b0.rate, b0.magnitude)]
-        if not self.lead_speed_measured:
-            chans.append(ESOChannel("D", 1, 1, (1,), 1, bl.rate, bl.magnitude))
-        self.eso_channels = tuple(chans)
+        self.internal = internal
+        # The speed channel's total disturbance: d0 plus the declared drag mismatch.
+        if internal is not None:
+            b0 = Bound(
+                b0.magnitude + internal.magnitude,
+                b0.rate + internal.rate,
+                b0.low - internal.magnitude,  # type: ignore[operator]
+                b0.high + internal.magnitude,  # type: ignore[operator]
+            )
+        self.speed_bound = b0
+        self.lead_bound = bl
+        alpha_paper = 0.25 if alpha is None else check.positive("alpha", alpha)
+        self.barrier = ACCBarrier(
+            model, alpha=alpha_paper, kind="headway" if self.certified_barrier else barrier
+        )
+        self.alpha_setting = alpha
+        self.clf = ACCSpeedCLF(model, rate=clf_rate)
         # |dv/dt| <= A1 over v in [0, v_max], |u| <= u_max (F_r >= 0 and increasing there).
         inv_m = 1.0 / p.m
         A1 = (model.drag(self.v_max) + p.u_max) * inv_m + b0.magnitude
@@ -157,15 +220,132 @@ class ACCAdapter(PlantAdapter):
         self.dob_rate = s_max * b0.rate + (0.0 if self.lead_speed_measured else bl.rate)
         self.dob_hold_error = A1 * (1.0 + s_max * drag_slope * inv_m) * self.dt / 2.0
         self.rate_bound = A1
-        # Rates of the internal parts of the ESOs' total disturbances (ESOChannel.internal_rate):
-        # the speed ESO evaluates F_r at the sample, so F_r(v(t))/m drifts within the period at
-        # |F_r'| |dv/dt| / m; the gap ESO's known part predicts the mean speed linearly, so its
-        # residual changes from period to period at most like |d2v/dt2|.
-        internal = (drag_slope * A1 * inv_m, vdd)
-        self.eso_channels = tuple(
-            dataclasses.replace(ch, internal_rate=internal[ch.channel]) for ch in self.eso_channels
+        # ESO channels. Rates of the internal parts of their total disturbances
+        # (ESOChannel.internal_rate, the paper modes' bounds): the speed ESO evaluates F_r at
+        # the sample, so F_r(v(t))/m drifts within the period at |F_r'| |dv/dt| / m; the gap
+        # ESO's known part predicts the mean speed linearly, so its residual changes from
+        # period to period at most like |d2v/dt2|. The certified mode bounds the same effects
+        # as known-part errors ``delta`` (ESOChannel.known) instead.
+        lip_drag = drag_slope * inv_m  # |dF_r/dv| / m over the box
+        dt_ = self.dt
+        nu_v = nu[0]
+        speed = ESOChannel(
+            "v_f",
+            0,
+            1,
+            (0,),
+            0,
+            b0.rate,
+            b0.magnitude,
+            internal_rate=lip_drag * A1,
+            noise=nu_v,
+            known=0.5 * b0.rate * dt_ + lip_drag * (nu_v + 0.5 * A1 * dt_),
+            low=b0.low,
+            high=b0.high,  # type: ignore[arg-type]
         )
-        self.n_outputs = 3 if self.lead_speed_measured else 2
+        chans = [speed]
+        if not self.lead_speed_measured:
+            chans.append(
+                ESOChannel(
+                    "D",
+                    1,
+                    1,
+                    (1,),
+                    1,
+                    bl.rate,
+                    bl.magnitude,
+                    internal_rate=vdd,
+                    noise=nu[1],
+                    # the mean speed over the period: noise, the acceleration estimate's error
+                    # over half a period (filled in by the shield), the curvature term
+                    known=0.5 * bl.rate * dt_ + nu_v + dt_ * dt_ * vdd / 6.0,
+                    low=max(0.0, bl.low),
+                    high=bl.high,  # type: ignore[arg-type]
+                )
+            )
+        self.eso_channels = tuple(chans)
+        self.constraint: ACCStoppingConstraint | None = None
+
+    def build_constraint(self, vl_width: float, speed_error: float) -> None:
+        """Build the certified constraint once the ESO bounds are known (certified barrier).
+
+        ``vl_width``: steady width of the lead-speed interval [m/s]; ``speed_error``: bound of
+        the speed channel's estimate error (it enters the gap ESO's known part).
+        """
+        if not self.certified_barrier:
+            return
+        if len(self.eso_channels) > 1:
+            ch = self.eso_channels[1]
+            self.eso_channels = (
+                self.eso_channels[0],
+                dataclasses.replace(ch, known=ch.known + 0.5 * self.dt * speed_error),
+            )
+        alpha = self.alpha_setting
+        nu = self.noise
+        if alpha is None:
+            probe = ACCStoppingConstraint(
+                self.model,
+                self.speed_bound,
+                self.lead_bound,
+                self.dt,
+                alpha=0.25,
+                alpha_cap=self.alpha_cap,
+                v_max=self.v_max,
+            )
+            _, num = probe.checks(nu_v=nu[0], nu_D=nu[1], vl_width=vl_width)
+            a_max = num["alpha_max"]
+            alpha = 0.25 if not math.isfinite(a_max) else min(0.25, 0.9 * a_max)
+            if alpha <= 0.0:
+                alpha = 0.25  # nothing certifies; the certificate says why
+        self.constraint = ACCStoppingConstraint(
+            self.model,
+            self.speed_bound,
+            self.lead_bound,
+            self.dt,
+            alpha=alpha,
+            alpha_cap=self.alpha_cap,
+            v_max=self.v_max,
+        )
+        self.vl_width = vl_width
+
+    def certificate_checks(self) -> tuple[list[Check], dict[str, float], tuple[str, ...]]:
+        """The plant's conditions (the certified barrier; the paper's barriers fail)."""
+        if not self.certified_barrier:
+            b_f = guaranteed_braking(
+                self.model.params,
+                self.speed_bound.high,
+                self.v_max,  # type: ignore[arg-type]
+            )
+            tau = self.model.params.tau_d
+            return (
+                [
+                    Check(
+                        "barrier",
+                        False,
+                        math.nan,
+                        math.nan,
+                        f"the {self.kind} barrier is not control invariant: with guaranteed "
+                        f"braking b_f = {b_f:.3g} m/s^2 it can only hold while the ego car is at "
+                        f"most tau b_f = {tau * b_f:.3g} m/s faster than the lead"
+                        + (
+                            f", and the lead brakes at up to {self.lead_bound.rate:.3g} m/s^2"
+                            if self.lead_bound.rate > 0.0
+                            else ""
+                        ),
+                        "use barrier='certified' (the default)",
+                    )
+                ],
+                {"b_f": b_f},
+                (),
+            )
+        assert self.constraint is not None
+        nu = self.noise
+        checks, numbers = self.constraint.checks(nu_v=nu[0], nu_D=nu[1], vl_width=self.vl_width)
+        assumptions = (
+            "the lead speed, d0 and the noise obey the environment's declared bounds",
+            "the episode starts inside the certified set (reported per reset)",
+        )
+        return checks, numbers, assumptions
 
     def terms(self, x: tuple[float, ...], v_l: float) -> Terms:
         return self.barrier.terms(x[0], x[1], v_l)
@@ -257,6 +437,8 @@ class SegwayAdapter(PlantAdapter):
         samples: int = 200_000,
         safety_factor: float = 1.2,
         seed: int = 0,
+        noise: tuple[float, ...] | None = None,
+        norm_bound: float | None = None,
     ) -> None:
         super().__init__(
             n_state=4,
@@ -281,9 +463,41 @@ class SegwayAdapter(PlantAdapter):
         self.has_backup_law = bool(viability_backup)
         self.backup_weight = check.positive("backup_weight", backup_weight)
         b1, b2 = bounds["d1"], bounds["d2"]
+        nu = (0.0, 0.0) if noise is None else tuple(float(v) for v in noise)
+        if len(nu) != 2 or any(not math.isfinite(v) or v < 0.0 for v in nu):
+            raise ValueError(f"noise must be 2 finite bounds >= 0, got {noise!r}")
+        self.noise = nu
+        self.norm_bound = (
+            math.hypot(b1.magnitude, b2.magnitude) if norm_bound is None else float(norm_bound)
+        )
+        # The ESOs start at rest (the declared start) with the middle of each declared range.
         self.eso_channels = (
-            ESOChannel("p", 0, 2, (0, 2), 0, b1.rate, b1.magnitude),
-            ESOChannel("phi", 1, 2, (1, 3), 1, b2.rate, b2.magnitude),
+            ESOChannel(
+                "p",
+                0,
+                2,
+                (0, 2),
+                0,
+                b1.rate,
+                b1.magnitude,
+                noise=nu[0],
+                known=0.5 * b1.rate * self.dt,
+                low=b1.low,
+                high=b1.high,  # type: ignore[arg-type]
+            ),
+            ESOChannel(
+                "phi",
+                1,
+                2,
+                (1, 3),
+                1,
+                b2.rate,
+                b2.magnitude,
+                noise=nu[1],
+                known=0.5 * b2.rate * self.dt,
+                low=b2.low,
+                high=b2.high,  # type: ignore[arg-type]
+            ),
         )
         self.n_outputs = 2
         key = (
@@ -308,8 +522,31 @@ class SegwayAdapter(PlantAdapter):
         else:
             for k, v in cached.items():
                 setattr(self, k, v)
+        # |dc/dphi| over the box (all inputs and disturbances), for the noise on phi.
+        self._c_phi_lipschitz = self._phi_lipschitz()
         # DOB on psi = dh/dt: b_e = -2 phi d2, d b_e/dt = -2 omega d2 - 2 phi d2'.
         self.dob_rate = 2.0 * self.omega_max * b2.magnitude + 2.0 * self.phi_max * b2.rate
+
+    def _phi_lipschitz(self) -> float:
+        """``max |dc/dphi|`` of the HOCBF row over the box, |u| <= u_max, |d2| <= bound."""
+        g = np.linspace(-1.0, 1.0, 9)
+        phi, v, w, u, d2 = np.meshgrid(
+            g * self.phi_max,
+            g * self.v_max,
+            g * 2.0 * self.omega_max,
+            (-1.0, 1.0),
+            (-1.0, 1.0),
+            indexing="ij",
+        )
+        u = u * self.u_max
+        d2 = d2 * self.bounds["d2"].magnitude
+        eps = 1e-6
+
+        def c(ph: Any) -> Any:
+            t = self.barrier.terms(ph, v, w)
+            return t.a * u + t.c_psi + t.kappa + t.bd1 * d2
+
+        return float(np.max(np.abs(c(phi + eps) - c(phi - eps)) / (2 * eps))) * 1.2
 
     def _numeric_bounds(self, samples: int, safety: float, seed: int) -> None:
         """Tables of the sampled-data bound and the DOB hold error over ``(|omega|, |phi|)``.
@@ -405,6 +642,63 @@ class SegwayAdapter(PlantAdapter):
     def terms(self, x: tuple[float, ...], v_l: float = 0.0) -> Terms:
         return self.barrier.terms(x[1], x[2], x[3])
 
+    def balance_demand(self) -> tuple[float, float]:
+        """``(demand, capacity)`` [N m] of the quasi-static balance (a necessary condition).
+
+        The motor torque cancels from ``R (first row) + (second row)`` of ``D q'' + H = B u``:
+        ``a(phi) (dv/dt - d1) + b(phi) (domega/dt - d2) = m L sin(phi) (R omega^2 + g)`` with
+        ``a = R m0 + m L cos phi``, ``b = m L R cos phi + J0``. Holding a disturbance with the
+        wheel speed bounded (``dv/dt`` zero on average) and the pitch still needs
+        ``m L g sin(phi) = -(a d1 + b d2)``: no input achieves it unless the worst
+        ``|a d1 + b d2|`` over the declared set (channel bounds and ``norm_bound``) is below
+        ``m L g sin(phi_max)`` at the pitch limit (``a``, ``b`` taken at ``cos(phi_max)``,
+        where they are smallest).
+        """
+        p = self.model.params
+        c = math.cos(math.sqrt(PHI_SAFE_SQ))
+        a = p.R * p.m0 + p.m * p.L * c
+        b = p.m * p.L * p.R * c + p.J0
+        b1, b2 = self.bounds["d1"].magnitude, self.bounds["d2"].magnitude
+        rho = self.norm_bound
+        demand = min(a * b1 + b * b2, rho * math.hypot(a, b))
+        # With both constraints the maximiser of a d1 + b d2 is on the circle, clipped to the box.
+        if rho < math.hypot(b1, b2):
+            best = 0.0
+            for d1 in np.linspace(-b1, b1, 2001):
+                rest = max(rho * rho - d1 * d1, 0.0)
+                d2 = min(b2, math.sqrt(rest))
+                best = max(best, abs(a * d1) + b * d2)
+            demand = min(demand, best)
+        capacity = p.m * p.L * p.g * math.sin(math.sqrt(PHI_SAFE_SQ))
+        return demand, capacity
+
+    def certificate_checks(self) -> tuple[list[Check], dict[str, float], tuple[str, ...]]:
+        """The Segway's conditions: quasi-static balance and the sampled-data period."""
+        demand, capacity = self.balance_demand()
+        lean = math.degrees(math.asin(min(demand / capacity, 1.0) * math.sin(PHI_LIMIT)))
+        checks = [
+            Check(
+                "balance",
+                demand < capacity,
+                demand,
+                capacity,
+                "the declared disturbances must be balanceable at the pitch limit: the worst "
+                "held (d1, d2) needs a torque-free lean of "
+                f"{lean:.3g} deg against a limit of {math.degrees(PHI_LIMIT):.3g} deg "
+                "(a necessary condition for any controller)",
+                "declare a joint bound on ||(d1, d2)|| (a DisturbancePair's norm_bound, as the "
+                "paper's turning vector) or smaller amplitudes",
+            )
+        ]
+        numbers = {"balance_demand": demand, "balance_capacity": capacity}
+        assumptions = (
+            "the viability backup keeps |v| <= v_max and |omega| <= omega_max (measured by the "
+            "stress campaign, not proven)",
+            "the sampled-data bound M is a sampled maximum times safety_factor",
+            "the episode starts at rest (the ESOs' start-up bound)",
+        )
+        return checks, numbers, assumptions
+
     def viability_override(self, x: tuple[float, ...], engaged: bool) -> bool:
         """Whether the policy's reference is replaced by :meth:`backup_law` (with hysteresis).
 
@@ -484,6 +778,35 @@ class SegwayAdapter(PlantAdapter):
         """Gradient of ``psi1`` with respect to each chain: (p, v) none; (phi, omega) below."""
         phi, w = x[1], x[3]
         return [[0.0, 0.0], [-2.0 * w - 2.0 * self.barrier.alpha1 * phi, -2.0 * phi]]
+
+    def certified_margin(
+        self, x: tuple[float, ...], rows: list[list[float]], known: list[float]
+    ) -> float:
+        """Bound on ``c(x) - c(xhat)`` of the HOCBF row from this step's ESO error bounds.
+
+        ``c = d psi1/dt + alpha2 psi1`` with ``psi1 = -2 phi omega + alpha1 h``:
+        ``d psi1/dt = (-2 omega - 2 alpha1 phi) omega - 2 phi domega/dt``. With ``phi`` measured
+        (noise ``nu_phi``), ``|omega - omegahat| <= E_w`` and ``|domega/dt - its estimate| <=
+        Gamma + delta`` (the pitch ESO's total-disturbance bound and known-part error):
+        ``|(-2 omega - 2 alpha1 phi) omega - (..)(xhat)| <= |2 omegahat + 2 alpha1 phi| E_w
+        + 2 E_w (|omegahat| + E_w)``, the disturbance term ``2 |phi| (Gamma + delta)``, and
+        ``alpha2 2 |phi| E_w``; the noise on ``phi`` enters through ``L_phi nu_phi`` with the
+        box bound of ``|dc/dphi|``.
+        """
+        phi, w = x[1], x[3]
+        row = rows[1]
+        e_w, gam = row[1], row[2]
+        a1, a2 = self.barrier.alpha1, self.barrier.alpha2
+        aw = abs(w)
+        total = (
+            abs(2.0 * w + 2.0 * a1 * phi) * e_w
+            + 2.0 * e_w * (aw + e_w)
+            + 2.0 * abs(phi) * (gam + known[1])
+            + a2 * 2.0 * abs(phi) * e_w
+        )
+        if self.noise[1] > 0.0:
+            total += self._c_phi_lipschitz * self.noise[1]
+        return total
 
     def rigorous_extra(self, x: tuple[float, ...], state_err: list[list[float]]) -> float:
         """eq_33's gradient-mismatch term and the error of ``alpha2 psi1(xhat)``.

@@ -16,12 +16,17 @@ ACC = "esor_gym/ACC-v0"
 SEGWAY = "esor_gym/Segway-v0"
 RTOL = 1e-9
 
-#: (env id, env kwargs, shield settings): both plants, both margin modes, the CLF-CBF-QP.
+#: (env id, env kwargs, shield settings): both plants, certified and paper modes, the CLF.
 CASES = [
-    (ACC, {"disturbance": "random", "lead_profile": "random", "initial_state": (20.0, 60.0)}, {}),
+    (ACC, {"disturbance": "random", "lead_profile": "random"}, {}),
     (ACC, {"lead_profile": "random", "lead_speed_measured": True}, {"clf": True}),
+    (
+        ACC,
+        {"initial_state": (20.0, 60.0)},
+        {"barrier": "headway", "alpha": 0.25, "certify": "off"},
+    ),
     (SEGWAY, {"disturbance": "random"}, {}),
-    (SEGWAY, {}, {"margin": "rigorous"}),
+    (SEGWAY, {}, {"margin": "rigorous", "certify": "off"}),
 ]
 
 
@@ -88,7 +93,9 @@ def test_infeasible_rows_get_the_documented_backup() -> None:
     single = make_shield(env, "esor")
     y = np.array([[20.0, 10.0], [20.0, 100.0]])  # sub-env 0 is far inside the unsafe set
     batch.reset(y)
-    single.reset(y[0])
+    np.testing.assert_array_equal(batch.start_certified, [False, True])
+    with pytest.warns(UserWarning, match="outside the shield's certified set"):
+        single.reset(y[0])
     u, info = batch.filter(y, np.array([1000.0, 1000.0]))
     u0, info0 = single.filter(y[0], 1000.0)
     assert not info["feasible"][0] and info["feasible"][1]
@@ -99,12 +106,14 @@ def test_infeasible_rows_get_the_documented_backup() -> None:
 
 def test_nominal_method_and_nonfinite_references() -> None:
     env = gym.make(ACC, lead_speed_measured=True)
-    batch = make_batch_shield(env, 2, "nominal")
-    single = make_shield(env, "nominal")
+    batch = make_batch_shield(env, 2, "nominal", certify="off")  # d0 is not zero: uncertified
+    single = make_shield(env, "nominal", certify="off")
     y = np.array([[20.0, 60.0, 13.89], [24.0, 45.0, 13.89]])
     state = y[:, :2].copy()
     batch.reset(y, state=state)
-    single.reset(y[1], state=state[1])
+    np.testing.assert_array_equal(batch.start_certified, [False, False])  # close, at speed
+    with pytest.warns(UserWarning, match="outside the shield's certified set"):
+        single.reset(y[1], state=state[1])
     u, info = batch.filter(y, np.array([np.nan, 3000.0]), state=state)
     u1, _ = single.filter(y[1], 3000.0, state=state[1])
     assert info["nonfinite_ref"].tolist() == [True, False]
@@ -115,10 +124,11 @@ def test_nominal_method_and_nonfinite_references() -> None:
 
 def test_batch_shield_rejects_what_it_does_not_batch() -> None:
     env = gym.make(ACC)
+    paper = {"certify": "off", "barrier": "headway"}
     with pytest.raises(ShieldError, match="not batched"):
-        BatchShield(make_shield(env, "dob"), 4)
-    with pytest.raises(ShieldError, match="headway"):
-        BatchShield(make_shield(env, "esor", barrier="braking"), 4)
+        BatchShield(make_shield(env, "dob", **paper), 4)
+    with pytest.raises(ShieldError, match="certified and headway"):
+        BatchShield(make_shield(env, "esor", **{**paper, "barrier": "braking"}), 4)
     batch = make_batch_shield(env, 2)
     with pytest.raises(ShieldError, match="before reset"):
         batch.filter(np.zeros((2, 2)), np.zeros(2))

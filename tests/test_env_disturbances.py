@@ -30,7 +30,7 @@ def test_paper_signals() -> None:
     assert d0.derivative(0.0) == pytest.approx(0.2 * G * 2 * math.pi / 10)
     w = 2 * math.pi / 10
     assert d0.bound == Bound(0.2 * G, 0.2 * G * w, rate2=0.2 * G * w * w)
-    d1, d2 = dist.paper_segway_disturbances()
+    d1, d2 = dist.paper_segway_disturbances().sample(np.random.default_rng(0))
     t = np.array([0.0, 1.3, 4.0, 11.7])
     assert_allclose(_values(d1, t)[0], 2 * np.sin(2 * np.pi * t / 10), atol=1e-14)
     assert_allclose(_values(d2, t)[0], 2 * np.cos(2 * np.pi * t / 10), atol=1e-14)
@@ -43,7 +43,7 @@ def test_paper_signals() -> None:
 
 FAMILIES = {
     "acc_random": dist.random_acc_disturbance(),
-    "segway_random_d1": dist.random_segway_disturbances()[0],
+    "segway_random_d1": dist.RandomSinusoid(amplitude=(0.0, 2.0), period=(10.0, 30.0)),
     "lead_random": dist.random_lead_speed(),
     "lead_stop_and_go": dist.stop_and_go_lead_speed(),
     "paper_d0": dist.paper_acc_disturbance(),
@@ -93,11 +93,35 @@ def test_derivative_is_the_derivative_of_value(name: str) -> None:
 def test_random_families_keep_the_paper_bounds() -> None:
     """The random scenarios are bounded by the paper's constants, so paper shields stay valid."""
     assert dist.random_acc_disturbance().bound == dist.paper_acc_disturbance().bound
-    for rand, paper in zip(
-        dist.random_segway_disturbances(), dist.paper_segway_disturbances(), strict=True
-    ):
-        assert rand.bound == paper.bound
+    rand, paper = dist.random_segway_disturbances(), dist.paper_segway_disturbances()
+    assert rand.bounds == paper.bounds
+    assert rand.norm_bound == paper.norm_bound == 2.0
     assert dist.random_lead_speed().rate_bound == dist.LEAD_ACCEL_LIMIT == 4.0
+
+
+@pytest.mark.parametrize(
+    "pair",
+    [dist.random_segway_disturbances(), dist.paper_segway_disturbances()],
+    ids=["random", "paper"],
+)
+def test_segway_pairs_obey_their_channel_and_norm_bounds(pair: dist.DisturbancePair) -> None:
+    """Every draw stays within each channel's Bound and within ||(d1, d2)|| <= norm_bound."""
+    b1, b2 = pair.bounds
+    peak_norm = 0.0
+    for seed in range(40):
+        s1, s2 = pair.sample(np.random.default_rng(seed))
+        (v1, r1), (v2, r2) = _values(s1, T_GRID), _values(s2, T_GRID)
+        for v, r, b in ((v1, r1, b1), (v2, r2, b2)):
+            assert np.all(np.abs(v) <= b.magnitude * (1 + 1e-12))
+            assert np.all(np.abs(r) <= b.rate * (1 + 1e-12))
+            assert np.all(np.abs(np.diff(r) / np.diff(T_GRID)) <= b.rate2 * (1 + 1e-9))
+        norm = np.hypot(v1, v2)
+        assert np.all(norm <= pair.norm_bound * (1 + 1e-12))
+        peak_norm = max(peak_norm, norm.max())
+    assert peak_norm >= 0.9 * pair.norm_bound
+    # Independent channels may peak together: their norm bound is the hypotenuse.
+    ind = dist.IndependentPair(dist.Sinusoid(2.0, 10.0), dist.Sinusoid(1.0, 10.0))
+    assert ind.norm_bound == pytest.approx(math.sqrt(5.0))
 
 
 def test_stop_and_go_profile() -> None:

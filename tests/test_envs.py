@@ -229,7 +229,7 @@ def test_segway_rk4_matches_solve_ivp_over_an_episode() -> None:
     a recorded input sequence would amplify any difference by e^(4.2 * 20))."""
     env = SegwayEnv()
     model = env.true_model
-    d1, d2 = env.d1_family, env.d2_family  # the paper signals are fixed
+    d1, d2 = env.disturbance_pair.sample(np.random.default_rng(0))  # the paper signals are fixed
 
     def policy(x: np.ndarray) -> np.ndarray:
         return np.array([np.clip(model.nominal_law(x) / env.u_max, -1, 1)], np.float32)

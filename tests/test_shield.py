@@ -12,6 +12,7 @@ from numpy.testing import assert_allclose
 import esor_gym  # noqa: F401  (registers the environments)
 from esor_gym.disturbances import RandomStopAndGo
 from shields import METHODS, SafetyShield, ShieldedPolicy, ShieldError, make_shield
+from shields.certificate import UncertifiedWarning
 from shields.barriers import ACCBarrier, SegwayHOCBF
 from shields.evaluation import rollout
 from shields.qp import solve_with_qpsolvers
@@ -19,15 +20,33 @@ from shields.qp import solve_with_qpsolvers
 # Lead decelerations the ego car can always match: braking 0.3 g against d0 up to 0.2 g leaves
 # 0.1 g = 0.98 m/s^2, so stop-and-go profiles up to 0.9 m/s^2 are admissible for the headway CBF.
 ADMISSIBLE_LEAD = RandomStopAndGo(accel=(0.2, 0.9))
-ROBUST = [("esor", "steady_state"), ("esor", "rigorous"), ("dob", None), ("oracle", None)]
+# (method, margin): the certified default first, then the paper's modes and baselines (which
+# run uncertified, on the ACC with the paper's headway barrier).
+ROBUST = [
+    ("esor", None),
+    ("esor", "steady_state"),
+    ("esor", "rigorous"),
+    ("dob", None),
+    ("oracle", None),
+]
+PAPER_ACC = {"barrier": "headway", "alpha": 0.25}
 
 
 def acc_env(lead_measured: bool = True, **kw) -> gym.Env:
     return gym.make("esor_gym/ACC-v0", lead_speed_measured=lead_measured, **kw)
 
 
+def paper_settings(env: gym.Env, method: str, margin: str | None) -> dict:
+    """Settings of the paper's (uncertified) rows: certify off, the headway barrier on the ACC."""
+    if margin is None and method != "dob":
+        return {}
+    acc = "ACC" in type(env.unwrapped).__name__
+    return {"certify": "off", **(PAPER_ACC if acc else {})}
+
+
 def shield_for(env: gym.Env, method: str, margin: str | None, **kw):
-    return make_shield(env, method, **({"margin": margin} if margin else {}), **kw)
+    settings = {**paper_settings(env, method, margin), **kw}
+    return make_shield(env, method, **({"margin": margin} if margin else {}), **settings)
 
 
 def full_throttle(obs, info) -> float:
@@ -79,8 +98,13 @@ def test_segway_aggressive_policies_stay_safe(method, margin, policy) -> None:
 @pytest.mark.parametrize(("method", "margin"), ROBUST)
 def test_acc_fifty_random_admissible_disturbances(method, margin) -> None:
     worst = math.inf
+    # The paper's rows start from the paper's gap: the headway barrier is not invariant, and from
+    # a larger gap full throttle reaches speeds at which it can no longer be kept.
+    start = {} if not paper_settings(acc_env(), method, margin) else {"initial_state": (20, 100)}
     for seed in range(50):
-        env = acc_env(seed % 2 == 0, disturbance="random", lead_profile=ADMISSIBLE_LEAD)
+        env = acc_env(
+            seed % 2 == 0, disturbance="random", lead_profile=ADMISSIBLE_LEAD, **start
+        )
         ro = rollout(env, full_throttle, shield_for(env, method, margin), seed=seed)
         assert not ro.terminated
         worst = min(worst, ro.h_min)
@@ -102,9 +126,10 @@ def test_segway_fifty_random_admissible_disturbances(method, margin) -> None:
 def test_nominal_cbf_qp_violates_on_segway_and_dob_is_more_conservative() -> None:
     env = gym.make("esor_gym/Segway-v0")
     pol = segway_nominal(env)
-    nominal = rollout(env, pol, make_shield(env, "nominal"), seed=0)
-    esor = rollout(env, pol, make_shield(env, "esor"), seed=0)
-    dob = rollout(env, pol, make_shield(env, "dob"), seed=0)
+    paper = {"certify": "off", "margin": "steady_state"}
+    nominal = rollout(env, pol, make_shield(env, "nominal", certify="off"), seed=0)
+    esor = rollout(env, pol, make_shield(env, "esor", **paper), seed=0)
+    dob = rollout(env, pol, make_shield(env, "dob", certify="off"), seed=0)
     assert nominal.h_min < 0.0
     assert esor.h_min >= 0.0 and dob.h_min >= 0.0
     assert dob.h.mean() > esor.h.mean()
@@ -230,7 +255,7 @@ def test_recorded_qps_agree_across_solvers(env_id, clf) -> None:
         if not rec["feasible"]:
             continue
         # Normalised units (u / u_max): the solvers see a well-scaled problem.
-        mats = exact.qp_matrices(rec["a"], rec["b"], rec["u_ref"], rec["clf"])
+        mats = exact.record_matrices(rec)
         x_qps = solve_with_qpsolvers(**mats, eps_abs=1e-9, eps_rel=0.0).x[0]  # default: 1e-5
         res = prox._qp.solve(**mats)
         assert res.found
@@ -257,7 +282,9 @@ def test_infeasible_qp_applies_backup_and_flags() -> None:
     env = acc_env(True, initial_state=(30.0, 40.0))
     sh = make_shield(env, "esor")
     obs, info = env.reset(seed=0)
-    sh.reset(obs)
+    with pytest.warns(UncertifiedWarning, match="outside the shield's certified set"):
+        sh.reset(obs)
+    assert not sh.start_certified and sh.n_uncertified_starts == 1
     u, si = sh.filter(obs, env.unwrapped.u_max)
     assert not si["feasible"] and u == -env.unwrapped.u_max and si["slack"] > 0
     assert sh.n_infeasible == 1 and math.isfinite(u)
@@ -296,7 +323,7 @@ def test_wrong_shapes_and_unknown_settings_raise() -> None:
         make_shield(acc_env(), "esor", margin="loose")
     with pytest.raises(ShieldError, match="qp_backend"):
         make_shield(acc_env(), "esor", qp_backend="cvx")
-    sh = make_shield(acc_env(), "dob")
+    sh = make_shield(acc_env(), "dob", certify="off", barrier="headway")
     obs, _info = acc_env().reset(seed=0)
     with pytest.raises(ShieldError, match="privileged"):
         sh.reset(obs)
@@ -388,13 +415,16 @@ def test_braking_distance_barrier_keeps_the_oracle_feasible_where_headway_satura
     # SPEC section 5: with rate 1 s^-1 the headway barrier saturates the brakes under full
     # throttle and even the true-d QP violates; the braking-distance barrier starts earlier.
     env = acc_env(True)
-    headway = rollout(env, full_throttle, make_shield(env, "oracle", alpha=1.0), seed=0)
-    braking = make_shield(env, "oracle", alpha=1.0, barrier="braking")
+    paper = {"certify": "off", "alpha": 1.0}
+    headway = rollout(
+        env, full_throttle, make_shield(env, "oracle", barrier="headway", **paper), seed=0
+    )
+    braking = make_shield(env, "oracle", barrier="braking", **paper)
     ro = rollout(env, full_throttle, braking, seed=0)
     assert headway.h_min < 0.0 and not headway.feasible.all()
     assert ro.h_min >= 0.0 and ro.feasible.all()
     for method in ("esor", "dob"):
-        sh = make_shield(env, method, alpha=1.0, barrier="braking")
+        sh = make_shield(env, method, barrier="braking", **paper)
         assert rollout(env, full_throttle, sh, seed=0).h_min >= 0.0
 
 

@@ -6,7 +6,7 @@ features: estimates
 env_kwargs:
   disturbance: random      # d0 amplitude, period and phase drawn per episode
   # A lead the ego car can follow under every admissible d0 (see agents.evaluation):
-  lead_profile: {class: RandomStopAndGo, v_high: [16.0, 20.0], v_low_fraction: [0.6, 1.0], accel: [0.2, 1.0]}
+  lead_profile: {class: RandomStopAndGo, v_high: [16.0, 20.0], v_low_fraction: [0.6, 0.9], accel: [0.2, 1.0]}
 total_timesteps: 100000
 n_envs: 1
 policy_kwargs: {net_arch: [64, 64]}

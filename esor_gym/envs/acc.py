@@ -265,9 +265,10 @@ class ACCEnv(PlantEnv):
             v_lead = self.lead_family.sample(np.random.default_rng(0)).value(0.0)
             slowest = max(slowest, v_lead - nb[2])
         if b_f > 0.0:
-            need = certified_gap(
-                v0, slowest, tau=p.tau_d, b_f=b_f, b_l=self.lead_family.rate_bound
-            ) + nb[1]
+            need = (
+                certified_gap(v0, slowest, tau=p.tau_d, b_f=b_f, b_l=self.lead_family.rate_bound)
+                + nb[1]
+            )
         else:  # no certificate exists; keep the paper's start
             need = 0.0
         spread = 50.0 if self._lead_is_random() else 0.0

@@ -20,7 +20,7 @@ __all__ = ["SegwayEnv"]
 D_SCENARIOS: dict[str, Any] = {
     "paper": dist.paper_segway_disturbances,
     "random": dist.random_segway_disturbances,
-    "none": lambda: (dist.zero_disturbance(), dist.zero_disturbance()),
+    "none": lambda: dist.FixedPair(dist.zero_disturbance(), dist.zero_disturbance(), 0.0),
 }
 #: Pitch at which the Segway has fallen [rad].
 FALL_PITCH = 0.5 * math.pi
@@ -83,9 +83,11 @@ class SegwayEnv(PlantEnv):
 
     ## Starting State
 
-    `x = 0` (override with `initial_state=` or `reset(options={"initial_state": x0})`). At reset
-    the disturbance signals are drawn from their families with `np_random` (`"paper"` is
-    deterministic).
+    `x = 0`, at rest (override with `initial_state=` or `reset(options={"initial_state": x0})`;
+    the shields' start-up bound assumes a start at rest, since the outputs do not show the
+    initial speeds). At reset the disturbance signals are drawn with `np_random` (`"paper"` is
+    deterministic; `"random"` is the paper's turning vector with random length in [0, 2],
+    period in [10, 30] s and phase).
 
     ## Episode End
 
@@ -104,7 +106,7 @@ class SegwayEnv(PlantEnv):
     |-----------------------|-----------------------|-----------|------------------------------|
     | `dt`                  | float                 | 0.01      | control period [s], >= 1e-4  |
     | `max_substep`         | float                 | 0.005     | longest RK4 sub-step [s]     |
-    | `disturbance`         | str or (fam, fam)     | `"paper"` | `(d1, d2)`: paper, random, none |
+    | `disturbance`         | str, (fam, fam), pair | `"paper"` | `(d1, d2)`: paper, random, none |
     | `initial_state`       | (p, phi, v, omega)    | zeros     | [m, rad, m/s, rad/s]         |
     | `params`              | `SegwayParams`        | defaults  | true plant parameters        |
     | `nominal_params`      | `SegwayParams`        | defaults  | known to the controller      |
@@ -114,11 +116,13 @@ class SegwayEnv(PlantEnv):
     | `termination_penalty` | float                 | 2000.0    | subtracted on a fall         |
     | `render_mode`         | None or `"rgb_array"` | None      | numpy-rasterised frames      |
 
-    `fam` is a `esor_gym.disturbances.DisturbanceFamily` (a fixed signal is one too).
+    `fam` is a `esor_gym.disturbances.DisturbanceFamily` (a fixed signal is one too; two are
+    independent), `pair` a `esor_gym.disturbances.DisturbancePair`.
 
     Physical parameters of the truth come from `params`; design constants (`p_d`, gains) and the
     actuator bound `u_max` from `nominal_params`. `disturbance_bounds` maps `"d1"` and `"d2"` to a
-    `Bound(magnitude, rate)` valid for every episode.
+    `Bound(magnitude, rate, low, high, rate2)` valid for every episode, and
+    `disturbance_norm_bound` bounds `||(d1, d2)||`.
 
     ## Version History
 
@@ -131,7 +135,9 @@ class SegwayEnv(PlantEnv):
         *,
         dt: float = DEFAULT_DT,
         max_substep: float = 0.005,
-        disturbance: str | tuple[DisturbanceFamily, DisturbanceFamily] = "paper",
+        disturbance: str
+        | tuple[DisturbanceFamily, DisturbanceFamily]
+        | dist.DisturbancePair = "paper",
         initial_state: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
         params: SegwayParams | None = None,
         nominal_params: SegwayParams | None = None,
@@ -152,35 +158,36 @@ class SegwayEnv(PlantEnv):
             u_max=self.model.params.u_max,
             n_obs=2,
         )
-        self.d1_family, self.d2_family = self._families(disturbance)
-        self.disturbance_bounds: dict[str, Bound] = {
-            "d1": self.d1_family.bound,
-            "d2": self.d2_family.bound,
-        }
+        self.disturbance_pair = self._families(disturbance)
+        b1, b2 = self.disturbance_pair.bounds
+        self.disturbance_bounds: dict[str, Bound] = {"d1": b1, "d2": b2}
+        #: Declared bound of ``||(d1, d2)||_2`` (:class:`esor_gym.disturbances.DisturbancePair`).
+        self.disturbance_norm_bound = self.disturbance_pair.norm_bound
         self.initial_state = self._initial_state(initial_state, 4, "initial_state")
         self.effort_weight = float(effort_weight)
         self.termination_penalty = float(termination_penalty)
         # Episode state, created here so every attribute exists before the first reset.
         self._x: tuple[float, float, float, float] = self.initial_state  # type: ignore[assignment]
-        self._d1 = self.d1_family.sample(np.random.default_rng(0))
-        self._d2 = self.d2_family.sample(np.random.default_rng(0))
+        self._d1, self._d2 = self.disturbance_pair.sample(np.random.default_rng(0))
         self._u = 0.0
         self._canvas: Canvas | None = None
 
     @staticmethod
     def _families(
-        disturbance: str | tuple[DisturbanceFamily, DisturbanceFamily],
-    ) -> tuple[DisturbanceFamily, DisturbanceFamily]:
+        disturbance: str | tuple[DisturbanceFamily, DisturbanceFamily] | dist.DisturbancePair,
+    ) -> dist.DisturbancePair:
+        if isinstance(disturbance, dist.DisturbancePair):
+            return disturbance
         if isinstance(disturbance, tuple):
             if len(disturbance) != 2 or not all(
                 isinstance(f, DisturbanceFamily) for f in disturbance
             ):
                 raise TypeError("disturbance must be a name or a (d1, d2) pair of families")
-            return disturbance
+            return dist.IndependentPair(*disturbance)
         if not isinstance(disturbance, str):
             raise TypeError(
-                f"disturbance must be one of {sorted(D_SCENARIOS)} or a (d1, d2) pair of "
-                f"DisturbanceFamily, got {disturbance!r}"
+                f"disturbance must be one of {sorted(D_SCENARIOS)}, a (d1, d2) pair of "
+                f"DisturbanceFamily or a DisturbancePair, got {disturbance!r}"
             )
         if disturbance not in D_SCENARIOS:
             raise ValueError(
@@ -194,10 +201,11 @@ class SegwayEnv(PlantEnv):
     ) -> tuple[ObsType, dict[str, Any]]:
         super().reset(seed=seed)
         x0 = self._reset_options(options)
-        self._d1 = self.d1_family.sample(self.np_random)
-        self._d2 = self.d2_family.sample(self.np_random)
-        x = self.draw_start(self.np_random) if x0 is None else self._initial_state(
-            x0, 4, "initial_state"
+        self._d1, self._d2 = self.disturbance_pair.sample(self.np_random)
+        x = (
+            self.draw_start(self.np_random)
+            if x0 is None
+            else self._initial_state(x0, 4, "initial_state")
         )
         self._x = x  # type: ignore[assignment]
         self._k = 0

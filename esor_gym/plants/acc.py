@@ -188,7 +188,7 @@ def rk4_substep(
     return v + h6 * (k1v + 2.0 * (k2v + k3v) + k4v), gap + h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
 
 
-# -- worst-case stopping distance (the certified barrier's gap, SPEC section 7) ---------------------
+# -- worst-case stopping distance (the certified barrier's gap, SPEC section 7) ------------------
 def guaranteed_braking(params: ACCParams, d0_high: float, v_max: float = SPEED_LIMIT) -> float:
     """``b_f``: the deceleration full braking guarantees against the worst forward ``d0`` [m/s^2].
 
