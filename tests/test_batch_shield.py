@@ -111,7 +111,7 @@ def test_nominal_method_and_nonfinite_references() -> None:
     y = np.array([[20.0, 60.0, 13.89], [24.0, 45.0, 13.89]])
     state = y[:, :2].copy()
     batch.reset(y, state=state)
-    np.testing.assert_array_equal(batch.start_certified, [False, False])  # close, at speed
+    np.testing.assert_array_equal(batch.start_certified, [True, False])  # 60 m suffice, 45 not
     with pytest.warns(UserWarning, match="outside the shield's certified set"):
         single.reset(y[1], state=state[1])
     u, info = batch.filter(y, np.array([np.nan, 3000.0]), state=state)

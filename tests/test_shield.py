@@ -12,8 +12,8 @@ from numpy.testing import assert_allclose
 import esor_gym  # noqa: F401  (registers the environments)
 from esor_gym.disturbances import RandomStopAndGo
 from shields import METHODS, SafetyShield, ShieldedPolicy, ShieldError, make_shield
-from shields.certificate import UncertifiedWarning
 from shields.barriers import ACCBarrier, SegwayHOCBF
+from shields.certificate import UncertifiedWarning
 from shields.evaluation import rollout
 from shields.qp import solve_with_qpsolvers
 
@@ -102,9 +102,7 @@ def test_acc_fifty_random_admissible_disturbances(method, margin) -> None:
     # a larger gap full throttle reaches speeds at which it can no longer be kept.
     start = {} if not paper_settings(acc_env(), method, margin) else {"initial_state": (20, 100)}
     for seed in range(50):
-        env = acc_env(
-            seed % 2 == 0, disturbance="random", lead_profile=ADMISSIBLE_LEAD, **start
-        )
+        env = acc_env(seed % 2 == 0, disturbance="random", lead_profile=ADMISSIBLE_LEAD, **start)
         ro = rollout(env, full_throttle, shield_for(env, method, margin), seed=seed)
         assert not ro.terminated
         worst = min(worst, ro.h_min)
