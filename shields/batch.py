@@ -483,7 +483,12 @@ class ShieldedVectorEnv(VectorWrapper):
     ) -> tuple[Any, dict[str, Any]]:
         mask = None if options is None else options.get("reset_mask")
         obs, info = self.env.reset(seed=seed, options=options)
-        self.shield.reset(obs, mask, **self._privileged(info))
+        sh = self.shield
+        sh.reset(obs, mask, **self._privileged(info))
+        info["shield"] = {
+            "certified": sh.certificate.certified,
+            "start_certified": sh.start_certified.copy(),
+        }
         self._obs, self._info = obs, info
         return obs, info
 
@@ -502,6 +507,8 @@ class ShieldedVectorEnv(VectorWrapper):
         sinfo["infeasible"] = sh.n_infeasible.copy()
         sinfo["nonfinite"] = sh.n_nonfinite.copy()
         sinfo["steps"] = sh.n_steps.copy()
+        sinfo["certified"] = sh.certificate.certified
+        sinfo["start_certified"] = sh.start_certified.copy()
         info["shield"] = sinfo
         done = terminated | truncated
         if done.any():  # SAME_STEP: obs rows of finished sub-envs start their next episode

@@ -37,6 +37,10 @@ from shields.acc_certified import ACCStoppingConstraint
 from shields.barriers import ACCBarrier, ACCSpeedCLF, SegwayHOCBF, Terms
 from shields.certificate import Check
 
+#: Largest default class-K rate of the certified ACC barrier [1/s]: with the stopping distance
+#: in the barrier, the rate only sets how late the shield starts to act, and a certified
+#: barrier may be approached quickly (the paper's headway barrier needs 0.25 to stay feasible).
+CERTIFIED_ALPHA = 1.0
 #: ACC barriers: the certified stopping-distance barrier and the paper's two.
 ACC_BARRIERS: tuple[str, ...] = ("certified", "headway", "braking")
 
@@ -130,8 +134,8 @@ class ACCAdapter(PlantAdapter):
         dt: control period [s].
         lead_speed_measured: whether ``v_l`` is the third output.
         alpha: class-K rate [1/s]. ``None``: 0.25 for the paper's barriers; for the certified
-            barrier the largest certified rate up to 0.25 (90 % of it, see
-            :mod:`shields.acc_certified`).
+            barrier 90 % of the largest rate with a certified-feasible QP, at most
+            :data:`CERTIFIED_ALPHA` (see :mod:`shields.acc_certified`).
         barrier: ``"certified"`` (the stopping-distance barrier of SPEC section 7, default),
             ``"headway"`` (the paper's ``D - tau v_f``) or ``"braking"`` (Ames et al. 2014).
         v_max: speed range ``|v_f| <= v_max`` of the state box [m/s].
@@ -294,9 +298,9 @@ class ACCAdapter(PlantAdapter):
             )
             _, num = probe.checks(nu_v=nu[0], nu_D=nu[1], vl_width=vl_width)
             a_max = num["alpha_max"]
-            alpha = 0.25 if not math.isfinite(a_max) else min(0.25, 0.9 * a_max)
+            alpha = min(CERTIFIED_ALPHA, 0.9 * a_max)
             if alpha <= 0.0:
-                alpha = 0.25  # nothing certifies; the certificate says why
+                alpha = CERTIFIED_ALPHA  # nothing certifies; the certificate says why
         self.constraint = ACCStoppingConstraint(
             self.model,
             self.speed_bound,

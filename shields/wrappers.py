@@ -50,6 +50,9 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     solve_time          seconds spent in the QP
     nonfinite_ref       the policy's action was NaN/inf (treated as no reference)
     override            the viability backup law replaced the reference (Segway)
+    certified           the shield's certificate holds (``shield.certificate``)
+    start_certified     this episode started inside the certified set (also in ``reset``'s
+                        info, with ``uncertified_starts``, the count so far)
     interventions, ...  per-episode counters: interventions, infeasible, nonfinite, steps
     ==================  ==================================================================
     """
@@ -70,7 +73,13 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
-        self.shield.reset(obs, **self._privileged(info))
+        sh = self.shield
+        sh.reset(obs, **self._privileged(info))
+        info["shield"] = {
+            "certified": sh.certificate.certified,
+            "start_certified": sh.start_certified,
+            "uncertified_starts": sh.n_uncertified_starts,
+        }
         self._obs, self._info = obs, info
         return obs, info
 
@@ -90,6 +99,8 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         sinfo["infeasible"] = sh.n_infeasible
         sinfo["nonfinite"] = sh.n_nonfinite
         sinfo["steps"] = sh.n_steps
+        sinfo["certified"] = sh.certificate.certified
+        sinfo["start_certified"] = sh.start_certified
         info["shield"] = sinfo
         self._obs, self._info = obs, info
         return obs, reward, terminated, truncated, info
