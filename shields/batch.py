@@ -35,7 +35,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from numpy.typing import NDArray
 
-from shields.core import Shield, ShieldError, privileged_inputs
+from shields.core import FLOAT32_ROUNDING, Shield, ShieldError, privileged_inputs
 from shields.factory import make_shield
 from shields.observers.eso import DiscreteESO
 from shields.plants import ACCAdapter
@@ -313,7 +313,7 @@ class BatchShield:
             bad = f_lo > f_hi
             f_lo, f_hi = np.where(bad, f_low, f_lo), np.where(bad, f_high, f_hi)
             if ad.lead_speed_measured:  # type: ignore[attr-defined]
-                vc, verr = ycols[2], nu[2]
+                vc, verr = ycols[2], nu[2] + FLOAT32_ROUNDING * np.abs(ycols[2])
             else:
                 tab = self._tables[1]
                 verr = tab[np.minimum(k, len(tab) - 1), 1]
@@ -322,7 +322,10 @@ class BatchShield:
             bad = vl_lo > vl_hi
             vl_lo, vl_hi = np.where(bad, vl_low, vl_lo), np.where(bad, vl_high, vl_hi)
             v, gap = ycols[0], ycols[1]
-            rb = single._cons.bounds(v - nu[0], v + nu[0], gap - nu[1], f_lo, f_hi, vl_lo, vl_hi)
+            # The observation is float32: its rounding is part of the measurement error.
+            ev = nu[0] + FLOAT32_ROUNDING * np.abs(v)
+            D_lo = gap - nu[1] - FLOAT32_ROUNDING * np.abs(gap)
+            rb = single._cons.bounds(v - ev, v + ev, D_lo, f_lo, f_hi, vl_lo, vl_hi)
             return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [fh, vc]
         xs = self._check_state(state)
         v, gap = xs[:, 0], xs[:, 1]

@@ -71,6 +71,8 @@ METHODS: tuple[str, ...] = ("esor", "nominal", "oracle", "dob", "ar")
 #: Methods that read the true state (and, for the oracle, the true disturbance).
 PRIVILEGED_METHODS: frozenset[str] = frozenset({"nominal", "oracle", "dob", "ar"})
 MARGIN_MODES = ("certified", "rigorous", "steady_state")
+#: Relative rounding of a float32 observation (half an ulp): part of every measurement's error.
+FLOAT32_ROUNDING = 2.0**-24
 #: Methods with a certificate (the others are the paper's baselines, run with certify="warn").
 CERTIFIABLE_METHODS: frozenset[str] = frozenset({"esor", "oracle", "nominal"})
 QP_BACKENDS = ("exact", "proxsuite")
@@ -680,7 +682,7 @@ class Shield:
                 f_lo, f_hi = f_low, f_high
             if ad.lead_speed_measured:  # type: ignore[attr-defined]
                 vc = y[2]
-                verr = nu[2]
+                verr = nu[2] + FLOAT32_ROUNDING * abs(vc)
             else:
                 gp = self.esos[1].values()
                 tab = self._eso_tables[1]
@@ -692,7 +694,10 @@ class Shield:
             v, gap = y[0], y[1]
             x: tuple[float, ...] = (v, gap)
             d_hat = [fh, vc]
-            rb = self._cons.bounds(v - nu[0], v + nu[0], gap - nu[1], f_lo, f_hi, vl_lo, vl_hi)
+            # The observation is float32: its rounding is part of the measurement error.
+            ev = nu[0] + FLOAT32_ROUNDING * abs(v)
+            D_lo = gap - nu[1] - FLOAT32_ROUNDING * abs(gap)
+            rb = self._cons.bounds(v - ev, v + ev, D_lo, f_lo, f_hi, vl_lo, vl_hi)
         else:
             xs = self._check_state(state)
             v, gap = float(xs[0]), float(xs[1])
