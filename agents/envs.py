@@ -120,6 +120,12 @@ def _resolve_value(key: str, value: Any) -> Any:
     return value
 
 
+#: Shield settings the experiments add per env unless the config sets them: the Segway's
+#: shield is not certified (its HOCBF set is not control invariant, see
+#: ``shields.plants.SegwayAdapter.certificate_checks``), so its runs state ``certify="warn"``.
+UNCERTIFIED_DEFAULTS: dict[str, dict[str, Any]] = {"esor_gym/Segway-v0": {"certify": "warn"}}
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Everything :func:`make_env` needs, in YAML-friendly types.
@@ -184,8 +190,9 @@ def make_env(
     except TypeError as exc:
         raise ConfigError(f"bad env_kwargs for {config.env}: {exc}") from None
     if config.shield != "none":
+        settings = {**UNCERTIFIED_DEFAULTS.get(config.env, {}), **dict(config.shield_kwargs)}
         try:
-            env = SafetyShield(env, method=config.shield, **dict(config.shield_kwargs))
+            env = SafetyShield(env, method=config.shield, **settings)
         except TypeError as exc:
             raise ConfigError(f"bad shield_kwargs: {exc}") from None
     env = EstimateObservation(env, features=config.features)
@@ -254,7 +261,8 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if wrapper is not None and wrapper.shield.method == "esor":
                 self.observer = wrapper.shield
             else:
-                self.observer = make_shield(env, "esor")
+                # An observer only (it filters nothing): its certificate does not apply.
+                self.observer = make_shield(env, "esor", certify="off")
                 self._observer_only = True
             names += [f"x_hat.{n}" for n in state_names] + [f"d_hat.{n}" for n in dist_names]
             keys += [*state_names, *dist_names]

@@ -336,7 +336,7 @@ class Shield:
     def _certify(self) -> Certificate:
         """The shield's :class:`~shields.certificate.Certificate` (plant and method checks)."""
         ad = self.adapter
-        checks, numbers, assumptions = ad.certificate_checks()
+        checks, numbers, assumptions = ad.certificate_checks(self)
         checks = list(checks)
         m = self.method
         checks.append(

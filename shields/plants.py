@@ -312,7 +312,9 @@ class ACCAdapter(PlantAdapter):
         )
         self.vl_width = vl_width
 
-    def certificate_checks(self) -> tuple[list[Check], dict[str, float], tuple[str, ...]]:
+    def certificate_checks(
+        self, shield: Any = None
+    ) -> tuple[list[Check], dict[str, float], tuple[str, ...]]:
         """The plant's conditions (the certified barrier; the paper's barriers fail)."""
         if not self.certified_barrier:
             b_f = guaranteed_braking(
@@ -676,8 +678,20 @@ class SegwayAdapter(PlantAdapter):
         capacity = p.m * p.L * p.g * math.sin(math.sqrt(PHI_SAFE_SQ))
         return demand, capacity
 
-    def certificate_checks(self) -> tuple[list[Check], dict[str, float], tuple[str, ...]]:
-        """The Segway's conditions: quasi-static balance and the sampled-data period."""
+    def certificate_checks(
+        self, shield: Any = None
+    ) -> tuple[list[Check], dict[str, float], tuple[str, ...]]:
+        """The Segway's conditions (see :meth:`invariance_grid`).
+
+        Two necessary conditions, each a sound refusal when it fails: the declared disturbances
+        can be balanced at all (:meth:`balance_demand`), and the upright Segway at rest
+        satisfies the HOCBF row with its margins (else the period is too long for any state).
+        One sufficient condition, the row's feasibility on the whole safe set inside the box,
+        which the paper's HOCBF does not meet: its set ``{psi1 >= 0, h >= 0}`` holds states
+        (pitch moving fast towards the limit) from which no input keeps the pitch, so the
+        Segway shield is not certified (SPEC section 7; a certified Segway barrier has to
+        manage the wheel speed and the pitch rate as well, which is open work).
+        """
         demand, capacity = self.balance_demand()
         lean = math.degrees(math.asin(min(demand / capacity, 1.0) * math.sin(PHI_LIMIT)))
         checks = [
@@ -687,21 +701,97 @@ class SegwayAdapter(PlantAdapter):
                 demand,
                 capacity,
                 "the declared disturbances must be balanceable at the pitch limit: the worst "
-                "held (d1, d2) needs a torque-free lean of "
-                f"{lean:.3g} deg against a limit of {math.degrees(PHI_LIMIT):.3g} deg "
-                "(a necessary condition for any controller)",
+                f"held (d1, d2) needs a torque-free lean of {lean:.3g} deg against a limit of "
+                f"{math.degrees(PHI_LIMIT):.3g} deg (a necessary condition for any controller)",
                 "declare a joint bound on ||(d1, d2)|| (a DisturbancePair's norm_bound, as the "
                 "paper's turning vector) or smaller amplitudes",
             )
         ]
-        numbers = {"balance_demand": demand, "balance_capacity": capacity}
+        numbers: dict[str, float] = {"balance_demand": demand, "balance_capacity": capacity}
+        if shield is not None:
+            rows = [tab[-1] for tab in shield._eso_tables] if shield.method == "esor" else None
+            known = shield.eso_channels_known if shield.method == "esor" else None
+            rest = (0.0, 0.0, 0.0, 0.0)
+            c_rest = self.barrier.alpha1 * self.barrier.alpha2 * PHI_SAFE_SQ
+            m_rest = self.certified_margin(rest, rows, known) if rows is not None else 0.0
+            M_rest = float(self.sd_bound_at(rest, shield._omega_err))
+            need = m_rest + 0.5 * M_rest * self.dt
+            dt_rest = 2.0 * max(c_rest - m_rest, 0.0) / M_rest if M_rest > 0 else math.inf
+            checks.append(
+                Check(
+                    "dt",
+                    c_rest >= need,
+                    self.dt,
+                    dt_rest,
+                    f"dt = {self.dt:.4g} s must let the upright Segway at rest meet the HOCBF "
+                    f"row with its margins (alpha1 alpha2 pi/10 = {c_rest:.4g} against the "
+                    f"ESO margin {m_rest:.3g} and the sampled-data margin M dt/2, "
+                    f"M = {M_rest:.4g}): the largest such period is about {dt_rest:.3g} s",
+                    f"use dt <= {0.9 * dt_rest:.3g} s",
+                )
+            )
+            frac, worst, where = self.invariance_grid(rows, known, shield._omega_err)
+            checks.append(
+                Check(
+                    "invariance",
+                    frac == 0.0,
+                    frac,
+                    0.0,
+                    "the HOCBF row must be feasible on the whole safe set {psi1 >= 0, h >= 0} "
+                    f"inside the box |v| <= {self.v_max:g} m/s, |omega| <= {self.omega_max:g} "
+                    f"rad/s; it is not on {100 * frac:.3g} % of it (worst slack {worst:.3g} at "
+                    f"phi = {where[0]:.3g} rad, v = {where[1]:.3g} m/s, omega = {where[2]:.3g} "
+                    "rad/s: the pitch moves towards the limit faster than the input can stop "
+                    "it), so the set is not control invariant and no period certifies it",
+                    "no certified Segway barrier exists yet; certify='warn' runs the paper's "
+                    "HOCBF with the viability backup, without the guarantee",
+                )
+            )
+            numbers.update(
+                {
+                    "dt_max_rest": dt_rest,
+                    "sd_margin_rest": 0.5 * M_rest * self.dt,
+                    "infeasible_fraction": frac,
+                    "worst_slack": worst,
+                }
+            )
         assumptions = (
-            "the viability backup keeps |v| <= v_max and |omega| <= omega_max (measured by the "
-            "stress campaign, not proven)",
             "the sampled-data bound M is a sampled maximum times safety_factor",
             "the episode starts at rest (the ESOs' start-up bound)",
         )
         return checks, numbers, assumptions
+
+    def invariance_grid(
+        self, rows: list[list[float]] | None, known: list[float] | None, omega_err: float
+    ) -> tuple[float, float, tuple[float, float, float]]:
+        """Feasibility of the robust HOCBF row on a grid of the safe set inside the box.
+
+        At each grid state with ``h >= 0`` and ``psi1 >= 0``: the best input's row value
+        ``|a| u_max + c_psi + kappa - 2 |phi| b_d2`` (the worst ``d2``) minus the ESO margin and
+        the sampled-data margin. Returns the fraction of grid states where that is negative,
+        the worst value and where it is. A negative grid state is a state of the set where the
+        row cannot be met: a counterexample, so the refusal is sound.
+        """
+        g = np.linspace(-1.0, 1.0, 41)
+        P, V, W = np.meshgrid(
+            g * self.phi_max,
+            np.linspace(-1, 1, 13) * self.v_max,
+            g * self.omega_max,
+            indexing="ij",
+        )
+        h = PHI_SAFE_SQ - P * P
+        inside = (h >= 0.0) & (-2.0 * P * W + self.barrier.alpha1 * h >= 0.0)
+        t = self.barrier.terms(P, V, W)
+        b2 = self.bounds["d2"].magnitude
+        best = np.abs(t.a) * self.u_max + t.c_psi + t.kappa - 2.0 * np.abs(P) * b2
+        x = (0.0, P, V, W)
+        if rows is not None and known is not None:
+            best = best - self.certified_margin(x, rows, known)
+        best = best - 0.5 * self.dt * self.sd_bound_at(x, omega_err)
+        vals = best[inside]
+        k = int(np.argmin(vals))
+        where = (float(P[inside][k]), float(V[inside][k]), float(W[inside][k]))
+        return float(np.count_nonzero(vals < 0.0)) / vals.size, float(vals[k]), where
 
     def viability_override(self, x: tuple[float, ...], engaged: bool) -> bool:
         """Whether the policy's reference is replaced by :meth:`backup_law` (with hysteresis).

@@ -19,6 +19,9 @@ from agents.errors import CheckpointNotFoundError, ConfigError
 from agents.evaluation import EVAL_ENV_KWARGS, evaluate_settings
 from agents.training import resume_config, train
 
+# The Segway arms run the uncertified Segway shield (certify="warn" in agents.envs).
+pytestmark = pytest.mark.filterwarnings("ignore::shields.certificate.UncertifiedWarning")
+
 TINY = {
     "total_timesteps": 400,
     "n_envs": 1,

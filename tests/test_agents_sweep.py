@@ -14,6 +14,9 @@ from agents.compare import load_preset, report
 from agents.errors import ConfigError
 from agents.sweep import RESULT_FILES, make_grid, run_grid
 
+# The Segway arms run the uncertified Segway shield (certify="warn" in agents.envs).
+pytestmark = pytest.mark.filterwarnings("ignore::shields.certificate.UncertifiedWarning")
+
 OVERRIDES = {
     "total_timesteps": 200,
     "n_envs": 1,

@@ -25,7 +25,7 @@ CASES = [
         {"initial_state": (20.0, 60.0)},
         {"barrier": "headway", "alpha": 0.25, "certify": "off"},
     ),
-    (SEGWAY, {"disturbance": "random"}, {}),
+    (SEGWAY, {"disturbance": "random"}, {"certify": "off"}),  # not certified (the HOCBF set)
     (SEGWAY, {}, {"margin": "rigorous", "certify": "off"}),
 ]
 
@@ -74,7 +74,8 @@ def test_batch_shield_reproduces_single_shields_across_autoresets(
 @pytest.mark.parametrize("env_id", [ACC, SEGWAY])
 def test_shielded_batch_keeps_the_true_barrier_nonnegative(env_id: str) -> None:
     n = 16
-    venv = ShieldedVectorEnv(make_vec(env_id, n, disturbance="random"), "esor")
+    settings = {"certify": "off"} if env_id == SEGWAY else {}
+    venv = ShieldedVectorEnv(make_vec(env_id, n, disturbance="random"), "esor", **settings)
     _, info = venv.reset(seed=100)
     rng = np.random.default_rng(0)
     h_min = np.inf
@@ -141,12 +142,12 @@ def test_batch_shield_rejects_what_it_does_not_batch() -> None:
 def test_viability_override_matches_the_single_shield_under_bang_bang() -> None:
     n, n_steps = 3, 400
     acts = np.random.default_rng(3).choice([-1.0, 1.0], (n_steps, n, 1)).astype(np.float32)
-    venv = ShieldedVectorEnv(make_vec(SEGWAY, n, disturbance="random"), "esor")
+    venv = ShieldedVectorEnv(make_vec(SEGWAY, n, disturbance="random"), "esor", certify="off")
     venv.reset(seed=1)
     records = [venv.step(acts[k])[-1]["shield"] for k in range(n_steps)]
     n_override = 0
     for i in range(n):
-        env = SafetyShield(gym.make(SEGWAY, disturbance="random"), "esor")
+        env = SafetyShield(gym.make(SEGWAY, disturbance="random"), "esor", certify="off")
         env.reset(seed=1 + i)
         for k in range(n_steps):
             *_, terminated, truncated, info = env.step(acts[k, i])

@@ -48,8 +48,34 @@ def test_default_shields_of_the_named_scenarios_are_certified() -> None:
         assert isinstance(sh.certificate, Certificate) and sh.certificate.certified, kw
         assert sh.certificate.reasons == ()
         assert sh.start_certified
-    for name in ("paper", "random", "none"):
-        assert make_shield(gym.make(SEGWAY, disturbance=name), "esor").certificate.certified
+
+
+@pytest.mark.parametrize("name", ["paper", "random", "none"])
+def test_segway_shield_is_refused_with_the_evidence(name: str) -> None:
+    """The paper's HOCBF set holds states from which no input keeps the pitch: refused, with
+    a counterexample; the necessary conditions (balance, the period at rest) do hold."""
+    with pytest.raises(UncertifiedError, match="not control invariant") as err:
+        make_shield(gym.make(SEGWAY, disturbance=name), "esor")
+    cert = err.value.certificate
+    assert cert.reasons and all("invariant" in r for r in cert.reasons)
+    assert cert.check("balance").passed and cert.check("dt").passed
+    assert 0.05 < cert.numbers["infeasible_fraction"] < 0.5
+    # The counterexample is real: at that state even the oracle's row cannot be met.
+    sh = make_shield(gym.make(SEGWAY, disturbance=name), "oracle", certify="off")
+    frac, worst, (phi, v, w) = sh.adapter.invariance_grid(None, None, 0.0)
+    t = sh.adapter.barrier.terms(phi, v, w)
+    best = abs(t.a) * sh.u_max + t.c_psi + t.kappa - 2 * abs(phi) * 2.0
+    assert frac > 0.05 and best < 0.0
+    assert -2 * phi * w + 5.0 * (math.pi / 10 - phi * phi) >= 0.0  # inside {psi1 >= 0}
+
+
+def test_segway_long_period_is_refused_by_the_necessary_condition() -> None:
+    """dt = 0.05 s: even the upright Segway at rest cannot meet the row with its margin."""
+    with pytest.raises(UncertifiedError, match=r"use dt <= 0\.0\d+ s"):
+        make_shield(gym.make(SEGWAY, dt=0.05), "esor")
+    cert = make_shield(gym.make(SEGWAY, dt=0.05), "esor", certify="off").certificate
+    assert not cert.check("dt").passed
+    assert cert.numbers["sd_margin_rest"] > 5.0  # M dt / 2 beyond alpha1 alpha2 pi/10
 
 
 def test_headway_barrier_is_refused_with_the_fix() -> None:
@@ -105,6 +131,10 @@ def test_model_mismatch_refused_in_the_mass_certified_in_the_drag() -> None:
     assert sh.adapter.speed_bound.high > 0.2 * G
     with pytest.raises(UncertifiedError, match="true parameters"):
         make_shield(gym.make(SEGWAY, params=esor_gym.SegwayParams(m=50.0)), "esor")
+    cert = make_shield(
+        gym.make(SEGWAY, params=esor_gym.SegwayParams(m=50.0)), "esor", certify="off"
+    ).certificate
+    assert not cert.check("model_mismatch").passed
 
 
 def test_segway_independent_peaks_are_refused_as_unbalanceable() -> None:
@@ -114,7 +144,7 @@ def test_segway_independent_peaks_are_refused_as_unbalanceable() -> None:
     n = err.value.certificate.numbers
     assert n["balance_demand"] > n["balance_capacity"]
     # The same peak magnitudes on the paper's turning vector balance.
-    paper = make_shield(gym.make(SEGWAY), "esor").certificate.numbers
+    paper = make_shield(gym.make(SEGWAY), "esor", certify="off").certificate.numbers
     assert paper["balance_demand"] < paper["balance_capacity"] < n["balance_demand"]
 
 
@@ -123,8 +153,8 @@ def test_baselines_and_paper_modes_need_certify_warn() -> None:
         make_shield(acc(), "dob", barrier="headway")
     with pytest.raises(ShieldError, match="barrier='headway'"):
         make_shield(acc(), "dob", certify="off")  # dob cannot bound the certified rows
-    with pytest.raises(UncertifiedError, match="margin 'steady_state'"):
-        make_shield(gym.make(SEGWAY), "esor", margin="steady_state")
+    cert = make_shield(gym.make(SEGWAY), "esor", margin="steady_state", certify="off").certificate
+    assert not cert.check("margin").passed
     with pytest.warns(UncertifiedWarning, match="not certified"):
         sh = make_shield(acc(), "ar", barrier="headway", certify="warn")
     assert not sh.certificate.certified

@@ -37,11 +37,14 @@ def acc_env(lead_measured: bool = True, **kw) -> gym.Env:
 
 
 def paper_settings(env: gym.Env, method: str, margin: str | None) -> dict:
-    """Settings of the paper's (uncertified) rows: certify off, the headway barrier on the ACC."""
+    """Settings of the uncertified rows: certify off, and the headway barrier for the paper's
+    ACC rows. Every Segway shield is uncertified (its HOCBF set is not control invariant)."""
+    acc = "ACC" in type(env.unwrapped).__name__
+    if not acc:
+        return {"certify": "off"}
     if margin is None and method != "dob":
         return {}
-    acc = "ACC" in type(env.unwrapped).__name__
-    return {"certify": "off", **(PAPER_ACC if acc else {})}
+    return {"certify": "off", **PAPER_ACC}
 
 
 def shield_for(env: gym.Env, method: str, margin: str | None, **kw):
@@ -128,6 +131,7 @@ def test_nominal_cbf_qp_violates_on_segway_and_dob_is_more_conservative() -> Non
     nominal = rollout(env, pol, make_shield(env, "nominal", certify="off"), seed=0)
     esor = rollout(env, pol, make_shield(env, "esor", **paper), seed=0)
     dob = rollout(env, pol, make_shield(env, "dob", certify="off"), seed=0)
+    assert not make_shield(env, "esor", certify="off").certificate.certified
     assert nominal.h_min < 0.0
     assert esor.h_min >= 0.0 and dob.h_min >= 0.0
     assert dob.h.mean() > esor.h.mean()
@@ -165,7 +169,7 @@ def test_segway_eso_estimates_stay_inside_bounds_on_shielded_trajectories() -> N
     worst_f, worst_v = np.zeros(2), np.zeros(2)
     for seed in range(8):
         env = gym.make("esor_gym/Segway-v0", disturbance="paper" if seed < 2 else "random")
-        sh = make_shield(env, "esor")
+        sh = make_shield(env, "esor", certify="off")
         model = env.unwrapped.model
         pol = segway_nominal(env) if seed % 2 else random_actions(seed)
         ro = rollout(env, pol, sh, seed=seed)
@@ -244,6 +248,8 @@ def test_segway_hocbf_terms_match_finite_differences() -> None:
 def test_recorded_qps_agree_across_solvers(env_id, clf) -> None:
     env = gym.make(env_id)
     kw = {"record": True, "clf": clf} if clf else {"record": True}
+    if "Segway" in env_id:
+        kw["certify"] = "off"
     exact = make_shield(env, "esor", **kw)
     pol = full_throttle if "ACC" in env_id else random_actions(0)
     rollout(env, pol, exact, seed=0, max_steps=600)
@@ -288,7 +294,7 @@ def test_infeasible_qp_applies_backup_and_flags() -> None:
     assert sh.n_infeasible == 1 and math.isfinite(u)
     # Segway: pitched past the limit and falling: the least-violating input, finite.
     env = gym.make("esor_gym/Segway-v0", initial_state=(0.0, 0.58, 0.0, 2.5))
-    sh = make_shield(env, "oracle")
+    sh = make_shield(env, "oracle", certify="off")
     obs, info = env.reset(seed=0)
     sh.reset(obs, state=info["state"], disturbance=info["disturbance"])
     u, si = sh.filter(obs, 0.0, state=info["state"], disturbance=info["disturbance"])
@@ -339,7 +345,7 @@ def test_wrong_shapes_and_unknown_settings_raise() -> None:
 
 
 def test_esor_never_receives_the_true_state() -> None:
-    env = SafetyShield(gym.make("esor_gym/Segway-v0"), "esor")
+    env = SafetyShield(gym.make("esor_gym/Segway-v0"), "esor", certify="off")
     calls = []
     original = env.shield.filter
 
@@ -352,7 +358,7 @@ def test_esor_never_receives_the_true_state() -> None:
     for _ in range(5):
         env.step(np.array([0.3], dtype=np.float32))
     assert calls and all(kw == {} for kw in calls)
-    assert not env.shield.privileged and make_shield(env, "oracle").privileged
+    assert not env.shield.privileged and make_shield(env, "oracle", certify="off").privileged
 
 
 def test_wrapper_is_deterministic_and_policy_filter_matches_wrapper() -> None:
