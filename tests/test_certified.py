@@ -62,7 +62,7 @@ def test_segway_shield_is_refused_with_the_evidence(name: str) -> None:
     assert 0.05 < cert.numbers["infeasible_fraction"] < 0.5
     # The counterexample is real: at that state even the oracle's row cannot be met.
     sh = make_shield(gym.make(SEGWAY, disturbance=name), "oracle", certify="off")
-    frac, worst, (phi, v, w) = sh.adapter.invariance_grid(None, None, 0.0)
+    frac, _, (phi, v, w) = sh.adapter.invariance_grid(None, None, 0.0)
     t = sh.adapter.barrier.terms(phi, v, w)
     best = abs(t.a) * sh.u_max + t.c_psi + t.kappa - 2 * abs(phi) * 2.0
     assert frac > 0.05 and best < 0.0
