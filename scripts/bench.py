@@ -124,12 +124,18 @@ def format_table(results: Sequence[Result]) -> str:
     return "\n".join(lines)
 
 
+def _uncertified(env_id: str) -> dict[str, Any]:
+    """The Segway shield is not certified: the timings run it with ``certify="off"``."""
+    return {"certify": "off"} if "Segway" in env_id else {}
+
+
 def shield_case(env_id: str, method: str = "esor", **settings: Any) -> Case:
     """A case stepping ``SafetyShield(gym.make(env_id), method, **settings)``."""
     from shields import SafetyShield
 
     def make() -> tuple[gym.Env, Sequence[Any]]:
-        return SafetyShield(gym.make(env_id), method, **settings), _continuous_actions()
+        kw = {**_uncertified(env_id), **settings}
+        return SafetyShield(gym.make(env_id), method, **kw), _continuous_actions()
 
     return Case(f"{env_id} + {method} shield", make)
 
@@ -168,27 +174,31 @@ def qp_times(env_id: str, repeats: int) -> tuple[float, float, float]:
     from shields.evaluation import rollout
 
     env = gym.make(env_id)
-    rec = make_shield(env, "esor", record=True)
+    settings = _uncertified(env_id)
+    rec = make_shield(env, "esor", record=True, **settings)
     rng = np.random.default_rng(0)
     rollout(env, lambda o, i: rng.uniform(-1, 1), rec, seed=0, max_steps=1000)
-    recs = [(r["a"], r["b"], r["u_ref"], r["clf"]) for r in rec.records if r["feasible"]]
-    prox = make_shield(env, "esor", qp_backend="proxsuite")
-    mats = [rec.qp_matrices(*r) for r in recs]
+    recs = [r for r in rec.records if r["feasible"]]
+    prox = make_shield(env, "esor", qp_backend="proxsuite", **settings)
+    mats = [rec.record_matrices(r) for r in recs]
 
     def exact() -> int:
         for r in recs:
-            rec._solve(*r)
+            rec.solve_record(r)
         return len(recs)
 
     def proxsuite_path() -> int:
         for r in recs:
-            prox._solve(*r)
+            prox.solve_record(r)
         return len(recs)
 
     def fresh() -> int:
-        for m in mats:  # l <= C x  as  -C x <= -l
+        for m in mats:  # l <= C x <= u  as  [C; -C] x <= [u; -l] (finite rows only)
+            G = np.vstack([m["C"], -m["C"]])
+            h = np.concatenate([m["u"], -m["l"]])
+            keep = np.isfinite(h)
             qpsolvers.solve_qp(
-                m["P"], m["q"], -m["C"], -m["l"], lb=m["lb"], ub=m["ub"], solver="proxqp"
+                m["P"], m["q"], G[keep], h[keep], lb=m["lb"], ub=m["ub"], solver="proxqp"
             )
         return len(mats)
 
@@ -217,7 +227,7 @@ def native_vec(env_id: str, n: int, shield: str | None = None) -> Callable[[Any]
 
     venv: Any = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
     if shield is not None:
-        venv = ShieldedVectorEnv(venv, shield)
+        venv = ShieldedVectorEnv(venv, shield, **_uncertified(env_id))
     venv.reset(seed=0)
     return venv.step  # type: ignore[no-any-return]
 
@@ -230,7 +240,7 @@ def dummy_vec(env_id: str, n: int, shield: str | None = None) -> Callable[[Any],
 
     def make() -> gym.Env:
         env = gym.make(env_id)
-        return SafetyShield(env, shield) if shield is not None else env
+        return SafetyShield(env, shield, **_uncertified(env_id)) if shield is not None else env
 
     venv = DummyVecEnv([make] * n)
     venv.reset()

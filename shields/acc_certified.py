@@ -67,7 +67,22 @@ from esor_gym.plants.acc import (
 )
 from shields.certificate import Check
 
-__all__ = ["ACCStoppingConstraint", "RowBounds"]
+__all__ = ["ACCStoppingConstraint", "RowBounds", "intersect"]
+
+
+def intersect(center: Any, err: Any, low: float, high: float) -> tuple[Any, Any]:
+    """``[center - err, center + err]`` intersected with the declared ``[low, high]``.
+
+    Floats or arrays. An empty intersection means a premise failed (the estimate left the
+    declared range by more than its bound); the declared range is returned there, which the
+    declaration alone still justifies.
+    """
+    if isinstance(center, np.ndarray) or isinstance(err, np.ndarray):
+        lo, hi = np.maximum(center - err, low), np.minimum(center + err, high)
+        bad = lo > hi
+        return np.where(bad, low, lo), np.where(bad, high, hi)
+    lo, hi = max(center - err, low), min(center + err, high)
+    return (low, high) if lo > hi else (lo, hi)
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from numpy.typing import NDArray
 
+from shields.acc_certified import intersect
 from shields.core import FLOAT32_ROUNDING, Shield, ShieldError, privileged_inputs
 from shields.factory import make_shield
 from shields.observers.eso import DiscreteESO
@@ -309,18 +310,14 @@ class BatchShield:
             tab = self._tables[0]
             err = tab[np.minimum(k, len(tab) - 1), 1]
             fh = self.esos[0].xhat[:, 1].copy()
-            f_lo, f_hi = np.maximum(fh - err, f_low), np.minimum(fh + err, f_high)
-            bad = f_lo > f_hi
-            f_lo, f_hi = np.where(bad, f_low, f_lo), np.where(bad, f_high, f_hi)
+            f_lo, f_hi = intersect(fh, err, f_low, f_high)
             if ad.lead_speed_measured:  # type: ignore[attr-defined]
                 vc, verr = ycols[2], nu[2] + FLOAT32_ROUNDING * np.abs(ycols[2])
             else:
                 tab = self._tables[1]
                 verr = tab[np.minimum(k, len(tab) - 1), 1]
                 vc = self.esos[1].xhat[:, 1].copy()
-            vl_lo, vl_hi = np.maximum(vc - verr, vl_low), np.minimum(vc + verr, vl_high)
-            bad = vl_lo > vl_hi
-            vl_lo, vl_hi = np.where(bad, vl_low, vl_lo), np.where(bad, vl_high, vl_hi)
+            vl_lo, vl_hi = intersect(vc, verr, vl_low, vl_high)
             v, gap = ycols[0], ycols[1]
             # The observation is float32: its rounding is part of the measurement error.
             ev = nu[0] + FLOAT32_ROUNDING * np.abs(v)

@@ -42,6 +42,7 @@ from typing import Any, Literal
 import numpy as np
 
 from shields import _validation as check
+from shields.acc_certified import intersect
 from shields.bounds import (
     best_bandwidth,
     discrete_error_bounds,
@@ -588,6 +589,44 @@ class Shield:
         t0 = time.perf_counter()
         u, feasible, slack = self._solve(terms.a, b, r, clf_row)
         solve_time = time.perf_counter() - t0
+        record = {"a": terms.a, "b": b, "u_ref": r, "clf": clf_row}
+        return self._finish(
+            yv,
+            r,
+            r_policy,
+            u,
+            feasible,
+            slack,
+            solve_time,
+            record,
+            x,
+            d_hat,
+            terms,
+            terms.h,
+            total_margin,
+            nonfinite,
+            override,
+        )
+
+    def _finish(
+        self,
+        yv: list[float],
+        r: float,
+        r_policy: float,
+        u: float,
+        feasible: bool,
+        slack: float,
+        solve_time: float,
+        record: dict[str, Any],
+        x: tuple[float, ...],
+        d_hat: list[float],
+        terms: Any,
+        h_hat: float,
+        margin: float,
+        nonfinite: bool,
+        override: bool,
+    ) -> tuple[float, dict[str, Any]]:
+        """The step's common tail: counters, QP record, observer update, info record."""
         if not feasible:
             self.n_infeasible += 1
         r_clip = min(max(r, -self.u_max), self.u_max)
@@ -596,9 +635,7 @@ class Shield:
             self.n_interventions += 1
         self.n_steps += 1
         if self.record:
-            self.records.append(
-                {"a": terms.a, "b": b, "u_ref": r, "clf": clf_row, "u": u, "feasible": feasible}
-            )
+            self.records.append({**record, "u": u, "feasible": feasible})
         self._absorb(yv, u, x, d_hat, terms)
         info = {
             "u_ref": r_policy,
@@ -606,8 +643,8 @@ class Shield:
             "intervened": intervened,
             "feasible": feasible,
             "slack": slack,
-            "h_hat": terms.h,
-            "margin": total_margin,
+            "h_hat": h_hat,
+            "margin": margin,
             "estimates": (x, (d_hat[0], d_hat[1])),
             "solve_time": solve_time,
             "nonfinite_ref": nonfinite,
@@ -629,32 +666,24 @@ class Shield:
         t0 = time.perf_counter()
         u, feasible, slack = self._solve_interval(lo, hi, r, clf_row)
         solve_time = time.perf_counter() - t0
-        if not feasible:
-            self.n_infeasible += 1
-        r_clip = min(max(r, -self.u_max), self.u_max)
-        intervened = abs(u - r_clip) > 1e-9 * self.u_max
-        if intervened:
-            self.n_interventions += 1
-        self.n_steps += 1
-        if self.record:
-            self.records.append(
-                {"lo": lo, "hi": hi, "u_ref": r, "clf": clf_row, "u": u, "feasible": feasible}
-            )
-        self._absorb(yv, u, x, d_hat, None)
-        info = {
-            "u_ref": r,
-            "u_safe": u,
-            "intervened": intervened,
-            "feasible": feasible,
-            "slack": slack,
-            "h_hat": h_lo,
-            "margin": margin,
-            "estimates": (x, (d_hat[0], d_hat[1])),
-            "solve_time": solve_time,
-            "nonfinite_ref": nonfinite,
-            "override": False,
-        }
-        return u, info
+        record = {"lo": lo, "hi": hi, "u_ref": r, "clf": clf_row}
+        return self._finish(
+            yv,
+            r,
+            r,
+            u,
+            feasible,
+            slack,
+            solve_time,
+            record,
+            x,
+            d_hat,
+            None,
+            h_lo,
+            margin,
+            nonfinite,
+            False,
+        )
 
     def _interval_bounds(
         self, y: list[float], state: Any, disturbance: Any, *, first: bool = False
@@ -677,9 +706,7 @@ class Shield:
             tab = self._eso_tables[0]
             err = tab[k if k < len(tab) else -1][1]
             fh = sp[1]
-            f_lo, f_hi = max(fh - err, f_low), min(fh + err, f_high)
-            if f_lo > f_hi:  # the estimate left the declared range by more than its bound
-                f_lo, f_hi = f_low, f_high
+            f_lo, f_hi = intersect(fh, err, f_low, f_high)
             if ad.lead_speed_measured:  # type: ignore[attr-defined]
                 vc = y[2]
                 verr = nu[2] + FLOAT32_ROUNDING * abs(vc)
@@ -688,9 +715,7 @@ class Shield:
                 tab = self._eso_tables[1]
                 verr = tab[k if k < len(tab) else -1][1]
                 vc = gp[1]
-            vl_lo, vl_hi = max(vc - verr, vl_low), min(vc + verr, vl_high)
-            if vl_lo > vl_hi:
-                vl_lo, vl_hi = vl_low, vl_high
+            vl_lo, vl_hi = intersect(vc, verr, vl_low, vl_high)
             v, gap = y[0], y[1]
             x: tuple[float, ...] = (v, gap)
             d_hat = [fh, vc]
@@ -941,6 +966,12 @@ class Shield:
                 upper=min(record["hi"], umax),
             )
         return self.qp_matrices(record["a"], record["b"], record["u_ref"], record["clf"])
+
+    def solve_record(self, record: dict[str, Any]) -> tuple[float, bool, float]:
+        """Solve a recorded step's QP again with this shield's own backend (benchmarks)."""
+        if "lo" in record:
+            return self._solve_interval(record["lo"], record["hi"], record["u_ref"], record["clf"])
+        return self._solve(record["a"], record["b"], record["u_ref"], record["clf"])
 
     def solve_with_qpsolvers(self, record: dict[str, Any], **solver_options: Any) -> float:
         """Re-solve a recorded step's QP through qpsolvers (cross-check); returns u [N or V]."""

@@ -477,33 +477,21 @@ class SegwayAdapter(PlantAdapter):
             math.hypot(b1.magnitude, b2.magnitude) if norm_bound is None else float(norm_bound)
         )
         # The ESOs start at rest (the declared start) with the middle of each declared range.
-        self.eso_channels = (
+        self.eso_channels = tuple(
             ESOChannel(
-                "p",
-                0,
+                name,
+                k,
                 2,
-                (0, 2),
-                0,
-                b1.rate,
-                b1.magnitude,
-                noise=nu[0],
-                known=0.5 * b1.rate * self.dt,
-                low=b1.low,
-                high=b1.high,  # type: ignore[arg-type]
-            ),
-            ESOChannel(
-                "phi",
-                1,
-                2,
-                (1, 3),
-                1,
-                b2.rate,
-                b2.magnitude,
-                noise=nu[1],
-                known=0.5 * b2.rate * self.dt,
-                low=b2.low,
-                high=b2.high,  # type: ignore[arg-type]
-            ),
+                (k, k + 2),
+                k,
+                b.rate,
+                b.magnitude,
+                noise=nu[k],
+                known=0.5 * b.rate * self.dt,
+                low=b.low,
+                high=b.high,  # type: ignore[arg-type]
+            )
+            for k, (name, b) in enumerate((("p", b1), ("phi", b2)))
         )
         self.n_outputs = 2
         key = (
