@@ -2,6 +2,7 @@
 
 Usage:
     python scripts/stress.py --campaign --out results/campaign [--episodes 150] [--quick]
+    python scripts/stress.py --conservatism
     python scripts/stress.py [--seeds 50]
 
 ``--campaign`` (SPEC section 7): every named scenario of both envs x five policies (full +1,
@@ -11,7 +12,11 @@ vector envs behind the batched default shield. Prints the table (episodes, steps
 worst true h, infeasible steps, interventions per row) and writes ``campaign.csv`` (resumable:
 a rerun continues where it stopped). About 100,000 episodes with the defaults.
 
-Without ``--campaign``: the worst true h of every shield method (the paper's modes and
+``--conservatism``: the price of the certificate on the ACC: mean and smallest h, speed RMSE
+and intervention rate, certified default against the paper's settings, on the paper scenario
+and the RL comparison's env.
+
+Without either: the worst true h of every shield method (the paper's modes and
 baselines uncertified) over aggressive policies and ``--seeds`` random admissible
 disturbances, from the paper's start.
 """
@@ -20,11 +25,14 @@ from __future__ import annotations
 
 import argparse
 import warnings
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 import esor_gym  # noqa: F401  (registers the environments)
+from agents.envs import resolve_env_kwargs
+from agents.evaluation import ACC_FOLLOWABLE_LEAD
 from esor_gym.disturbances import RandomStopAndGo
 from shields import make_shield
 from shields.campaign import format_table, iterate, run_campaign, totals
@@ -98,9 +106,61 @@ def methods_table(seeds: int) -> None:
         print(f"{plant:<7} {name:<24} {h:>10.4f} {inf / n:>10.2%} {itv / n:>10.2%}")
 
 
+# -- conservatism: the certified default against the paper's settings --------------------------
+#: The paper's ACC shield as the project's default was before the certificate: headway
+#: barrier, steady-state margin, alpha 0.25 /s, from the paper's start (100 m).
+PAPER_DEFAULT: dict[str, Any] = {
+    "barrier": "headway",
+    "margin": "steady_state",
+    "alpha": 0.25,
+    "omega_c": 20.0,
+    "certify": "off",
+}
+
+
+def conservatism(episodes: int = 20) -> list[dict[str, Any]]:
+    """Mean and smallest true h, speed RMSE to ``v_d`` and intervention rate of the ACC shield,
+    certified default against :data:`PAPER_DEFAULT`, for two reference policies (a speed
+    tracker and full throttle), on the paper scenario and on the RL comparison's env (random
+    ``d0``, the followable random lead), each from its default start (the paper's settings
+    from the paper's 100 m, which the certified set does not contain behind a braking lead)."""
+    rl_env = resolve_env_kwargs({"disturbance": "random", "lead_profile": ACC_FOLLOWABLE_LEAD})
+    out = []
+    for env_name, kw in (("paper", {}), ("rl_env", rl_env)):
+        for shield_name, settings in (("paper settings", PAPER_DEFAULT), ("certified", {})):
+            start = {"initial_state": (20.0, 100.0)} if settings else {}
+            env = gym.make("esor_gym/ACC-v0", **kw, **start)
+            sh = make_shield(env, "esor", **settings)
+            m = env.unwrapped.model
+            u_max = float(env.unwrapped.u_max)
+
+            def tracker(o: Any, i: Any, m: Any = m, u_max: float = u_max) -> float:
+                v = float(o[0])
+                return (m.drag(v) + 300.0 * (m.params.v_d - v)) / u_max
+
+            for pol_name, pol in (("speed tracker", tracker), ("full throttle", lambda o, i: 1.0)):
+                rs = [rollout(env, pol, sh, seed=s) for s in range(episodes)]
+                out.append(
+                    {
+                        "env": env_name,
+                        "shield": shield_name,
+                        "policy": pol_name,
+                        "mean_h": float(np.mean([r.h.mean() for r in rs])),
+                        "min_h": float(min(r.h_min for r in rs)),
+                        "speed_rmse": float(
+                            np.mean([np.sqrt(np.mean((r.state[:, 0] - 24.0) ** 2)) for r in rs])
+                        ),
+                        "intervention_rate": float(np.mean([r.intervened.mean() for r in rs])),
+                        "start_gap": float(np.mean([r.state[0, 1] for r in rs])),
+                    }
+                )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--campaign", action="store_true", help="run the stress campaign")
+    ap.add_argument("--conservatism", action="store_true", help="certified vs paper settings")
     ap.add_argument("--out", default="results/campaign", help="campaign output directory")
     ap.add_argument("--episodes", type=int, default=150, help="episodes per policy and config")
     ap.add_argument("--seconds", type=float, default=20.0, help="episode length [s]")
@@ -108,6 +168,16 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="three configurations (seconds)")
     ap.add_argument("--seeds", type=int, default=50, help="without --campaign: random seeds")
     args = ap.parse_args()
+    if args.conservatism:
+        head = f"{'env':<8}{'shield':<16}{'policy':<15}{'mean h':>9}{'min h':>9}"
+        print(head + f"{'v rmse':>9}{'interv':>8}{'start D':>9}")
+        for r in conservatism():
+            print(
+                f"{r['env']:<8}{r['shield']:<16}{r['policy']:<15}{r['mean_h']:>9.2f}"
+                f"{r['min_h']:>9.3f}{r['speed_rmse']:>9.3f}{r['intervention_rate']:>8.1%}"
+                f"{r['start_gap']:>9.1f}"
+            )
+        return
     if not args.campaign:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UncertifiedWarning)

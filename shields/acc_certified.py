@@ -52,8 +52,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -85,12 +84,11 @@ def intersect(center: Any, err: Any, low: float, high: float) -> tuple[Any, Any]
     return (low, high) if lo > hi else (lo, hi)
 
 
-@dataclass(frozen=True)
-class RowBounds:
+class RowBounds(NamedTuple):
     """One step's result: the input interval ``[lo, hi]`` [N] and what the info reports.
 
     ``h_lo`` is the lower estimate of ``h_c`` [m]; ``margin`` the sampled-data margin of the
-    stopping row [m/s]; ``active`` names the row that sets ``hi``.
+    stopping row [m/s]. (A NamedTuple: it is built every step.)
     """
 
     lo: Any

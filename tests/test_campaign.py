@@ -38,8 +38,11 @@ def test_quick_campaign_certified_rows_have_no_violation_and_resume(tmp_path) ->
 def test_full_campaign_covers_every_named_scenario_and_period() -> None:
     configs = campaign_configs()
     acc = {c.scenario for c in configs if c.plant == "ACC"}
-    assert acc == {f"{d}/{l}" for d in ("paper", "random", "none")
-                   for l in ("constant", "stop_and_go", "random")}
+    assert acc == {
+        f"{d}/{l}"
+        for d in ("paper", "random", "none")
+        for l in ("constant", "stop_and_go", "random")
+    }
     assert {c.scenario for c in configs if c.plant == "Segway"} == {"paper", "random", "none"}
     assert {c.dt for c in configs} == {0.005, 0.01, 0.02}
     assert {c.variant for c in configs} >= {"clean", "noise", "mismatch"}
@@ -51,7 +54,8 @@ def test_full_campaign_covers_every_named_scenario_and_period() -> None:
 def test_stop_and_go_rows_at_the_longest_period() -> None:
     """A slow check of one hard configuration at full length: 20 s, 30 episodes per policy."""
     cfg = next(
-        c for c in campaign_configs()
+        c
+        for c in campaign_configs()
         if c.scenario == "paper/stop_and_go" and c.variant == "clean" and c.dt == 0.02
     )
     rows = run_config(cfg, episodes=30, seconds=20.0)

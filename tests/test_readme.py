@@ -31,4 +31,4 @@ def test_readme_python_blocks_run() -> None:
         "measurements_and_inputs": [(20.0 + 0.01 * k, 100.0) for k in range(20)],
     }
     for block in _blocks():
-        exec(compile(block, str(README), "exec"), namespace)  # noqa: S102
+        exec(compile(block, str(README), "exec"), namespace)
