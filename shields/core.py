@@ -26,6 +26,14 @@ All methods add the sampled-data margin of :mod:`shields.plants` (``sampled_data
 true ``h`` stays non-negative between decisions, not only at them. Privileged methods read the
 true state from the caller (the wrapper passes ``info["state"]``); ``esor`` never does.
 
+The ACC's default, certified barrier (:mod:`shields.acc_certified`) replaces the single row by
+input bounds computed over interval estimates (``margin="certified"``): the outputs and their
+noise bounds, the ESO estimates and their per-step error bounds (rate, noise, start-up
+transient; :func:`shields.bounds.eso_error_schedule`), intersected with the declared ranges.
+Every shield computes its :class:`~shields.certificate.Certificate` at construction
+(:attr:`Shield.certificate`) and checks at each ``reset`` whether the episode starts inside the
+certified set (:attr:`Shield.start_certified`; a start outside warns once and is counted).
+
 Infeasible QP: the documented backup input is applied and flagged: the box vertex that maximises
 the constraint (ACC: full braking; Segway: full voltage in the direction that raises ``c``), i.e.
 the least-violating input. The returned input is always finite.

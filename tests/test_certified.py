@@ -431,3 +431,15 @@ def test_noisy_speed_is_certified_but_cautious() -> None:
     assert sh.alpha < 0.1
     ro = rollout(env, lambda o, i: 1.0, sh, seed=0)
     assert ro.h_min >= 0.0 and ro.feasible.all()
+
+
+@pytest.mark.parametrize("lead", ["stop_and_go", "random"])
+def test_certified_oracle_keeps_the_headway_where_the_paper_oracle_collided(lead: str) -> None:
+    """The issue's table: even the true-d oracle violated behind a braking lead with the
+    headway barrier; with the certified barrier it keeps h >= 0 with a feasible QP."""
+    env = acc(lead_profile=lead, disturbance="random")
+    sh = make_shield(env, "oracle")
+    assert sh.certificate.certified and sh.privileged
+    for seed in range(4):
+        ro = rollout(env, lambda o, i: 1.0, sh, seed=seed)
+        assert ro.h_min >= 0.0 and ro.feasible.all() and not ro.terminated
