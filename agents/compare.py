@@ -115,6 +115,28 @@ def _fmt(mean: float, std: float, n: int, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
+def _certification_lines(cells: Sequence[TrainConfig]) -> list[str]:
+    """One line per env: is the training shield certified (SPEC section 7), and if not, why."""
+    import gymnasium as gym
+
+    from agents.envs import resolve_env_kwargs
+    from shields import make_shield
+
+    out = []
+    for c in {c.env: c for c in cells if c.shield != "none"}.values():
+        env = gym.make(c.env, **resolve_env_kwargs(c.env_kwargs))
+        cert = make_shield(env, c.shield, certify="off").certificate
+        if cert.certified:
+            out.append(f"- {c.env}: the `{c.shield}` shield is certified for this env.")
+        else:
+            first = cert.reasons[0].split("; fix:")[0]
+            out.append(
+                f"- {c.env}: the `{c.shield}` shield is **not certified** (it ran with "
+                f'`certify="warn"`): {first}.'
+            )
+    return out
+
+
 def report(
     cells: Sequence[TrainConfig], out: str | os.PathLike[str], *, window: int = 10
 ) -> dict[str, Any]:
@@ -218,6 +240,8 @@ def report(
         "true h < 0 during training; the final training return is the mean over the last 10% "
         "of the training episodes; evaluation: deterministic policy on randomised admissible "
         "disturbances, the same episode seeds with the ESOR shield on and off at test time.",
+        "",
+        *_certification_lines(cells),
         "",
         *lines,
         "",

@@ -53,6 +53,7 @@ def test_local_sweep_and_report(local_runs: Path) -> None:
     table = (local_runs / "report.md").read_text()
     rows = [line for line in table.splitlines() if line.startswith("| esor_gym/ACC-v0")]
     assert len(rows) == 2
+    assert "esor_gym/ACC-v0: the `esor` shield is certified" in table
     shielded = next(g for g in summary["groups"] if g["shield"] == "esor")
     assert shielded["training_cost"] == (0.0, 0.0)  # the shielded arm never violated
     assert shielded["intervention_rate"][0] > 0.0
