@@ -62,7 +62,7 @@ from shields.certificate import Certificate, Check, UncertifiedWarning
 from shields.observers.adaptive import PiecewiseConstantEstimator, ar_error_bound
 from shields.observers.dob import CBFDisturbanceObserver, dob_error_bound
 from shields.observers.eso import DiscreteESO
-from shields.plants import ACCAdapter, PlantAdapter, SegwayAdapter
+from shields.plants import FLOAT32_ROUNDING, ACCAdapter, PlantAdapter, SegwayAdapter
 from shields.qp import DenseQP, solve_with_qpsolvers
 
 __all__ = [
@@ -80,8 +80,6 @@ METHODS: tuple[str, ...] = ("esor", "nominal", "oracle", "dob", "ar")
 #: Methods that read the true state (and, for the oracle, the true disturbance).
 PRIVILEGED_METHODS: frozenset[str] = frozenset({"nominal", "oracle", "dob", "ar"})
 MARGIN_MODES = ("certified", "rigorous", "steady_state")
-#: Relative rounding of a float32 observation (half an ulp): part of every measurement's error.
-FLOAT32_ROUNDING = 2.0**-24
 #: Methods with a certificate (the others are the paper's baselines, run with certify="warn").
 CERTIFIABLE_METHODS: frozenset[str] = frozenset({"esor", "oracle", "nominal"})
 QP_BACKENDS = ("exact", "proxsuite")
@@ -330,7 +328,7 @@ class Shield:
             self._build_schedules()  # with the updated known-part bound
             vl_width = 2.0 * float(self.eso_schedules[1].steady[-1])
         elif ad.lead_speed_measured:
-            vl_width = 2.0 * ad.noise[2] if self.method == "esor" else 0.0
+            vl_width = 2.0 * ad.effective_noise()[2] if self.method == "esor" else 0.0
         else:
             vl_width = 0.0
         ad.build_constraint(vl_width, speed_err)

@@ -113,7 +113,9 @@ def make_shield(
     noise = tuple(float(v) for v in base.noise_bound)
     mismatch: list[Check] = []
     if isinstance(base, ACCEnv):
-        internal, mismatch = _acc_mismatch(base.model.params, base.true_model.params, cfg)
+        internal, mismatch = _acc_mismatch(
+            base.model.params, base.true_model.params, cfg, bounds["d0"].magnitude
+        )
         adapter: ACCAdapter | SegwayAdapter = ACCAdapter(
             base.model,
             bounds,
@@ -164,7 +166,7 @@ def _mismatch_check(nominal: Any, true: Any, allowed: tuple[str, ...] = ()) -> C
 
 
 def _acc_mismatch(
-    nominal: ACCParams, true: ACCParams, cfg: dict[str, Any]
+    nominal: ACCParams, true: ACCParams, cfg: dict[str, Any], d0_max: float
 ) -> tuple[Bound | None, list[Check]]:
     """The declared drag mismatch of the ACC as a :class:`Bound` of the speed channel's internal
     disturbance ``(F_nominal(v) - F_true(v)) / m`` over ``|v| <= v_max``, and a check that
@@ -184,8 +186,8 @@ def _acc_mismatch(
         cands.append(min(max(-df1 / (2.0 * df2), -v_max), v_max))
     mag = max(abs(df0 + (df1 + df2 * v) * v) for v in cands) / nominal.m
     slope = max(abs(df1 + 2.0 * df2 * v) for v in (-v_max, v_max)) / nominal.m
-    a1 = (nominal.u_max + max(abs(true.f0 + (true.f1 + true.f2 * v) * v) for v in cands)) / (
-        nominal.m
-    )
-    internal = Bound(mag, slope * (a1 + mag + 2.0))
+    # |dv/dt| of the true plant over the box (its drag is convex: largest at an end).
+    drag_max = max(abs(true.f0 + (true.f1 + true.f2 * v) * v) for v in (-v_max, v_max))
+    accel = (nominal.u_max + drag_max) / nominal.m + d0_max
+    internal = Bound(mag, slope * accel)
     return internal, [check]

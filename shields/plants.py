@@ -41,6 +41,11 @@ from shields.certificate import Check
 #: in the barrier, the rate only sets how late the shield starts to act, and a certified
 #: barrier may be approached quickly (the paper's headway barrier needs 0.25 to stay feasible).
 CERTIFIED_ALPHA = 1.0
+#: Relative rounding of a float32 observation (half an ulp).
+FLOAT32_ROUNDING = 2.0**-24
+#: Gap [m] up to which the float32 rounding of the gap observation is bounded in the ESO's
+#: noise term (an assumption of the certificate; default episodes stay below 1 km).
+GAP_SCALE = 1.0e4
 #: ACC barriers: the certified stopping-distance barrier and the paper's two.
 ACC_BARRIERS: tuple[str, ...] = ("certified", "headway", "braking")
 
@@ -232,7 +237,11 @@ class ACCAdapter(PlantAdapter):
         # as known-part errors ``delta`` (ESOChannel.known) instead.
         lip_drag = drag_slope * inv_m  # |dF_r/dv| / m over the box
         dt_ = self.dt
-        nu_v = nu[0]
+        # The observation is float32: its rounding joins the noise the ESOs see, at the
+        # box's largest speed and a gap of up to GAP_SCALE (the interval rows take the
+        # rounding of each measurement itself).
+        nu_v = nu[0] + FLOAT32_ROUNDING * self.v_max
+        nu_eso = (nu_v, nu[1] + FLOAT32_ROUNDING * GAP_SCALE)
         speed = ESOChannel(
             "v_f",
             0,
@@ -259,7 +268,7 @@ class ACCAdapter(PlantAdapter):
                     bl.rate,
                     bl.magnitude,
                     internal_rate=vdd,
-                    noise=nu[1],
+                    noise=nu_eso[1],
                     # the mean speed over the period: noise, the acceleration estimate's error
                     # over half a period (filled in by the shield), the curvature term
                     known=0.5 * bl.rate * dt_ + nu_v + dt_ * dt_ * vdd / 6.0,
@@ -269,6 +278,12 @@ class ACCAdapter(PlantAdapter):
             )
         self.eso_channels = tuple(chans)
         self.constraint: ACCStoppingConstraint | None = None
+
+    def effective_noise(self) -> tuple[float, ...]:
+        """The noise bounds with the float32 rounding of the observations (speed at
+        ``v_max``, gap at :data:`GAP_SCALE`, lead speed at its declared maximum)."""
+        scale = (self.v_max, GAP_SCALE, self.lead_bound.magnitude)
+        return tuple(n + FLOAT32_ROUNDING * s for n, s in zip(self.noise, scale, strict=False))
 
     def build_constraint(self, vl_width: float, speed_error: float) -> None:
         """Build the certified constraint once the ESO bounds are known (certified barrier).
@@ -285,7 +300,7 @@ class ACCAdapter(PlantAdapter):
                 dataclasses.replace(ch, known=ch.known + 0.5 * self.dt * speed_error),
             )
         alpha = self.alpha_setting
-        nu = self.noise
+        nu = self.effective_noise()
         if alpha is None:
             probe = ACCStoppingConstraint(
                 self.model,
@@ -296,7 +311,7 @@ class ACCAdapter(PlantAdapter):
                 alpha_cap=self.alpha_cap,
                 v_max=self.v_max,
             )
-            _, num = probe.checks(nu_v=nu[0], nu_D=nu[1], vl_width=vl_width)
+            _, num = probe.checks(nu_v=nu[0], nu_D=nu[1], vl_width=vl_width)  # nu: with rounding
             a_max = num["alpha_max"]
             alpha = min(CERTIFIED_ALPHA, 0.9 * a_max)
             if alpha <= 0.0:
@@ -345,11 +360,14 @@ class ACCAdapter(PlantAdapter):
                 (),
             )
         assert self.constraint is not None
-        nu = self.noise
+        nu = self.effective_noise()
         checks, numbers = self.constraint.checks(nu_v=nu[0], nu_D=nu[1], vl_width=self.vl_width)
+        numbers["gap_scale"] = GAP_SCALE
         assumptions = (
             "the lead speed, d0 and the noise obey the environment's declared bounds",
             "the episode starts inside the certified set (reported per reset)",
+            f"the gap stays below {GAP_SCALE:g} m (the float32 rounding of its observation "
+            "enters the gap ESO's bound up to that size)",
         )
         return checks, numbers, assumptions
 
