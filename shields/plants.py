@@ -16,8 +16,9 @@ Segway HOCBF), then for ``0 <= s <= dt`` (and ``alpha dt <= 1``)::
 
 so ``psi_0`` stays non-negative between samples, not only at them (for the HOCBF ``psi1 >= 0``
 then keeps ``h >= 0`` in continuous time). ``M`` is computed over the state box: in closed form
-for the ACC, numerically for the Segway (dense random samples of box x inputs x disturbances,
-times a safety factor), which is a stated estimate rather than a certificate.
+for the ACC, by interval arithmetic over cells of the box for the Segway
+(:meth:`SegwayAdapter._interval_sd`), so both are bounds; the DOB's hold error and Lemma 3's
+rate on the Segway remain sampled maxima times a safety factor (the paper's baselines).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from shields import _validation as check
 from shields.acc_certified import ACCStoppingConstraint
 from shields.barriers import ACCBarrier, ACCSpeedCLF, SegwayHOCBF, Terms
 from shields.certificate import Check
+from shields.intervals import Interval
 
 #: Largest default class-K rate of the certified ACC barrier [1/s]: with the stopping distance
 #: in the barrier, the rate only sets how late the shield starts to act, and a certified
@@ -50,6 +52,12 @@ GAP_SCALE = 1.0e4
 ACC_BARRIERS: tuple[str, ...] = ("certified", "headway", "braking")
 
 __all__ = ["ACCAdapter", "ESOChannel", "PlantAdapter", "SegwayAdapter"]
+
+
+def _signed(lo: np.ndarray, hi: np.ndarray, sign: float) -> Interval:
+    """``[lo, hi]`` (sign +1) or ``[-hi, -lo]`` (sign -1) as an :class:`Interval`."""
+    return Interval(lo, hi) if sign > 0 else Interval(-hi, -lo)
+
 
 #: The Segway's pitch limit ``sqrt(pi/10)`` [rad].
 PHI_LIMIT = math.sqrt(PHI_SAFE_SQ)
@@ -424,6 +432,7 @@ _TABLE_ATTRS = (
     "_ae_table",
     "_wdot_max",
     "sd_bound",
+    "sd_sampled_ratio",
     "rate_bound",
     "dob_hold_error",
 )
@@ -606,17 +615,89 @@ class SegwayAdapter(PlantAdapter):
         for vals in (sd, ae):
             cell = np.zeros((nw, npp))
             np.maximum.at(cell, (iw, ip), vals)
-            cell = np.maximum.accumulate(np.maximum.accumulate(cell, axis=0), axis=1)
-            tables.append((safety * cell).tolist())  # nested lists: fast scalar look-up
-        self._sd_table, self._ae_table = tables
-        self._sd_array = np.array(self._sd_table)
+            tables.append(safety * cell)
+        # The sampled-data table is certified: interval enclosures of |d^2 psi1/dt^2| per cell
+        # (the sampled maxima stay as a cross-check: they must lie below).
+        rigorous, wdot_max = self._interval_sd(nw, npp, w_top)
+        self.sd_sampled_ratio = float(np.max(tables[0] / safety / np.maximum(rigorous, 1e-300)))
+        tables[0] = rigorous
+        sd_cum, ae_cum = (
+            np.maximum.accumulate(np.maximum.accumulate(t, axis=0), axis=1) for t in tables
+        )
+        self._sd_table, self._ae_table = sd_cum.tolist(), ae_cum.tolist()  # fast scalar look-up
+        self._sd_array = sd_cum
         self._sd_rows, self._sd_cols, self._w_top = nw, npp, w_top
-        self._wdot_max = safety * float(np.max(np.abs(wdot)))
+        self._wdot_max = wdot_max
+        self.sd_bound = float(sd_cum[min(int(self.omega_max * nw / w_top), nw) - 1, -1])
+        # Lemma 3 for the (phi, omega) chain, and the DOB's a_e hold error (Lipschitz x rate):
+        # sampled maxima times the safety factor (the paper modes and the DOB baseline).
         in_box = np.abs(w) <= self.omega_max
-        self.sd_bound = safety * float(np.max(sd[in_box]))
-        # Lemma 3 for the (phi, omega) chain, and the DOB's a_e hold error (Lipschitz x rate).
         self.rate_bound = safety * float(np.max(np.hypot(w, wdot)[in_box]))
         self.dob_hold_error = safety * float(np.max(ae[in_box])) * self.dt / 2.0
+
+    def _interval_sd(self, nw: int, npp: int, w_top: float) -> tuple[np.ndarray, float]:
+        """Certified ``max |d^2 psi1/dt^2|`` per ``(|omega|, |phi|)`` cell, and ``max |omega'|``.
+
+        ``psi1 = -2 phi omega + alpha1 h`` gives, with ``u`` held,
+        ``d^2 psi1/dt^2 = -6 omega omega' - 2 phi omega'' - 2 alpha1 omega^2
+        - 2 alpha1 phi omega'``, ``omega' = f_w + g_w u + d2``, ``v' = f_v + g_v u + d1`` and
+        ``omega'' = (df_w/dphi) omega + (df_w/dv) v' + (df_w/domega) omega'
+        + (dg_w/dphi) omega u + d2'``. Every factor is enclosed by interval arithmetic
+        (:class:`shields.intervals.Interval`) over each cell, both signs of ``phi`` and
+        ``omega``, 24 slices of ``|v| <= v_max``, every ``|u| <= u_max`` and every declared
+        ``d1, d2, d2'``: the maxima are bounds, not estimates.
+        """
+        p = self.model.params
+        mL = p.m * p.L
+        mL2 = mL * mL
+        b1, b2 = self.bounds["d1"], self.bounds["d2"]
+        nv = 24
+        w_edges = np.linspace(0.0, w_top, nw + 1)
+        p_edges = np.linspace(0.0, self.phi_max, npp + 1)
+        v_edges = np.linspace(-self.v_max, self.v_max, nv + 1)
+        W, P, V = np.meshgrid(np.arange(nw), np.arange(npp), np.arange(nv), indexing="ij")
+        out = np.zeros((nw, npp))
+        wdot_max = 0.0
+        U = Interval(-self.u_max, self.u_max)
+        D1 = Interval(b1.low, b1.high)
+        D2 = Interval(b2.low, b2.high)
+        DD2 = Interval(-b2.rate, b2.rate)
+        a1 = self.barrier.alpha1
+        for sp in (-1.0, 1.0):
+            for sw in (-1.0, 1.0):
+                ph = _signed(p_edges[P], p_edges[P + 1], sp)
+                w = _signed(w_edges[W], w_edges[W + 1], sw)
+                v = Interval(v_edges[V], v_edges[V + 1])
+                s, c = ph.sin(), ph.cos()
+                delta = p.J0 * p.m0 - mL2 * c.sqr()
+                slip = p.bt * (v - p.R * w)
+                w2 = w.sqr()
+                f_v = (
+                    p.J0 * mL * s * w2 - mL2 * p.g * s * c - slip * (p.J0 / p.R + mL * c)
+                ) / delta
+                n_w = p.m0 * mL * p.g * s - mL2 * s * c * w2 + slip * (p.m0 + (mL / p.R) * c)
+                f_w = n_w / delta
+                g_v = (p.Km / p.R) * (p.J0 + mL * p.R * c) / delta
+                g_w = -(p.Km / p.R) * (p.R * p.m0 + mL * c) / delta
+                d_delta = 2.0 * mL2 * c * s
+                dfw_dv = p.bt * (p.m0 + (mL / p.R) * c) / delta
+                dfw_dw = (-2.0 * mL2 * s * c * w - p.bt * p.R * (p.m0 + (mL / p.R) * c)) / delta
+                dn_dphi = (
+                    p.m0 * mL * p.g * c - mL2 * (c.sqr() - s.sqr()) * w2 - slip * ((mL / p.R) * s)
+                )
+                dfw_dphi = dn_dphi / delta - f_w * d_delta / delta
+                dgw_dphi = (p.Km / p.R) * (
+                    mL * s / delta + (p.R * p.m0 + mL * c) * d_delta / (delta.sqr())
+                )
+                wdot = f_w + g_w * U + D2
+                vdot = f_v + g_v * U + D1
+                wddot = dfw_dphi * w + dfw_dv * vdot + dfw_dw * wdot + dgw_dphi * w * U + DD2
+                psi_dd = (
+                    (-6.0) * w * wdot - 2.0 * ph * wddot - 2.0 * a1 * w2 - (2.0 * a1) * ph * wdot
+                )
+                out = np.maximum(out, psi_dd.abs_max().max(axis=2))
+                wdot_max = max(wdot_max, float(wdot.abs_max().max()))
+        return out, wdot_max
 
     def _cell(self, x: tuple[Any, ...], omega_err: float) -> tuple[Any, Any]:
         """Grid cell covering the state over the coming period (upper estimates).
@@ -761,10 +842,7 @@ class SegwayAdapter(PlantAdapter):
                     "worst_slack": worst,
                 }
             )
-        assumptions = (
-            "the sampled-data bound M is a sampled maximum times safety_factor",
-            "the episode starts at rest (the ESOs' start-up bound)",
-        )
+        assumptions = ("the episode starts at rest (the ESOs' start-up bound)",)
         return checks, numbers, assumptions
 
     def invariance_grid(

@@ -443,3 +443,51 @@ def test_certified_oracle_keeps_the_headway_where_the_paper_oracle_collided(lead
     for seed in range(4):
         ro = rollout(env, lambda o, i: 1.0, sh, seed=seed)
         assert ro.h_min >= 0.0 and ro.feasible.all() and not ro.terminated
+
+
+def test_interval_arithmetic_encloses_every_sample() -> None:
+    from shields.intervals import Interval
+
+    rng = np.random.default_rng(5)
+    lo = rng.uniform(-1.5, 1.0, 500)
+    hi = lo + rng.uniform(0.0, 0.5, 500)
+    lo2 = rng.uniform(0.2, 2.0, 500)
+    hi2 = lo2 + rng.uniform(0.0, 1.0, 500)
+    X, Y = Interval(lo, hi), Interval(lo2, hi2)
+    expr = ((X * Y - X.sqr()) / Y + X.sin() * X.cos() - 3.0 * X).abs_max()
+    for _ in range(200):
+        x = rng.uniform(lo, hi)
+        y = rng.uniform(lo2, hi2)
+        val = np.abs((x * y - x * x) / y + np.sin(x) * np.cos(x) - 3.0 * x)
+        assert np.all(val <= expr + 1e-12)
+    with pytest.raises(ZeroDivisionError):
+        Interval(1.0, 2.0) / Interval(-1.0, 1.0)
+
+
+def test_segway_sampled_data_table_is_a_certified_bound() -> None:
+    """The interval-arithmetic table of |d^2 psi1/dt^2| is above every sampled value (the
+    sampled maxima of 200,000 points stay below it) and above finite differences along
+    trajectories; it is not vacuous (the samples reach 80 % of it somewhere)."""
+    sh = make_shield(gym.make(SEGWAY, disturbance="random"), "esor", certify="off")
+    ad = sh.adapter
+    assert 0.8 < ad.sd_sampled_ratio <= 1.0
+    env = gym.make(SEGWAY, disturbance="random", dt=0.001, max_substep=0.001)
+    bar = ad.barrier
+    worst = 0.0
+    for seed in range(3):
+        env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        psi = []
+        for k in range(3000):
+            if k % 10 == 0:
+                u = rng.uniform(-1.0, 1.0)
+                psi = []
+            *_, info = env.step(np.array([u], np.float32))
+            x = info["state"]
+            if abs(x[1]) > ad.phi_max or abs(x[3]) > 2 * ad.omega_max or abs(x[2]) > ad.v_max:
+                break
+            psi.append(bar.psi1(x[1], x[3]))
+            if len(psi) == 10:
+                dd = np.abs(np.diff(psi, 2)).max() / 0.001**2
+                worst = max(worst, dd / ad.sd_bound_at((0.0, x[1], x[2], x[3])))
+    assert worst <= 1.0

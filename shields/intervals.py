@@ -1,0 +1,93 @@
+"""Interval arithmetic on numpy arrays: rigorous enclosures of a function over boxes.
+
+An :class:`Interval` holds elementwise lower and upper bounds; every operation returns an
+interval that contains the result for every choice of the operands within theirs (floating
+point rounding aside, which is far below the margins this serves). Used to bound the Segway's
+sampled-data term ``|d^2 psi1/dt^2|`` over cells of the state box (:mod:`shields.plants`),
+replacing a sampled maximum by a certificate.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["Interval"]
+
+
+class Interval:
+    """Elementwise intervals ``[lo, hi]`` (arrays of one shape, ``lo <= hi``)."""
+
+    __slots__ = ("hi", "lo")
+
+    def __init__(self, lo: ArrayLike, hi: ArrayLike | None = None) -> None:
+        self.lo: NDArray[np.float64] = np.asarray(lo, dtype=np.float64)
+        self.hi: NDArray[np.float64] = self.lo if hi is None else np.asarray(hi, dtype=np.float64)
+        if np.any(self.lo > self.hi):
+            raise ValueError("Interval needs lo <= hi")
+
+    def __repr__(self) -> str:
+        return f"Interval({self.lo!r}, {self.hi!r})"
+
+    @staticmethod
+    def _wrap(x: Any) -> Interval:
+        return x if isinstance(x, Interval) else Interval(x, x)
+
+    def __add__(self, other: Any) -> Interval:
+        o = self._wrap(other)
+        return Interval(self.lo + o.lo, self.hi + o.hi)
+
+    __radd__ = __add__
+
+    def __neg__(self) -> Interval:
+        return Interval(-self.hi, -self.lo)
+
+    def __sub__(self, other: Any) -> Interval:
+        o = self._wrap(other)
+        return Interval(self.lo - o.hi, self.hi - o.lo)
+
+    def __rsub__(self, other: Any) -> Interval:
+        return self._wrap(other) - self
+
+    def __mul__(self, other: Any) -> Interval:
+        o = self._wrap(other)
+        c = np.stack([self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi])
+        return Interval(c.min(axis=0), c.max(axis=0))
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, other: Any) -> Interval:
+        o = self._wrap(other)
+        if np.any((o.lo <= 0.0) & (o.hi >= 0.0)):
+            raise ZeroDivisionError("Interval division by an interval containing 0")
+        return self * Interval(1.0 / o.hi, 1.0 / o.lo)
+
+    def sqr(self) -> Interval:
+        """``x^2`` (tighter than ``x * x``: the two factors are the same number)."""
+        a, b = self.lo * self.lo, self.hi * self.hi
+        lo = np.where((self.lo <= 0.0) & (self.hi >= 0.0), 0.0, np.minimum(a, b))
+        return Interval(lo, np.maximum(a, b))
+
+    def sin(self) -> Interval:
+        """``sin x`` for ``x`` within ``[-pi/2, pi/2]`` (where it is increasing)."""
+        self._check_half_period()
+        return Interval(np.sin(self.lo), np.sin(self.hi))
+
+    def cos(self) -> Interval:
+        """``cos x`` for ``x`` within ``[-pi/2, pi/2]`` (largest at 0, smallest at an end)."""
+        self._check_half_period()
+        ends = np.minimum(np.cos(self.lo), np.cos(self.hi))
+        top = np.where(
+            (self.lo <= 0.0) & (self.hi >= 0.0), 1.0, np.maximum(np.cos(self.lo), np.cos(self.hi))
+        )
+        return Interval(ends, top)
+
+    def abs_max(self) -> NDArray[np.float64]:
+        """``max |x|`` over the interval."""
+        return np.maximum(np.abs(self.lo), np.abs(self.hi))
+
+    def _check_half_period(self) -> None:
+        if np.any(self.lo < -np.pi / 2) or np.any(self.hi > np.pi / 2):
+            raise ValueError("sin/cos enclosures are implemented on [-pi/2, pi/2]")
