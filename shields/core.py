@@ -262,7 +262,6 @@ class Shield:
         self.eso_hsum: list[float] = []
         self._eso_outputs: list[tuple[int, DiscreteESO]] = []
         self.eso_omegas: list[float] = []
-        self.eso_channels_known = [ch.known for ch in self.adapter.eso_channels]
         self.eso_schedules: list[Any] = []
         self._eso_tables: list[list[list[float]]] = []
         if self.method == "esor":
@@ -302,6 +301,7 @@ class Shield:
         """Per-step error bounds of every ESO (SPEC section 7): the rate, noise and known-part
         terms, and the decaying start-up error from the declared ranges and start."""
         self.eso_schedules, self._eso_tables = [], []
+        self.eso_channels_known = [ch.known for ch in self.adapter.eso_channels]
         for ch, eso in zip(self.adapter.eso_channels, self.esos, strict=True):
             gains = eso_gains(ch.r, eso.omega_c, self.dt, "zoh")
             sched = eso_error_schedule(
@@ -324,14 +324,14 @@ class Shield:
         else:
             speed_err = 0.0
         if self.method == "esor" and not ad.lead_speed_measured:
-            ad.build_constraint(0.0, speed_err)  # the gap ESO's known part needs speed_err
-            self._build_schedules()  # with the updated known-part bound
+            ad.set_speed_error(speed_err)  # the gap ESO's known part holds the speed estimate
+            self._build_schedules()
             vl_width = 2.0 * float(self.eso_schedules[1].steady[-1])
         elif ad.lead_speed_measured:
             vl_width = 2.0 * ad.effective_noise()[2] if self.method == "esor" else 0.0
         else:
             vl_width = 0.0
-        ad.build_constraint(vl_width, speed_err)
+        ad.build_constraint(vl_width)
         assert ad.constraint is not None
         self.alpha = ad.constraint.alpha
         cons = ad.constraint

@@ -285,6 +285,7 @@ class ACCAdapter(PlantAdapter):
                 )
             )
         self.eso_channels = tuple(chans)
+        self._gap_known = chans[1].known if len(chans) > 1 else 0.0
         self.constraint: ACCStoppingConstraint | None = None
 
     def effective_noise(self) -> tuple[float, ...]:
@@ -293,20 +294,27 @@ class ACCAdapter(PlantAdapter):
         scale = (self.v_max, GAP_SCALE, self.lead_bound.magnitude)
         return tuple(n + FLOAT32_ROUNDING * s for n, s in zip(self.noise, scale, strict=False))
 
-    def build_constraint(self, vl_width: float, speed_error: float) -> None:
-        """Build the certified constraint once the ESO bounds are known (certified barrier).
+    def set_speed_error(self, speed_error: float) -> None:
+        """Add the speed channel's estimate error bound to the gap ESO's known-part error.
 
-        ``vl_width``: steady width of the lead-speed interval [m/s]; ``speed_error``: bound of
-        the speed channel's estimate error (it enters the gap ESO's known part).
+        The gap ESO's known part is the mean speed over the period, ``y_v + dt/2 a_hat``; the
+        acceleration estimate's error ``speed_error`` [m/s^2] costs ``dt/2`` of it.
+        Idempotent: the channel keeps its own bound and gets this term once.
         """
-        if not self.certified_barrier:
-            return
         if len(self.eso_channels) > 1:
             ch = self.eso_channels[1]
             self.eso_channels = (
                 self.eso_channels[0],
-                dataclasses.replace(ch, known=ch.known + 0.5 * self.dt * speed_error),
+                dataclasses.replace(ch, known=self._gap_known + 0.5 * self.dt * speed_error),
             )
+
+    def build_constraint(self, vl_width: float) -> None:
+        """Build the certified constraint once the ESO bounds are known (certified barrier).
+
+        ``vl_width``: steady width of the lead-speed interval [m/s].
+        """
+        if not self.certified_barrier:
+            return
         alpha = self.alpha_setting
         nu = self.effective_noise()
         if alpha is None:
