@@ -1,7 +1,8 @@
 """ESOR-Gym plants and Gymnasium environments.
 
-Importing the package registers ``esor_gym/ACC-v0`` and ``esor_gym/Segway-v0`` (20 s episodes
-at the default ``dt = 0.01`` s, i.e. ``max_episode_steps = 2000``);
+Importing the package registers ``esor_gym/ACC-v0`` and ``esor_gym/Segway-v0`` (20 s episodes:
+the envs truncate after ``max_episode_seconds``, 2000 steps at the default ``dt = 0.01`` s,
+400 at ``dt = 0.05``);
 ``gym.make("esor_gym:esor_gym/ACC-v0")`` imports it on demand. ``gym.make_vec(id, num_envs=N,
 vectorization_mode="vector_entry_point")`` builds the natively vectorised versions
 (:mod:`esor_gym.vector`).
@@ -26,7 +27,7 @@ __all__ = [
     "SegwayParams",
 ]
 
-#: Registered episode length: 20 s at the default dt = 0.01 s.
+#: Episode length at the default dt = 0.01 s (the envs' limit is the time, 20 s).
 EPISODE_STEPS = 2000
 
 for _id, _entry, _vector_entry in (
@@ -38,5 +39,6 @@ for _id, _entry, _vector_entry in (
             id=_id,
             entry_point=_entry,
             vector_entry_point=_vector_entry,
-            max_episode_steps=EPISODE_STEPS,
+            # The envs truncate at max_episode_seconds themselves (a time, not a step count).
+            max_episode_steps=None,
         )

@@ -39,7 +39,6 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from esor_gym import EPISODE_STEPS
 from esor_gym.disturbances import ConstantSignal, Disturbance, Sinusoid, StopAndGo
 from esor_gym.envs._base import OBS_LIMIT, PlantEnv, truncated_normal
 from esor_gym.envs.acc import ACCEnv
@@ -159,7 +158,7 @@ class _PlantVectorEnv(VectorEnv):
         self,
         num_envs: int = 1,
         *,
-        max_episode_steps: int | None = EPISODE_STEPS,
+        max_episode_steps: int | None = None,
         copy: bool = True,
         render_mode: str | None = None,
         **env_kwargs: Any,
@@ -177,6 +176,8 @@ class _PlantVectorEnv(VectorEnv):
         # The single environment validates the arguments and holds the models, families and
         # time grid: one source for every setting. It is never stepped.
         self.prototype: PlantEnv = self._single_cls(**env_kwargs)
+        if max_episode_steps is None:  # the env's time limit (max_episode_seconds)
+            max_episode_steps = self.prototype.max_episode_steps
         self.env_kwargs = dict(env_kwargs)
         self.num_envs = num_envs
         self.max_episode_steps = max_episode_steps
@@ -391,7 +392,8 @@ class ACCVectorEnv(_PlantVectorEnv):
 
     Args:
         num_envs: number of sub-environments N.
-        max_episode_steps: truncation after this many steps (registration: 2000); None: never.
+        max_episode_steps: truncation after this many steps; None: the env's
+            ``max_episode_seconds`` (20 s by default; pass ``max_episode_seconds=None`` for none).
         copy: return copies of the observation and info arrays (False: internal buffers that
             the next call overwrites).
         render_mode: must be None.
@@ -461,7 +463,8 @@ class SegwayVectorEnv(_PlantVectorEnv):
 
     Args:
         num_envs: number of sub-environments N.
-        max_episode_steps: truncation after this many steps (registration: 2000); None: never.
+        max_episode_steps: truncation after this many steps; None: the env's
+            ``max_episode_seconds`` (20 s by default; pass ``max_episode_seconds=None`` for none).
         copy: return copies of the observation and info arrays (False: internal buffers that
             the next call overwrites).
         render_mode: must be None.

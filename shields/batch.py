@@ -41,7 +41,13 @@ from shields.factory import make_shield
 from shields.observers.eso import DiscreteESO
 from shields.plants import ACCAdapter
 
-__all__ = ["BATCH_METHODS", "BatchShield", "ShieldedVectorEnv", "make_batch_shield"]
+__all__ = [
+    "BATCH_METHODS",
+    "BatchShield",
+    "ShieldedVectorEnv",
+    "make_batch_shield",
+    "prototype_of",
+]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -229,11 +235,11 @@ class BatchShield:
             "h_hat": h_hat,
             "margin": margins,
             "estimates": (x_hat, d_est),
-            # One closed form serves the whole batch: each sub-env's share of its time.
-            "solve_time": np.full(self.num_envs, solve_time / self.num_envs),
             "nonfinite_ref": nonfinite,
             "override": override.copy(),
         }
+        if single.timing:  # one closed form serves the batch: each sub-env's share of it
+            info["solve_time"] = np.full(self.num_envs, solve_time / self.num_envs)
         if self.method == "esor":  # after the info copies: x and d_hat view the ESO states
             known = ad.known_parts(ycols, x, d_hat, u)  # type: ignore[arg-type]
             for (out, eso), kv in zip(self._eso_outputs, known, strict=True):
@@ -285,7 +291,6 @@ class BatchShield:
             "h_hat": np.array(h_lo, dtype=np.float64),
             "margin": np.broadcast_to(np.asarray(margin, dtype=np.float64), (N,)).copy(),
             "estimates": (x_hat, d_est),
-            "solve_time": np.zeros(N),
             "nonfinite_ref": nonfinite,
             "override": np.zeros(N, dtype=bool),
         }
@@ -447,15 +452,62 @@ class BatchShield:
         return np.asarray(disturbance, dtype=np.float64)
 
 
+def prototype_of(env: gym.Env | VectorEnv) -> gym.Env:
+    """The single ``esor_gym`` env that configures a batch shield for ``env``.
+
+    ``env``: a single env; an ``esor_gym`` vector env (its ``prototype``); or a gymnasium
+    ``SyncVectorEnv`` of ``esor_gym`` envs, which must all be configured alike (plant, period,
+    declared bounds, noise, parameters) and wrapped only in wrappers the shield sees through.
+    Anything else (e.g. ``AsyncVectorEnv``, whose sub-envs live in other processes) raises
+    :class:`ShieldError` naming the supported kinds.
+    """
+    from shields.wrappers import check_inner_wrappers
+
+    if not isinstance(env, VectorEnv):
+        return env
+    proto = getattr(env.unwrapped, "prototype", None)
+    if proto is not None:
+        return proto  # type: ignore[no-any-return]
+    if isinstance(env.unwrapped, gym.vector.SyncVectorEnv):
+        subs = env.unwrapped.envs
+        for e in subs:
+            check_inner_wrappers(e)
+        keys = [_config_key(e.unwrapped) for e in subs]
+        if any(k != keys[0] for k in keys[1:]):
+            raise ShieldError(
+                "the SyncVectorEnv's sub-envs are configured differently (plant, dt, declared "
+                "bounds, noise or parameters); one batch shield serves identical plants only"
+            )
+        return subs[0]  # type: ignore[no-any-return]
+    raise ShieldError(
+        f"the batch shield supports esor_gym's native vector envs (gym.make_vec(..., "
+        f"vectorization_mode='vector_entry_point')) and gymnasium's SyncVectorEnv; got "
+        f"{type(env.unwrapped).__name__}"
+    )
+
+
+def _config_key(base: Any) -> tuple[Any, ...]:
+    """What a shield is built from, to compare the sub-envs of a SyncVectorEnv."""
+    return (
+        type(base),
+        base.dt,
+        tuple(sorted(base.disturbance_bounds.items())),
+        tuple(base.noise_bound),
+        base.model.params,
+        base.true_model.params,
+        getattr(base, "lead_speed_measured", None),
+        getattr(base, "disturbance_norm_bound", None),
+    )
+
+
 def make_batch_shield(
     env: gym.Env | VectorEnv, num_envs: int, method: str = "esor", **settings: Any
 ) -> BatchShield:
     """A :class:`BatchShield` of ``num_envs`` shields configured as ``make_shield(env, ...)``.
 
-    ``env`` is a single ``esor_gym`` env or an ``esor_gym`` vector env (its prototype is used).
+    ``env`` is a single ``esor_gym`` env or a vector env (see :func:`prototype_of`).
     """
-    single = getattr(env.unwrapped, "prototype", env)
-    return BatchShield(make_shield(single, method, **settings), num_envs)
+    return BatchShield(make_shield(prototype_of(env), method, **settings), num_envs)
 
 
 class ShieldedVectorEnv(VectorWrapper):
@@ -471,9 +523,15 @@ class ShieldedVectorEnv(VectorWrapper):
     def __init__(self, env: VectorEnv, method: str = "esor", **settings: Any) -> None:
         super().__init__(env)
         if env.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
-            raise ShieldError("ShieldedVectorEnv needs a vector env with AutoresetMode.SAME_STEP")
-        self.shield = make_batch_shield(env, env.num_envs, method, **settings)
-        self.u_max = float(env.unwrapped.u_max)  # type: ignore[attr-defined]
+            raise ShieldError(
+                "ShieldedVectorEnv needs a vector env with AutoresetMode.SAME_STEP (the "
+                "observers restart on the first observation of the next episode in the same "
+                "step), e.g. gym.vector.SyncVectorEnv(fns, autoreset_mode="
+                "gym.vector.AutoresetMode.SAME_STEP); esor_gym's native vector envs use it"
+            )
+        proto = prototype_of(env)
+        self.shield = BatchShield(make_shield(proto, method, **settings), env.num_envs)
+        self.u_max = float(proto.unwrapped.u_max)  # type: ignore[attr-defined]
         self._obs: Any = None
         self._info: dict[str, Any] = {}
         self._action = np.empty((env.num_envs, 1), dtype=np.float32)
@@ -495,7 +553,17 @@ class ShieldedVectorEnv(VectorWrapper):
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         if self._obs is None:
             raise ShieldError("ShieldedVectorEnv.step called before reset()")
-        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs)
+        try:
+            a = np.asarray(actions, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(
+                f"actions must be a float array of shape ({self.num_envs}, 1), got {actions!r}"
+            ) from None
+        if a.shape not in ((self.num_envs, 1), (self.num_envs,)):
+            raise ValueError(
+                f"actions must have shape ({self.num_envs}, 1) or ({self.num_envs},), got {a.shape}"
+            )
+        a = a.reshape(self.num_envs)
         u, sinfo = self.shield.filter(self._obs, a * self.u_max, **self._privileged(self._info))
         a_safe = u / self.u_max
         self._action[:, 0] = a_safe  # float32, as SafetyShield hands the action to the env

@@ -149,6 +149,9 @@ class Shield:
         qp_backend: ``"exact"`` (closed form for these one-input QPs) or ``"proxsuite"`` (dense
             QP object built once, updated and warm-started every step).
         record: keep every step's QP data in :attr:`records` (for cross-checks).
+        timing: put the QP's wall-clock time in the info record (``solve_time`` [s]); off by
+            default, so that two runs with the same seed give equal infos (gymnasium's
+            ``check_env`` compares them).
         bound_T: compute the ESO bounds of Lemma 1 at this estimation sample time (the paper
             uses 1e-4 s) instead of for the observer as it runs at ``dt``. The paper's setting
             for reproductions; at ``dt = 0.01`` it under-covers the sampled observer's error.
@@ -170,6 +173,7 @@ class Shield:
         qp_backend: str = "exact",
         record: bool = False,
         bound_T: float | None = None,
+        timing: bool = False,
     ) -> None:
         if method not in METHODS:
             raise ShieldError(f"unknown shield method {method!r}; valid: {', '.join(METHODS)}")
@@ -221,6 +225,7 @@ class Shield:
         self.clf_weight = check.positive("clf_weight", clf_weight)
         self.qp_backend = qp_backend
         self.record = bool(record)
+        self.timing = bool(timing)
         self.records: list[dict[str, Any]] = []
         self.bound_T = None if bound_T is None else check.positive("bound_T", bound_T)
         self._interval = interval
@@ -652,10 +657,11 @@ class Shield:
             "h_hat": h_hat,
             "margin": margin,
             "estimates": (x, (d_hat[0], d_hat[1])),
-            "solve_time": solve_time,
             "nonfinite_ref": nonfinite,
             "override": override,
         }
+        if self.timing:
+            info["solve_time"] = solve_time
         return u, info
 
     def _filter_interval(

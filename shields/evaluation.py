@@ -34,7 +34,8 @@ class Rollout:
         t: decision times [s]; state, disturbance, h: true values at ``t[k]`` (before ``u[k]``);
         u_ref, u: the policy's reference and the applied input [physical units];
         intervened, feasible, override: shield flags (all False / True / False unshielded);
-        margin: total margin subtracted; solve_time: QP time [s];
+        margin: total margin subtracted; solve_time: QP time [s] (NaN unless the shield was
+        built with ``timing=True``);
         state_hat, dist_hat: the shield's estimates (NaN unshielded);
         h_min: the smallest true h over the episode including the final state;
         terminated: collision or fall; steps: number of decisions taken.
@@ -117,7 +118,7 @@ def rollout(
             rec["feasible"][k] = sinfo["feasible"]
             rec["override"][k] = sinfo["override"]
             rec["margin"][k] = sinfo["margin"]
-            rec["solve_time"][k] = sinfo["solve_time"]
+            rec["solve_time"][k] = sinfo.get("solve_time", np.nan)
             x_hat, d_hat = sinfo["estimates"]
             rec["state_hat"][k] = x_hat
             rec["dist_hat"][k] = d_hat
@@ -141,6 +142,9 @@ def rollout(
 
 
 def _horizon(env: gym.Env) -> int:
+    """Steps of an episode: a ``TimeLimit`` from ``gym.make``, else the env's own time limit."""
     spec = getattr(env, "spec", None)
-    steps = getattr(spec, "max_episode_steps", None)
+    steps = getattr(spec, "max_episode_steps", None) or getattr(
+        env.unwrapped, "max_episode_steps", None
+    )
     return int(steps) if steps else 2000

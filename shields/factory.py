@@ -37,6 +37,7 @@ SHIELD_DEFAULTS: dict[str, Any] = {
     "qp_backend": "exact",
     "record": False,
     "bound_T": None,
+    "timing": False,
 }
 #: ACC adapter settings. The internal parts of the ESOs' total disturbances are bounded by
 #: the adapter itself (``ESOChannel.internal_rate``), so ``rate_scale`` stays 1.
@@ -84,7 +85,9 @@ def make_shield(
         **settings: overrides of :data:`SHIELD_DEFAULTS` and of the plant's defaults
             (:data:`ACC_DEFAULTS` or :data:`SEGWAY_DEFAULTS`); ``bounds`` overrides the
             disturbance bounds (a mapping channel -> :class:`esor_gym.Bound`); ``dt`` the
-            shield's period (default: the env's).
+            shield's period: the env's (default) or a whole multiple ``k`` of it, for a loop
+            that holds each decision for ``k`` env steps (:class:`shields.SafetyShield`
+            decides every step and takes the env's).
     """
     if method not in METHODS:
         raise ShieldError(f"unknown shield method {method!r}; valid: {', '.join(METHODS)}")
@@ -107,7 +110,7 @@ def make_shield(
         )
     cfg = {**SHIELD_DEFAULTS, **plant_defaults, "bounds": None, "dt": None, **settings}
     bounds: dict[str, Bound] = dict(cfg.pop("bounds") or base.disturbance_bounds)
-    dt = cfg.pop("dt") or base.dt
+    dt = _shield_period(cfg.pop("dt"), float(base.dt))
     rate_scale = cfg.pop("rate_scale")
     shield_cfg = {k: cfg.pop(k) for k in SHIELD_DEFAULTS}
     noise = tuple(float(v) for v in base.noise_bound)
@@ -136,6 +139,30 @@ def make_shield(
         shield.add_checks(mismatch)
     enforce(shield.certificate, certify)
     return shield
+
+
+def _shield_period(dt: Any, env_dt: float) -> float:
+    """The shield's period: the env's, or a whole multiple of it (the caller holds the input).
+
+    Raises :class:`ShieldError` for a non-positive period or one that is no whole multiple of
+    the env's: the shield's observers and margins are built for the period at which they run.
+    """
+    if dt is None:
+        return env_dt
+    try:
+        value = float(dt)
+    except (TypeError, ValueError):
+        raise ShieldError(f"dt must be a number of seconds, got {dt!r}") from None
+    if not math.isfinite(value) or value <= 0.0:
+        raise ShieldError(f"dt must be a positive period [s], got {dt!r}")
+    k = round(value / env_dt)
+    if k < 1 or abs(value - k * env_dt) > 1e-9 * value:
+        raise ShieldError(
+            f"dt = {value:g} s is no whole multiple of the environment's period {env_dt:g} s; "
+            "leave dt unset (the shield decides every env step) or use a multiple k * dt and "
+            "hold each decision for k env steps"
+        )
+    return k * env_dt
 
 
 def _differing(nominal: Any, true: Any) -> list[str]:

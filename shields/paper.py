@@ -97,6 +97,7 @@ PAPER_SETTINGS: dict[str, Any] = {
     # The paper's settings are not certified (SPEC section 7): they run with a warning, which
     # run_one records in RunResult.certified instead of printing it.
     "certify": "warn",
+    "timing": True,  # the report's mean_solve_us
 }
 #: The paper's ACC barrier and class-K rate (the project's default is the certified barrier).
 ACC_PAPER_BARRIER: dict[str, Any] = {"barrier": "headway", "alpha": 0.25}

@@ -17,14 +17,70 @@ import numpy as np
 from shields.core import Shield, ShieldError, privileged_inputs
 from shields.factory import make_shield
 
-__all__ = ["SafetyShield", "ShieldedPolicy"]
+__all__ = ["TRANSPARENT_WRAPPERS", "SafetyShield", "ShieldedPolicy", "check_inner_wrappers"]
+
+
+#: Wrappers the shield sees through: they change neither the input the plant receives nor the
+#: outputs the shield reads, nor when episodes start (rewards, statistics, rendering, limits;
+#: ``ClipAction`` is the identity on the shield's actions, which lie in [-1, 1]).
+TRANSPARENT_WRAPPERS: tuple[type, ...] = (
+    gym.wrappers.TimeLimit,
+    gym.wrappers.OrderEnforcing,
+    gym.wrappers.PassiveEnvChecker,
+    gym.wrappers.RecordEpisodeStatistics,
+    gym.wrappers.RecordVideo,
+    gym.wrappers.HumanRendering,
+    gym.wrappers.RenderCollection,
+    gym.wrappers.ClipReward,
+    gym.wrappers.NormalizeReward,
+    gym.wrappers.TransformReward,
+    gym.wrappers.ClipAction,
+)
+
+
+def check_inner_wrappers(env: gym.Env) -> None:
+    """Refuse wrappers between the shield and the ``esor_gym`` env that it cannot see through.
+
+    The shield must know the physical input the plant receives and the physical outputs it
+    reads: a wrapper that rescales actions, transforms observations, repeats actions or resets
+    episodes by itself would make it certify the wrong thing. Allowed are
+    :data:`TRANSPARENT_WRAPPERS`, SB3's ``Monitor`` and any wrapper class with
+    ``shield_transparent = True`` (a promise that it changes neither). Raises
+    :class:`~shields.core.ShieldError` naming the wrapper and where to put it instead.
+    """
+    e = env
+    while isinstance(e, gym.Wrapper):
+        ok = isinstance(e, TRANSPARENT_WRAPPERS) or getattr(e, "shield_transparent", False)
+        if not ok and type(e).__module__.startswith("stable_baselines3.common.monitor"):
+            ok = True
+        if not ok:
+            name = type(e).__name__
+            raise ShieldError(
+                f"the shield cannot see through {name} below it: it would filter actions and "
+                "read observations in units the plant does not use. Put it outside: "
+                f"{name}(SafetyShield(env, ...), ...) (only {', '.join(_transparent_names())} "
+                "and SB3's Monitor may sit between the shield and the esor_gym env)"
+            )
+        e = e.env
+
+
+def _transparent_names() -> list[str]:
+    return [w.__name__ for w in TRANSPARENT_WRAPPERS]
 
 
 def _reference(action: Any, u_max: float) -> float:
-    """The policy's action as a physical reference; raises on a wrong shape, keeps non-finite."""
-    if isinstance(action, np.ndarray) and action.shape == (1,):
+    """The policy's action as a physical reference; raises on a wrong type or shape, keeps
+    non-finite numbers (the shield counts them and filters with no reference)."""
+    if isinstance(action, np.ndarray) and action.shape == (1,) and action.dtype.kind in "fiu":
         return float(action[0]) * u_max  # float() copies: SB3 reuses the array it passed
-    arr = np.asarray(action, dtype=np.float64)
+    if action is None:
+        raise TypeError("action is None: pass a float array of shape (1,) in [-1, 1]")
+    try:
+        arr = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"action must be a number or a float array of shape (1,), got {action!r}"
+        ) from None
     if arr.size != 1 or arr.ndim > 1:
         raise ValueError(f"action must have shape (1,) (one input), got shape {arr.shape}")
     return float(arr.reshape(())) * u_max
@@ -47,7 +103,7 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     slack               CLF relaxation, or the constraint violation of the backup
     h_hat, margin       barrier value at the estimate; total margin subtracted
     estimates           the shield's state and disturbance estimates
-    solve_time          seconds spent in the QP
+    solve_time          seconds spent in the QP (only with ``timing=True``)
     nonfinite_ref       the policy's action was NaN/inf (treated as no reference)
     override            the viability backup law replaced the reference (Segway)
     certified           the shield's certificate holds (``shield.certificate``)
@@ -60,8 +116,18 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, method: str = "esor", **settings: Any) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, method=method, **settings)
         gym.Wrapper.__init__(self, env)
+        check_inner_wrappers(env)
+        if settings.get("dt") is not None and settings["dt"] != env.unwrapped.dt:  # type: ignore[attr-defined]
+            raise ShieldError(
+                f"SafetyShield decides at every step of the env (dt = "
+                f"{env.unwrapped.dt:g} s); leave dt unset, or use make_shield(env, dt=k * dt) "  # type: ignore[attr-defined]
+                "in a loop that holds each decision for k steps"
+            )
         self.shield: Shield = make_shield(env, method, **settings)
         self.u_max = float(env.unwrapped.u_max)  # type: ignore[attr-defined]
+        # The policy's actions are references in the plant's normalised units (a ClipAction
+        # below widens the space it shows to the reals; the shield's stays [-1, 1]).
+        self.action_space = env.unwrapped.action_space
         self._obs: Any = None
         self._info: dict[str, Any] = {}
 

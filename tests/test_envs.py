@@ -57,9 +57,41 @@ def test_checkers_pass_without_warnings(env_id: str, render_mode: str | None) ->
 
 
 @pytest.mark.parametrize("env_id", IDS)
+def test_episode_limit_is_a_time(env_id: str) -> None:
+    """20 s whatever the period: 400 steps at dt = 0.05 (a step-count limit gave 100 s)."""
+    for dt, steps in ((0.05, 400), (0.02, 1000)):
+        env = gym.make(env_id, dt=dt)
+        assert env.unwrapped.max_episode_steps == steps
+        env.reset(seed=0)
+        n, truncated = 0, False
+        while not truncated:
+            *_, terminated, truncated, info = env.step(np.zeros(1, np.float32))
+            n += 1
+            if terminated:  # the unshielded Segway falls; the limit still holds per episode
+                break
+        assert terminated or (n == steps and info["t"] == pytest.approx(20.0))
+    assert gym.make(env_id, max_episode_seconds=None).unwrapped.max_episode_steps is None
+    vec = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", dt=0.05)
+    assert vec.unwrapped.max_episode_steps == 400
+    with pytest.raises(ValueError, match="max_episode_seconds"):
+        gym.make(env_id, max_episode_seconds=0.0)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize(
+    ("name", "value", "match"),
+    [("effort_weight", float("nan"), "finite"), ("termination_penalty", -1.0, ">= 0")],
+)
+def test_reward_settings_are_checked(env_id: str, name: str, value: float, match: str) -> None:
+    with pytest.raises(ValueError, match=f"{name} must be.*{match}|{match}"):
+        gym.make(env_id, **{name: value})
+
+
+@pytest.mark.parametrize("env_id", IDS)
 def test_registration_and_time_limit(env_id: str) -> None:
     env = gym.make(env_id)
-    assert env.spec is not None and env.spec.max_episode_steps == esor_gym.EPISODE_STEPS == 2000
+    assert env.spec is not None and env.spec.max_episode_steps is None  # the env's own limit
+    assert env.unwrapped.max_episode_steps == esor_gym.EPISODE_STEPS == 2000
     assert gym.make("esor_gym:" + env_id).unwrapped.dt == 0.01
     base = env.unwrapped
     _, info = env.reset(seed=0)

@@ -24,6 +24,8 @@ ActType = NDArray[np.float32]
 
 #: Default control/measurement period [s].
 DEFAULT_DT = 0.01
+#: Default episode length [s] (``max_episode_seconds``): the paper's horizon.
+EPISODE_SECONDS = 20.0
 #: Smallest supported control period [s] (the paper's estimation sample time).
 MIN_DT = 1e-4
 #: Observation bound (units of each output). The checkers reject infinite Box bounds; this range
@@ -80,10 +82,27 @@ class PlantEnv(gym.Env[ObsType, ActType]):
         render_mode: str | None,
         u_max: float,
         n_obs: int,
+        max_episode_seconds: float | None = EPISODE_SECONDS,
+        effort_weight: float = 0.0,
+        termination_penalty: float = 0.0,
     ) -> None:
         self.dt = check.positive("dt", dt)
         if self.dt < MIN_DT * (1.0 - 1e-9):
             raise ValueError(f"dt must be >= {MIN_DT} s, got {self.dt!r}")
+        #: Episode length [s] (None: no limit) and the matching number of steps: the limit is a
+        #: time, so a coarser dt does not lengthen the episodes.
+        self.max_episode_seconds: float | None = (
+            None
+            if max_episode_seconds is None
+            else check.positive("max_episode_seconds", max_episode_seconds)
+        )
+        self.max_episode_steps: int | None = (
+            None
+            if self.max_episode_seconds is None
+            else max(1, round(self.max_episode_seconds / self.dt))
+        )
+        self.effort_weight = check.nonnegative("effort_weight", effort_weight)
+        self.termination_penalty = check.nonnegative("termination_penalty", termination_penalty)
         max_substep = check.positive("max_substep", max_substep)
         # Sub-steps of equal length <= max_substep; the tolerance avoids an extra sub-step when
         # dt is a multiple of max_substep up to rounding.
@@ -140,6 +159,10 @@ class PlantEnv(gym.Env[ObsType, ActType]):
     def t(self) -> float:
         """Time since the last reset [s]."""
         return self._k * self.dt
+
+    def _truncated(self) -> bool:
+        """Whether the episode has reached ``max_episode_seconds``."""
+        return self.max_episode_steps is not None and self._k >= self.max_episode_steps
 
     def _action_to_unit(self, action: Any) -> float:
         """The normalised action as a float clipped to [-1, 1]; raises ``ValueError`` if bad.

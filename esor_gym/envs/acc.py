@@ -10,7 +10,7 @@ import numpy as np
 
 from esor_gym import disturbances as dist
 from esor_gym.disturbances import Bound, DisturbanceFamily
-from esor_gym.envs._base import DEFAULT_DT, ObsType, PlantEnv, resolve_family
+from esor_gym.envs._base import DEFAULT_DT, EPISODE_SECONDS, ObsType, PlantEnv, resolve_family
 from esor_gym.envs._raster import Canvas
 from esor_gym.plants.acc import (
     SPEED_LIMIT,
@@ -111,7 +111,9 @@ class ACCEnv(PlantEnv):
     ## Episode End
 
     1. Termination: collision, `D <= 0`.
-    2. Truncation: `max_episode_steps` of the registration (2000 steps = 20 s at `dt = 0.01`).
+    2. Truncation: after `max_episode_seconds` (default 20 s, i.e. `max_episode_steps = 2000` at
+       `dt = 0.01` and 400 at `dt = 0.05`); `None`: never. `gym.make(..., max_episode_steps=N)`
+       adds gymnasium's step-count `TimeLimit` on top.
 
     ## Info
 
@@ -136,6 +138,7 @@ class ACCEnv(PlantEnv):
     | `noise_bound`         | float, sequence, None | `3 noise_std`| noise truncation per output  |
     | `effort_weight`       | float                 | 0.01         | weight of `action^2`         |
     | `termination_penalty` | float                 | 2000.0       | subtracted on collision      |
+    | `max_episode_seconds` | float or None         | 20.0         | truncation time [s]          |
     | `render_mode`         | None or `"rgb_array"` | None         | numpy-rasterised frames      |
 
     A family is a `esor_gym.disturbances.DisturbanceFamily` (a fixed signal is one too).
@@ -167,6 +170,7 @@ class ACCEnv(PlantEnv):
         noise_bound: float | Sequence[float] | None = None,
         effort_weight: float = 0.01,
         termination_penalty: float = 2000.0,
+        max_episode_seconds: float | None = EPISODE_SECONDS,
     ) -> None:
         self.true_model = ACCModel(params)
         self.model = ACCModel(nominal_params)
@@ -181,6 +185,9 @@ class ACCEnv(PlantEnv):
             noise_bound=noise_bound,
             render_mode=render_mode,
             u_max=self.model.params.u_max,
+            max_episode_seconds=max_episode_seconds,
+            effort_weight=effort_weight,
+            termination_penalty=termination_penalty,
             n_obs=len(self.obs_names),
         )
         g_true = self.true_model.params.g
@@ -197,8 +204,6 @@ class ACCEnv(PlantEnv):
         else:
             self.initial_state = self._initial_state(initial_state, 2, "initial_state")
             self._random_start = False
-        self.effort_weight = float(effort_weight)
-        self.termination_penalty = float(termination_penalty)
         # Episode state, created here so every attribute exists before the first reset.
         self._x: tuple[float, float] = self.initial_state
         self._d0 = self.d0_family.sample(np.random.default_rng(0))
@@ -231,7 +236,7 @@ class ACCEnv(PlantEnv):
         v_f, gap = self._x
         terminated = gap <= 0.0
         reward = self.reward(v_f, a, terminated)
-        return self._observe(), reward, terminated, False, self._info()
+        return self._observe(), reward, terminated, self._truncated(), self._info()
 
     def reward(self, v_f: Any, a: Any, terminated: Any) -> Any:
         """The documented reward (floats, or arrays for the vector env): speed tracking

@@ -10,7 +10,7 @@ import numpy as np
 
 from esor_gym import disturbances as dist
 from esor_gym.disturbances import Bound, DisturbanceFamily
-from esor_gym.envs._base import DEFAULT_DT, ObsType, PlantEnv
+from esor_gym.envs._base import DEFAULT_DT, EPISODE_SECONDS, ObsType, PlantEnv
 from esor_gym.envs._raster import Canvas
 from esor_gym.plants.segway import PHI_SAFE_SQ, SegwayModel, SegwayParams, rk4_substep
 
@@ -92,7 +92,9 @@ class SegwayEnv(PlantEnv):
     ## Episode End
 
     1. Termination: fall, `|phi| >= pi/2`.
-    2. Truncation: `max_episode_steps` of the registration (2000 steps = 20 s at `dt = 0.01`).
+    2. Truncation: after `max_episode_seconds` (default 20 s, i.e. `max_episode_steps = 2000` at
+       `dt = 0.01` and 400 at `dt = 0.05`); `None`: never. `gym.make(..., max_episode_steps=N)`
+       adds gymnasium's step-count `TimeLimit` on top.
 
     ## Info
 
@@ -114,6 +116,7 @@ class SegwayEnv(PlantEnv):
     | `noise_bound`         | float, sequence, None | 3 std     | noise truncation per output  |
     | `effort_weight`       | float                 | 0.01      | weight of `action^2`         |
     | `termination_penalty` | float                 | 2000.0    | subtracted on a fall         |
+    | `max_episode_seconds` | float or None         | 20.0      | truncation time [s]          |
     | `render_mode`         | None or `"rgb_array"` | None      | numpy-rasterised frames      |
 
     `fam` is a `esor_gym.disturbances.DisturbanceFamily` (a fixed signal is one too; two are
@@ -145,6 +148,7 @@ class SegwayEnv(PlantEnv):
         noise_bound: float | Sequence[float] | None = None,
         effort_weight: float = 0.01,
         termination_penalty: float = 2000.0,
+        max_episode_seconds: float | None = EPISODE_SECONDS,
     ) -> None:
         self.true_model = SegwayModel(params)
         self.model = SegwayModel(nominal_params)
@@ -156,6 +160,9 @@ class SegwayEnv(PlantEnv):
             noise_bound=noise_bound,
             render_mode=render_mode,
             u_max=self.model.params.u_max,
+            max_episode_seconds=max_episode_seconds,
+            effort_weight=effort_weight,
+            termination_penalty=termination_penalty,
             n_obs=2,
         )
         self.disturbance_pair = self._families(disturbance)
@@ -164,8 +171,6 @@ class SegwayEnv(PlantEnv):
         #: Declared bound of ``||(d1, d2)||_2`` (:class:`esor_gym.disturbances.DisturbancePair`).
         self.disturbance_norm_bound = self.disturbance_pair.norm_bound
         self.initial_state = self._initial_state(initial_state, 4, "initial_state")
-        self.effort_weight = float(effort_weight)
-        self.termination_penalty = float(termination_penalty)
         # Episode state, created here so every attribute exists before the first reset.
         self._x: tuple[float, float, float, float] = self.initial_state  # type: ignore[assignment]
         self._d1, self._d2 = self.disturbance_pair.sample(np.random.default_rng(0))
@@ -220,7 +225,7 @@ class SegwayEnv(PlantEnv):
         p, phi = self._x[0], self._x[1]
         terminated = abs(phi) >= FALL_PITCH
         reward = self.reward(p, phi, a, terminated)
-        return self._observation(self._x[:2]), reward, terminated, False, self._info()
+        return self._observation(self._x[:2]), reward, terminated, self._truncated(), self._info()
 
     def draw_start(self, rng: np.random.Generator) -> tuple[float, ...]:
         """The episode's start state (fixed: ``initial_state``; ``rng`` is not used)."""
