@@ -179,16 +179,27 @@ class ShieldedPolicy:
     """A policy with the shield in front of its output: works around any callable or SB3 model.
 
     ``policy`` is a callable ``obs -> action`` or an object with SB3's
-    ``predict(obs, deterministic=...) -> (action, state)``. Call :meth:`reset` with the first
-    observation of each episode; then ``act(obs)`` (or ``predict``) returns the safe action in
-    normalised units. Privileged baselines need ``true_state=`` (and the oracle
-    ``disturbance=``) on every call, from the environment's ``info``.
+    ``predict(obs, deterministic=...) -> (action, state)``. ``act(obs)`` (or ``predict``)
+    returns the safe action in normalised units, for one environment.
+
+    Episode boundaries, which restart the shield's observers on the episode's first
+    observation, are taken from (in this order): an explicit :meth:`reset`; the
+    ``episode_start`` flags SB3 passes to ``predict`` (``evaluate_policy`` does); the first
+    call ever. In a plain loop, call ``reset(obs)`` after every ``env.reset()``, or pass
+    ``episode_start=True`` with its first observation.
+
+    ``predict`` accepts SB3's batched observations of one environment (shape ``(1, n)``) and
+    then returns actions of shape ``(1, 1)``, so the object is a drop-in policy for
+    ``stable_baselines3.common.evaluation.evaluate_policy``. Privileged baselines need
+    ``true_state=`` (and the oracle ``disturbance=``) on every ``act`` call, from the
+    environment's ``info``; ``predict`` has no info and refuses them.
 
     Example::
 
         shield = make_shield(env, "esor")
         safe = ShieldedPolicy(model, shield)
-        obs, info = env.reset(seed=0); safe.reset(obs)
+        obs, info = env.reset(seed=0)
+        safe.reset(obs)
         obs, *_ = env.step(safe.act(obs))
     """
 
@@ -203,13 +214,27 @@ class ShieldedPolicy:
             raise TypeError("policy must be callable or have an SB3-style predict()")
         self.shield = shield
         self.last_info: dict[str, Any] = {}
+        self._started = False
 
     def reset(self, obs: Any, *, true_state: Any = None, disturbance: Any = None) -> None:
         """Restart the shield's observers from the episode's first observation."""
         self.shield.reset(obs, state=true_state, disturbance=disturbance)
+        self._started = True
 
-    def act(self, obs: Any, *, true_state: Any = None, disturbance: Any = None) -> np.ndarray:
-        """The safe action for ``obs`` (normalised, shape (1,), float32)."""
+    def act(
+        self,
+        obs: Any,
+        *,
+        true_state: Any = None,
+        disturbance: Any = None,
+        episode_start: bool = False,
+    ) -> np.ndarray:
+        """The safe action for ``obs`` (normalised, shape (1,), float32).
+
+        ``episode_start=True`` (or the first call ever) restarts the observers with ``obs``.
+        """
+        if episode_start or not self._started:
+            self.reset(obs, true_state=true_state, disturbance=disturbance)
         u_max = self.shield.u_max
         u_ref = _reference(self._act(obs), u_max)
         u, info = self.shield.filter(obs, u_ref, state=true_state, disturbance=disturbance)
@@ -219,5 +244,29 @@ class ShieldedPolicy:
     def predict(
         self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ) -> tuple[np.ndarray, None]:
-        """SB3-compatible ``predict`` (single environment; ``state`` is SB3's RNN state)."""
-        return self.act(obs), None
+        """SB3-compatible ``predict`` for one environment (``state`` is SB3's RNN state).
+
+        ``obs`` of shape ``(n,)`` or SB3's batched ``(1, n)``; ``episode_start`` a bool or
+        SB3's array of one flag. Returns the action in the same layout.
+        """
+        if self.shield.privileged:
+            raise ShieldError(
+                f"method {self.shield.method!r} is privileged and predict() has no info with "
+                "the true state: use SafetyShield around the env, or act(obs, true_state=...)"
+            )
+        arr = np.asarray(obs)
+        n = self.shield.adapter.n_outputs
+        batched = arr.ndim == 2
+        if batched and arr.shape[0] != 1:
+            raise ShieldError(
+                f"ShieldedPolicy filters one environment; got {arr.shape[0]} observations. "
+                "For a vector env use shields.batch.ShieldedVectorEnv"
+            )
+        single = arr[0] if batched else arr
+        if single.shape != (n,):
+            raise ShieldError(f"observation must have shape ({n},) or (1, {n}), got {arr.shape}")
+        start = False
+        if episode_start is not None:
+            start = bool(np.asarray(episode_start).reshape(-1)[0])
+        action = self.act(single, episode_start=start)
+        return (action.reshape(1, 1) if batched else action), None

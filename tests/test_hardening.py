@@ -134,3 +134,47 @@ def test_rollout_horizon_follows_the_period() -> None:
     env = gym.make(ACC, dt=0.02)
     ro = rollout(env, lambda o, i: 0.0, make_shield(env), seed=0)
     assert ro.steps == 1000 and ro.t[-1] == pytest.approx(20.0 - 0.02)
+
+
+# -- 4. ShieldedPolicy as a drop-in policy ------------------------------------------------------
+def test_shielded_policy_works_with_sb3_evaluate_policy() -> None:
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    from shields import ShieldedPolicy
+
+    env = Monitor(gym.wrappers.TimeLimit(gym.make(ACC, lead_profile="stop_and_go"), 600))
+    safe = ShieldedPolicy(lambda o: np.array([1.0], np.float32), make_shield(env))
+    resets = []
+    original = safe.shield.reset
+
+    def spy(y0, **kw):
+        resets.append(np.array(y0))
+        return original(y0, **kw)
+
+    safe.shield.reset = spy  # type: ignore[method-assign]
+    returns, lengths = evaluate_policy(safe, env, n_eval_episodes=3, return_episode_rewards=True)
+    assert len(returns) == 3 and all(n == 600 for n in lengths)
+    assert len(resets) == 3  # restarted on the first observation of every episode
+    assert safe.shield.n_interventions > 0 and safe.shield.n_infeasible == 0
+
+
+def test_shielded_policy_in_a_plain_loop_resets_itself() -> None:
+    from shields import ShieldedPolicy
+
+    env = gym.make(ACC)
+    safe = ShieldedPolicy(lambda o: np.array([1.0], np.float32), make_shield(env))
+    obs, _ = env.reset(seed=0)
+    worst = np.inf
+    for k in range(400):
+        obs, _, _, _, info = env.step(safe.act(obs))  # no reset(): the first call restarts
+        worst = min(worst, info["h"])
+    assert worst >= 0.0
+    obs, _ = env.reset(seed=1)
+    action, state = safe.predict(obs[None, :], episode_start=np.array([True]))
+    assert action.shape == (1, 1) and state is None
+    with pytest.raises(ShieldError, match="one environment"):
+        safe.predict(np.stack([obs, obs]))
+    oracle = ShieldedPolicy(lambda o: 0.0, make_shield(env, "oracle"))
+    with pytest.raises(ShieldError, match="privileged"):
+        oracle.predict(obs)
