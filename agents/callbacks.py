@@ -8,15 +8,19 @@ The safety callback reads the per-decision ``info`` of :class:`agents.envs.Actio
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import re
+import warnings
+import zipfile
 from pathlib import Path
 from typing import Any, TextIO
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from agents._io import atomic_write_json
+from agents._io import atomic_write_json, atomic_write_text
+from agents.errors import AgentsWarning
 
 __all__ = [
     "EPISODE_FIELDS",
@@ -26,6 +30,7 @@ __all__ = [
     "TqdmCallback",
     "latest_checkpoint",
     "trim_episode_log",
+    "trim_progress_logs",
 ]
 
 #: Columns of ``episodes.csv``, one row per finished training episode.
@@ -68,8 +73,8 @@ class SafetyCallback(BaseCallback):
         self.step_log = step_log
         self._ep_file: TextIO | None = None
         self._step_file: TextIO | None = None
-        self._ep_writer: csv.DictWriter[str] | None = None
-        self._step_writer: csv.DictWriter[str] | None = None
+        self._ep_writer: _RowWriter | None = None
+        self._step_writer: _RowWriter | None = None
         self.episodes = 0
         self.cum_cost = 0.0
         self.cum_violated = 0
@@ -194,22 +199,63 @@ def _zero() -> dict[str, float]:
     return {"cost": 0.0, "interventions": 0.0, "infeasible": 0.0, "periods": 0.0, "h_min": math.inf}
 
 
-def _read_rows(path: Path) -> list[dict[str, str]]:
+def _complete(row: dict[str, Any], fields: tuple[str, ...]) -> bool:
+    """A whole row: every field present and a number (a torn last line is neither)."""
+    if None in row or len(row) != len(fields):
+        return False
+    try:
+        for f in fields:
+            float(row[f])
+    except (KeyError, TypeError, ValueError):
+        return False
+    return True
+
+
+def _read_rows(path: Path, fields: tuple[str, ...] = EPISODE_FIELDS) -> list[dict[str, str]]:
+    """The complete rows of a log; a torn last row (an interrupted write) is repaired away."""
     if not path.exists():
         return []
     with open(path, encoding="utf-8", newline="") as fh:
-        return list(csv.DictReader(fh))
+        rows = list(csv.DictReader(fh))
+    good = [r for r in rows if _complete(r, fields)]
+    if len(good) != len(rows):
+        bad = len(rows) - len(good)
+        warnings.warn(
+            f"{path}: dropped {bad} incomplete row(s) (an interrupted write); the log continues "
+            "from the last complete one",
+            AgentsWarning,
+            stacklevel=3,
+        )
+        _rewrite(path, fields, good)
+    return good
+
+
+def _rewrite(path: Path, fields: tuple[str, ...], rows: list[dict[str, str]]) -> None:
+    lines = [",".join(fields)] + [",".join(r[f] for f in fields) for r in rows]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+class _RowWriter:
+    """Appends whole CSV rows: each row is one ``write`` of its complete line, flushed."""
+
+    def __init__(self, fh: TextIO, fields: tuple[str, ...]) -> None:
+        self.fh = fh
+        self.fields = list(fields)
+
+    def writerow(self, row: dict[str, Any]) -> None:
+        buf = io.StringIO()
+        csv.DictWriter(buf, fieldnames=self.fields, lineterminator="\n").writerow(row)
+        self.fh.write(buf.getvalue())
 
 
 def _open_append(
     path: Path, fields: tuple[str, ...], *, write_header: bool
-) -> tuple[TextIO, csv.DictWriter[str]]:
+) -> tuple[TextIO, _RowWriter]:
     fh = open(path, "a", encoding="utf-8", newline="")
-    writer = csv.DictWriter(fh, fieldnames=list(fields), lineterminator="\n")
     if write_header:
-        writer.writeheader()
+        fh.write(",".join(fields) + "\n")
         fh.flush()
-    return fh, writer
+    return fh, _RowWriter(fh, fields)
 
 
 def trim_episode_log(log_dir: str | os.PathLike[str], max_timesteps: int) -> None:
@@ -221,29 +267,86 @@ def trim_episode_log(log_dir: str | os.PathLike[str], max_timesteps: int) -> Non
     log_dir = Path(log_dir)
     for name, fields in (("episodes.csv", EPISODE_FIELDS), ("steps.csv", STEP_FIELDS)):
         path = log_dir / name
-        rows = _read_rows(path)
         if not path.exists():
             continue
+        rows = _read_rows(path, fields)
         kept = [r for r in rows if int(float(r["timesteps"])) <= max_timesteps]
-        from agents._io import atomic_write_text
+        _rewrite(path, fields, kept)
 
-        lines = [",".join(fields)] + [",".join(r[f] for f in fields) for r in kept]
-        atomic_write_text(path, "\n".join(lines) + "\n")
+
+def trim_progress_logs(logs_dir: str | os.PathLike[str], max_timesteps: int) -> None:
+    """Drop SB3's ``progress.csv`` rows past ``max_timesteps`` in every earlier segment, so a
+    resumed run's logger output continues without repeating the steps trained again."""
+    for path in sorted(Path(logs_dir).glob("segment_*/progress.csv")):
+        with open(path, encoding="utf-8", newline="") as fh:
+            reader = csv.DictReader(fh)
+            fields = reader.fieldnames or []
+            rows = list(reader)
+        if "time/total_timesteps" not in fields:
+            continue
+        kept = [
+            r
+            for r in rows
+            if r.get("time/total_timesteps") not in (None, "")
+            and float(r["time/total_timesteps"]) <= max_timesteps
+        ]
+        if len(kept) != len(rows):
+            buf = io.StringIO()
+            w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+            w.writeheader()
+            w.writerows(kept)
+            atomic_write_text(path, buf.getvalue())
 
 
 _CKPT = re.compile(r"^model_(\d+)\.zip$")
 
 
-def latest_checkpoint(ckpt_dir: str | os.PathLike[str]) -> tuple[Path, int] | None:
-    """The newest ``model_<steps>.zip`` in ``ckpt_dir`` and its step count, or ``None``."""
+def latest_checkpoint(
+    ckpt_dir: str | os.PathLike[str], *, off_policy: bool = False, check: bool = True
+) -> tuple[Path, int] | None:
+    """The newest valid ``model_<steps>.zip`` in ``ckpt_dir`` and its step count, or ``None``.
+
+    ``check``: a checkpoint whose zip is empty, truncated or corrupt (or, off-policy, whose
+    replay buffer is missing or empty) is skipped with a warning naming it, and the newest valid
+    one is used instead.
+    """
     d = Path(ckpt_dir)
     if not d.is_dir():
         return None
-    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT.match(p.name))]
-    if not found:
-        return None
-    steps, path = max(found)
-    return path, steps
+    found = sorted(
+        ((int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT.match(p.name))), reverse=True
+    )
+    skipped = []
+    for steps, path in found:
+        why = _invalid(path, d / f"replay_{steps}.pkl", off_policy) if check else None
+        if why is None:
+            if skipped:
+                warnings.warn(
+                    f"skipped {', '.join(skipped)}; resuming from {path.name}",
+                    AgentsWarning,
+                    stacklevel=2,
+                )
+            return path, steps
+        skipped.append(f"{path.name} ({why})")
+    if skipped:
+        warnings.warn(f"no valid checkpoint: {', '.join(skipped)}", AgentsWarning, stacklevel=2)
+    return None
+
+
+def _invalid(model: Path, replay: Path, off_policy: bool) -> str | None:
+    """Why a checkpoint cannot be loaded, or None."""
+    if model.stat().st_size == 0:
+        return "empty"
+    try:
+        with zipfile.ZipFile(model) as zf:
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError) as exc:
+        return f"not a valid zip: {exc}"
+    if bad is not None:
+        return f"corrupt member {bad}"
+    if off_policy and (not replay.exists() or replay.stat().st_size == 0):
+        return "its replay buffer is missing or empty"
+    return None
 
 
 class AtomicCheckpointCallback(BaseCallback):

@@ -25,6 +25,7 @@ __all__ = [
     "ALGOS",
     "BASE_DEFAULTS",
     "CONFIG_DIR",
+    "RESUMABLE_KEYS",
     "TrainConfig",
     "algo_class",
     "load_config",
@@ -36,6 +37,23 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 #: Supported Stable-Baselines3 algorithms.
 ALGOS: tuple[str, ...] = ("ppo", "sac", "td3")
 _OFF_POLICY = ("sac", "td3")
+#: What a resume may change: the budget, checkpoints, evaluation and logging, never what is
+#: trained (env, shield, algorithm, hyperparameters, seed).
+RESUMABLE_KEYS: frozenset[str] = frozenset(
+    {
+        "total_timesteps",
+        "checkpoint_freq",
+        "keep_checkpoints",
+        "eval_episodes",
+        "eval_seed",
+        "eval_shields",
+        "eval_env_kwargs",
+        "step_log",
+        "tensorboard",
+        "torch_threads",
+        "out",
+    }
+)
 
 
 def algo_class(algo: str) -> type:
@@ -107,6 +125,11 @@ class TrainConfig:
             _check_int(name, getattr(self, name), minimum=0 if name == "seed" else 1)
         _check_int("eval_episodes", self.eval_episodes, minimum=0)
         _check_int("torch_threads", self.torch_threads, minimum=1)
+        if isinstance(self.eval_shields, str) or not isinstance(self.eval_shields, Iterable):
+            raise ConfigError(
+                f"eval_shields must be a list of shield settings (e.g. [none, esor]), got "
+                f"{self.eval_shields!r}"
+            )
         object.__setattr__(self, "eval_shields", tuple(self.eval_shields))
         for s in self.eval_shields:
             EnvConfig(env=self.env, shield=s)
@@ -188,7 +211,11 @@ def _read_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
-    data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except yaml.YAMLError as exc:
+        reason = str(exc).splitlines()[0]
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML ({reason})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(path)!r} must hold a mapping at the top level")
     return data

@@ -28,7 +28,7 @@ from gymnasium import spaces
 import esor_gym
 from agents.errors import ConfigError
 from esor_gym import disturbances as dist
-from shields import METHODS, SafetyShield, Shield, make_shield
+from shields import METHODS, SafetyShield, Shield, UncertifiedError, make_shield
 
 __all__ = [
     "ENV_ALIASES",
@@ -187,13 +187,19 @@ def make_env(
     kwargs = resolve_env_kwargs(config.env_kwargs)
     try:
         env: gym.Env = gym.make(config.env, disable_env_checker=True, **kwargs)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad env_kwargs for {config.env}: {exc}") from None
     if config.shield != "none":
         settings = {**UNCERTIFIED_DEFAULTS.get(config.env, {}), **dict(config.shield_kwargs)}
         try:
             env = SafetyShield(env, method=config.shield, **settings)
-        except TypeError as exc:
+        except UncertifiedError as exc:
+            first = exc.certificate.reasons[0] if exc.certificate.reasons else str(exc)
+            raise ConfigError(
+                f"the {config.shield} shield is not certified for this env ({first}); set "
+                "shield_kwargs.certify=warn to train with it anyway"
+            ) from None
+        except (TypeError, ValueError) as exc:
             raise ConfigError(f"bad shield_kwargs: {exc}") from None
     env = EstimateObservation(env, features=config.features)
     env = ActionRepeat(env, config.action_repeat)

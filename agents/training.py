@@ -14,16 +14,20 @@ A run directory holds::
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import shutil
+import signal
+import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
+from stable_baselines3.common.callbacks import BaseCallback
 
 from agents._io import atomic_write_json, atomic_write_text, read_csv
 from agents.callbacks import (
@@ -32,13 +36,21 @@ from agents.callbacks import (
     TqdmCallback,
     latest_checkpoint,
     trim_episode_log,
+    trim_progress_logs,
 )
-from agents.config import TrainConfig, algo_class, as_overrides, deep_merge
+from agents.config import RESUMABLE_KEYS, TrainConfig, algo_class, as_overrides, deep_merge
 from agents.envs import make_env
-from agents.errors import CheckpointNotFoundError, ConfigError
+from agents.errors import CheckpointNotFoundError, ConfigError, TrainingInterrupted
 from agents.evaluation import evaluate_settings
 
-__all__ = ["TrainResult", "load_run_config", "resume_config", "train", "training_summary"]
+__all__ = [
+    "TrainResult",
+    "load_run_config",
+    "resume_config",
+    "train",
+    "training_summary",
+    "validate",
+]
 
 
 @dataclass(frozen=True)
@@ -63,18 +75,70 @@ def load_run_config(run_dir: str | Path) -> TrainConfig:
     path = Path(run_dir) / "config.yaml"
     if not path.is_file():
         raise CheckpointNotFoundError(f"{str(path)!r} not found: not a run directory")
-    return TrainConfig.from_dict(yaml.safe_load(path.read_text(encoding="utf-8")))
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        reason = str(exc).splitlines()[0]
+        raise ConfigError(f"{str(path)!r} is corrupt ({reason}); the run cannot resume") from None
+    return TrainConfig.from_dict(data)
 
 
 def resume_config(
     run_dir: str | Path, overrides: Mapping[str, Any] | Iterable[str] | None = None
 ) -> TrainConfig:
-    """The saved config of ``run_dir`` with ``overrides`` (e.g. a larger ``total_timesteps``)."""
-    base = load_run_config(run_dir).to_dict()
+    """The saved config of ``run_dir`` with ``overrides`` (e.g. a larger ``total_timesteps``).
+
+    Only :data:`~agents.config.RESUMABLE_KEYS` may change: a resumed run trains what it
+    trained (env, shield, algorithm, hyperparameters, seed), or its records would lie.
+    """
+    saved = load_run_config(run_dir)
+    base = saved.to_dict()
     extra = as_overrides(overrides)
     if "out" in extra and str(extra["out"]) != str(run_dir):
         raise ConfigError("a resumed run stays in its directory; drop the 'out' override")
-    return TrainConfig.from_dict({**deep_merge(base, extra), "out": str(run_dir)})
+    merged = deep_merge(base, extra)
+    changed = sorted(k for k in merged if k not in RESUMABLE_KEYS and merged[k] != base.get(k))
+    if changed:
+        what = ", ".join(f"{k} ({base.get(k)!r} -> {merged[k]!r})" for k in changed)
+        raise ConfigError(
+            f"a resumed run cannot change what it trains: {what}; start a new run for that. "
+            f"Allowed on resume: {', '.join(sorted(RESUMABLE_KEYS - {'out'}))}"
+        )
+    return TrainConfig.from_dict({**merged, "out": str(run_dir)})
+
+
+def validate(config: TrainConfig) -> None:
+    """Build everything a run needs once, before training: the training env, every evaluation
+    env, and the model (policy and hyperparameters). Any bad setting raises
+    :class:`~agents.errors.ConfigError` with one line, so no training time is wasted on a run
+    whose evaluation would fail."""
+    env_cfg = config.env_config()
+    make_env(env_cfg, monitor=False).close()
+    if config.eval_episodes > 0:
+        from agents.evaluation import EVAL_ENV_KWARGS
+
+        extra = (
+            EVAL_ENV_KWARGS[env_cfg.env]
+            if config.eval_env_kwargs is None
+            else dict(config.eval_env_kwargs)
+        )
+        kwargs = {**dict(env_cfg.env_kwargs), **extra}
+        for s in config.eval_shields:
+            try:
+                cfg = env_cfg.__class__(
+                    env=env_cfg.env,
+                    shield=s,
+                    shield_kwargs=env_cfg.shield_kwargs if s == env_cfg.shield else {},
+                    action_repeat=env_cfg.action_repeat,
+                    features=env_cfg.features,
+                    env_kwargs=kwargs,
+                )
+            except ConfigError as exc:
+                raise ConfigError(f"evaluation: {exc}") from None
+            try:
+                make_env(cfg, monitor=False).close()
+            except ConfigError as exc:
+                raise ConfigError(f"eval_env_kwargs: {exc}") from None
 
 
 def train(
@@ -103,17 +167,23 @@ def train(
     ckpt_dir = run_dir / "checkpoints"
     start: tuple[Path, int] | None = None
     if resume:
-        start = latest_checkpoint(ckpt_dir)
+        start = latest_checkpoint(ckpt_dir, off_policy=config.off_policy)
         if start is None:
             raise CheckpointNotFoundError(
-                f"cannot resume: no checkpoint (model_<steps>.zip) in {str(ckpt_dir)!r}"
+                f"cannot resume: no valid checkpoint (model_<steps>.zip) in {str(ckpt_dir)!r}"
+            )
+        if start[1] > 0 and not (run_dir / "episodes.csv").exists():
+            raise ConfigError(
+                f"cannot resume: {str(run_dir / 'episodes.csv')!r} is missing, so the run's "
+                f"episode counters cannot continue from the checkpoint's {start[1]} decisions; "
+                "restore the file, or start again with --overwrite"
             )
         if start[1] >= config.total_timesteps:
             raise ConfigError(
                 f"checkpoint {start[0].name} already has {start[1]} steps >= total_timesteps "
                 f"{config.total_timesteps}; raise total_timesteps to train further"
             )
-    elif latest_checkpoint(ckpt_dir) is not None or (run_dir / "result.json").exists():
+    elif latest_checkpoint(ckpt_dir, check=False) is not None or (run_dir / "result.json").exists():
         if not overwrite:
             raise ConfigError(
                 f"{str(run_dir)!r} already holds a run; pass resume=True (--resume) to continue "
@@ -123,21 +193,19 @@ def train(
 
     import torch
     from stable_baselines3.common.callbacks import CallbackList
-    from stable_baselines3.common.logger import configure
     from stable_baselines3.common.noise import NormalActionNoise
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     # One thread per worker: the networks are tiny and parallel runs share two cores.
     torch.set_num_threads(config.torch_threads)
     env_cfg = config.env_config()
-    make_env(env_cfg, monitor=False).close()  # bad env/shield kwargs fail here, not mid-run
+    validate(config)  # bad env, shield, evaluation or model settings fail here, not mid-run
     cls = algo_class(config.algo)
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=True))
     venv = DummyVecEnv([lambda: make_env(env_cfg) for _ in range(config.n_envs)])
     if start is not None:
         trim_episode_log(run_dir, start[1])
+        trim_progress_logs(run_dir / "logs", start[1])
         model = cls.load(start[0], env=venv, device="cpu")
         replay = ckpt_dir / f"replay_{start[1]}.pkl"
         if config.off_policy:
@@ -153,20 +221,27 @@ def train(
             kwargs["action_noise"] = NormalActionNoise(
                 np.zeros(1), np.full(1, float(config.action_noise_std))
             )
-        model = cls(
-            config.policy,
-            venv,
-            seed=config.seed,
-            device="cpu",
-            policy_kwargs=dict(config.policy_kwargs) or None,
-            verbose=0,
-            **kwargs,
-        )
-    segment = len(list((run_dir / "logs").glob("segment_*"))) if (run_dir / "logs").exists() else 0
-    formats = ["csv"]
-    if config.tensorboard and importlib.util.find_spec("tensorboard") is not None:
-        formats.append("tensorboard")
-    model.set_logger(configure(str(run_dir / "logs" / f"segment_{segment}"), formats))
+        try:
+            model = cls(
+                config.policy,
+                venv,
+                seed=config.seed,
+                device="cpu",
+                policy_kwargs=dict(config.policy_kwargs) or None,
+                verbose=0,
+                **kwargs,
+            )
+        except (TypeError, ValueError, KeyError, AssertionError, AttributeError) as exc:
+            venv.close()
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(
+                f"cannot build {config.algo} with policy {config.policy!r}, policy_kwargs "
+                f"{dict(config.policy_kwargs)!r} and algo_kwargs {dict(config.algo_kwargs)!r}: "
+                f"{reason}"
+            ) from None
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=True))
+    model.set_logger(_logger(run_dir, config, 0 if start is None else start[1]))
 
     safety = SafetyCallback(run_dir, step_log=config.step_log)
     ckpt = AtomicCheckpointCallback(
@@ -180,17 +255,24 @@ def train(
         callbacks.append(TqdmCallback(config.total_timesteps, safety, desc=run_dir.name))
     if extra_callback is not None:
         callbacks.append(extra_callback())
+    stop = _StopOnSignal()
+    callbacks.append(stop)
     done = 0 if start is None else start[1]
     t0 = time.perf_counter()
     try:
-        model.learn(
-            total_timesteps=config.total_timesteps - done,
-            callback=CallbackList(callbacks),
-            reset_num_timesteps=start is None,
-        )
+        with stop.handling():
+            model.learn(
+                total_timesteps=config.total_timesteps - done,
+                callback=CallbackList(callbacks),
+                reset_num_timesteps=start is None,
+            )
     finally:
         safety.close()
     train_time = time.perf_counter() - t0
+    if stop.signal_name is not None:  # a checkpoint of everything so far, then a clear stop
+        saved = ckpt.save()
+        venv.close()
+        raise TrainingInterrupted(str(run_dir), _steps_of(saved), stop.signal_name)
     ckpt.save()
     model.save(run_dir / "final_model.zip")
     venv.close()
@@ -218,6 +300,66 @@ def train(
     atomic_write_json(run_dir / "result.json", summary)
     atomic_write_json(run_dir / "timing.json", {"train_s": train_time, "eval_s": eval_time})
     return TrainResult(run_dir, model, int(model.num_timesteps), summary)
+
+
+class _StopOnSignal(BaseCallback):
+    """Turns SIGINT/SIGTERM during ``learn`` into a clean stop at the next step.
+
+    The handlers are installed only around ``learn`` and only in the main thread (signals are
+    delivered there); the previous handlers are restored afterwards.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.signal_name: str | None = None
+
+    @contextlib.contextmanager
+    def handling(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = {}
+
+        def handler(signum: int, frame: Any) -> None:
+            self.signal_name = signal.Signals(signum).name
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+        try:
+            yield
+        finally:
+            for sig, h in previous.items():
+                signal.signal(sig, h)
+
+    def _on_step(self) -> bool:
+        return self.signal_name is None
+
+
+def _steps_of(path: Path) -> int:
+    return int(path.stem.split("_")[-1])
+
+
+def _logger(run_dir: Path, config: TrainConfig, resumed_at: int) -> Any:
+    """SB3's logger for this segment: ``logs/segment_<k>/progress.csv`` and one TensorBoard
+    folder for the whole run, continued with ``purge_step`` at the resumed step count so the
+    steps trained again replace the ones logged past the checkpoint instead of repeating."""
+    from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat
+
+    logs = run_dir / "logs"
+    segment = len(list(logs.glob("segment_*"))) if logs.exists() else 0
+    folder = logs / f"segment_{segment}"
+    folder.mkdir(parents=True, exist_ok=True)
+    formats: list[Any] = [CSVOutputFormat(str(folder / "progress.csv"))]
+    if config.tensorboard and importlib.util.find_spec("tensorboard") is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        tb = TensorBoardOutputFormat.__new__(TensorBoardOutputFormat)
+        tb.writer = SummaryWriter(
+            log_dir=str(logs / "tensorboard"), purge_step=resumed_at if resumed_at else None
+        )
+        tb._is_closed = False
+        formats.append(tb)
+    return Logger(folder=str(folder), output_formats=formats)
 
 
 def training_summary(run_dir: str | Path, tail: float = 0.1) -> dict[str, float]:

@@ -14,7 +14,7 @@ import json
 import sys
 
 from agents.config import load_config
-from agents.errors import AgentsError
+from agents.errors import AgentsError, TrainingInterrupted
 from agents.training import resume_config, train
 
 
@@ -42,6 +42,9 @@ def main(argv: list[str] | None = None) -> int:
             cfg = load_config(args.config, overrides)
         result = train(cfg, resume=bool(args.resume), overwrite=args.overwrite,
                        progress_bar=not args.no_progress)  # fmt: skip
+    except TrainingInterrupted as exc:
+        print(str(exc), file=sys.stderr)
+        return 130 if exc.signal_name == "SIGINT" else 143
     except AgentsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -37,9 +37,9 @@ from gymnasium.vector import VectorWrapper
 import esor_gym  # noqa: F401  (registers the environments)
 from esor_gym.plants.acc import ACCParams
 from esor_gym.plants.segway import SegwayParams
+from shields._io import write_atomic
 from shields.batch import ShieldedVectorEnv
 from shields.certificate import UncertifiedWarning
-from shields.paper import write_atomic
 
 __all__ = [
     "POLICIES",

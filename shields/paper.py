@@ -40,12 +40,9 @@ Choices the paper leaves open, made here:
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -55,6 +52,7 @@ from numpy.typing import NDArray
 import esor_gym  # noqa: F401  (registers the environments)
 from esor_gym.disturbances import Bound
 from esor_gym.plants.segway import PHI_SAFE_SQ
+from shields._io import write_atomic
 from shields.certificate import UncertifiedWarning
 from shields.core import Shield
 from shields.evaluation import Policy, Rollout, rollout
@@ -756,22 +754,3 @@ def report_markdown(
             lines.append(f"- {c.text} with `{c.row}` ({c.margin}): {c.note or c.evidence}.")
         lines.append("")
     return "\n".join(lines)
-
-
-def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same directory and a rename.
-
-    A reader never sees a partly written file; an interrupted run leaves the old file intact.
-    """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    raw = data.encode() if isinstance(data, str) else data
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(raw)
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -20,7 +20,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from shields.paper import PHI_LIMIT, RunResult, write_atomic
+from shields._io import write_atomic
+from shields.paper import PHI_LIMIT, RunResult
 
 __all__ = ["FIGURE_FILES", "fig1_acc", "fig2_acc_h", "fig4_segway", "fig5_segway_h", "save_figure"]
 

@@ -148,7 +148,7 @@ def test_bad_env_or_shield_kwargs_fail_before_training(tmp_path: Path) -> None:
 
 def test_resume_without_checkpoint_raises(tmp_path: Path) -> None:
     cfg = tiny_config(tmp_path, "acc", "ppo")
-    with pytest.raises(CheckpointNotFoundError, match="no checkpoint"):
+    with pytest.raises(CheckpointNotFoundError, match="no valid checkpoint"):
         train(cfg, resume=True)
     with pytest.raises(CheckpointNotFoundError):
         resume_config(tmp_path / "nowhere")

@@ -166,7 +166,7 @@ def test_shielded_policy_in_a_plain_loop_resets_itself() -> None:
     safe = ShieldedPolicy(lambda o: np.array([1.0], np.float32), make_shield(env))
     obs, _ = env.reset(seed=0)
     worst = np.inf
-    for k in range(400):
+    for _ in range(400):
         obs, _, _, _, info = env.step(safe.act(obs))  # no reset(): the first call restarts
         worst = min(worst, info["h"])
     assert worst >= 0.0

@@ -1,0 +1,219 @@
+"""Training runs lose nothing: signals, resume logs, corrupt files, config checks, file modes."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from stable_baselines3.common.callbacks import BaseCallback
+
+from agents.config import load_config
+from agents.errors import AgentsWarning, CheckpointNotFoundError, ConfigError, TrainingInterrupted
+from agents.training import resume_config, train
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = {
+    "env": "acc",
+    "algo": "ppo",
+    "shield": "esor",
+    "n_envs": 1,
+    "action_repeat": 10,
+    "eval_episodes": 0,
+    "checkpoint_freq": 100,
+    "keep_checkpoints": 3,
+    "tensorboard": False,
+    "policy_kwargs": {"net_arch": [16]},
+    "algo_kwargs": {"n_steps": 100, "batch_size": 50, "n_epochs": 1},
+}
+
+
+def tiny(tmp_path: Path, **extra: object):
+    return load_config(overrides={**TINY, "out": str(tmp_path / "run"), **extra})
+
+
+class _Signal(BaseCallback):
+    """Delivers a signal to this process at a given step (as a user's Ctrl-C would)."""
+
+    def __init__(self, at: int, sig: int = signal.SIGINT) -> None:
+        super().__init__()
+        self.at, self.sig = at, sig
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at:
+            signal.raise_signal(self.sig)
+        return True
+
+
+def _episodes(run: Path) -> list[dict[str, str]]:
+    with open(run / "episodes.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+# -- 6. SIGINT / SIGTERM -----------------------------------------------------------------------
+def test_sigint_saves_a_checkpoint_and_the_run_resumes(tmp_path: Path) -> None:
+    cfg = tiny(tmp_path, total_timesteps=600)
+    with pytest.raises(TrainingInterrupted, match=r"resume with: python scripts/train.py"):
+        train(cfg, extra_callback=lambda: _Signal(250))
+    run = tmp_path / "run"
+    steps = sorted(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("model_*.zip"))
+    assert steps[-1] >= 250  # the decisions up to the signal are in the newest checkpoint
+    assert [int(float(r["timesteps"])) for r in _episodes(run)] == [200]
+    result = train(resume_config(run), resume=True)
+    # PPO trains whole rollouts of 100: from 250 it reaches 650 (the partial rollout at the
+    # signal was collected but not trained; its episode rows and counters are kept).
+    assert result.num_timesteps == 650
+    rows = _episodes(run)
+    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
+def test_sigterm_ends_the_script_with_a_one_line_message(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        str(REPO / "scripts" / "train.py"),
+        "--env", "acc", "--algo", "ppo", "--shield", "none", "--out", str(run),
+        "--no-progress", "--set", "total_timesteps=200000", "eval_episodes=0",
+        "tensorboard=false", "checkpoint_freq=100000", "action_repeat=10",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        path = run / "episodes.csv"
+        if path.exists() and path.read_text().count("\n") >= 2:  # header and one episode
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert lines[-1].startswith("SIGTERM: training stopped at ")
+    assert f"--resume {run}" in lines[-1] and "Traceback" not in err
+    assert list((run / "checkpoints").glob("model_*.zip"))
+
+
+# -- 7. resumed logs continue without repeating steps -----------------------------------------
+def test_resume_trims_progress_csv_and_purges_tensorboard(tmp_path: Path) -> None:
+    cfg = tiny(tmp_path, total_timesteps=500, tensorboard=True)
+    train(cfg)
+    run = tmp_path / "run"
+    (run / "checkpoints" / "model_500.zip").unlink()  # as if the run died after logging 500
+    train(resume_config(run, ["total_timesteps=700"]), resume=True)
+    steps = []
+    for seg in sorted((run / "logs").glob("segment_*/progress.csv")):
+        with open(seg, newline="") as fh:
+            steps += [int(float(r["time/total_timesteps"])) for r in csv.DictReader(fh)]
+    assert steps == sorted(steps) and len(steps) == len(set(steps)) and steps[-1] == 700
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "logs" / "tensorboard"))
+    acc.Reload()
+    tag = "time/fps" if "time/fps" in acc.Tags()["scalars"] else acc.Tags()["scalars"][0]
+    tb_steps = [e.step for e in acc.Scalars(tag)]
+    assert tb_steps == sorted(tb_steps) and len(tb_steps) == len(set(tb_steps))
+
+
+# -- 8. corrupt files ----------------------------------------------------------------------------
+def test_corrupt_newest_checkpoint_falls_back_and_says_so(tmp_path: Path) -> None:
+    train(tiny(tmp_path, total_timesteps=300))
+    run = tmp_path / "run"
+    (run / "checkpoints" / "model_300.zip").write_bytes(b"")  # empty, as a full disk leaves it
+    with pytest.warns(AgentsWarning, match=r"skipped model_300.zip \(empty\); resuming from "):
+        result = train(resume_config(run, ["total_timesteps=400"]), resume=True)
+    assert result.num_timesteps == 400
+    (run / "checkpoints" / "model_400.zip").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.warns(AgentsWarning, match="not a valid zip"):
+        train(resume_config(run, ["total_timesteps=500"]), resume=True)
+
+
+def test_torn_last_csv_row_is_repaired_and_a_missing_log_refused(tmp_path: Path) -> None:
+    cfg = tiny(tmp_path, total_timesteps=400)
+    with pytest.raises(TrainingInterrupted):
+        train(cfg, extra_callback=lambda: _Signal(350))
+    run = tmp_path / "run"
+    with open(run / "episodes.csv", "a") as fh:
+        fh.write("3,380,-12.5,20")  # an interrupted write: a torn row, no newline
+    with pytest.warns(AgentsWarning, match="dropped 1 incomplete row"):
+        train(resume_config(run, ["total_timesteps=500"]), resume=True)
+    rows = _episodes(run)
+    assert all(None not in r.values() for r in rows) and rows[-1]["episode"] == str(len(rows))
+    (run / "episodes.csv").unlink()
+    with pytest.raises(ConfigError, match=r"episodes\.csv.*missing"):
+        train(resume_config(run, ["total_timesteps=600"]), resume=True)
+
+
+# -- 9. resume changes nothing that is trained ---------------------------------------------------
+def test_resume_refuses_overrides_that_change_what_is_trained(tmp_path: Path) -> None:
+    cfg = tiny(tmp_path, total_timesteps=200)
+    train(cfg)
+    run = tmp_path / "run"
+    for bad in (["shield=none"], ["algo=sac"], ["seed=3"], ["env=segway"], ["action_repeat=5"]):
+        with pytest.raises(ConfigError, match="cannot change what it trains"):
+            resume_config(run, bad)
+    ok = resume_config(run, ["total_timesteps=400", "eval_episodes=2", "tensorboard=true"])
+    assert ok.total_timesteps == 400 and ok.shield == "esor"
+
+
+# -- 10. the whole config is checked before training ---------------------------------------------
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        ({"eval_episodes": 1, "eval_env_kwargs": {"bogus": 1}}, "eval_env_kwargs"),
+        ({"eval_shields": "esor"}, "eval_shields must be a list"),
+        ({"policy_kwargs": {"net_arch": "big"}}, "cannot build ppo"),
+        ({"policy_kwargs": {"net_arhc": [16]}}, "cannot build ppo"),
+        ({"env_kwargs": {"noise_std": "abc"}}, "bad env_kwargs"),
+        ({"env_kwargs": {"dt": 0}}, "bad env_kwargs"),
+    ],
+)
+def test_bad_configs_fail_before_training(tmp_path: Path, extra: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        train(tiny(tmp_path, **extra))
+    assert not (tmp_path / "run" / "episodes.csv").exists()
+
+
+def test_train_script_reports_bad_input_in_one_line(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text("env: [unclosed\n")
+    (run / "checkpoints").mkdir()
+    for args in (
+        ["--resume", str(run)],
+        ["--env", "acc", "--out", str(tmp_path / "x"), "--set", "eval_env_kwargs.bogus=1"],
+        ["--env", "acc", "--out", str(tmp_path / "y"), "--set", "policy_kwargs.net_arch=big"],
+    ):
+        proc = subprocess.run(
+            [sys.executable, str(REPO / "scripts" / "train.py"), "--no-progress", *args],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=120,
+        )
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), (
+            args,
+            proc.stderr,
+        )
+
+
+# -- 11. results files get the user's mode ------------------------------------------------------
+def test_results_files_have_the_users_mode(tmp_path: Path) -> None:
+    old = os.umask(0o022)
+    try:
+        train(tiny(tmp_path, total_timesteps=200))
+    finally:
+        os.umask(old)
+    run = tmp_path / "run"
+    for name in ("result.json", "config.yaml", "timing.json"):
+        assert (run / name).stat().st_mode & 0o777 == 0o644, name
+    with pytest.raises(CheckpointNotFoundError):
+        resume_config(tmp_path / "nowhere")
