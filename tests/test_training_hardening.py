@@ -217,3 +217,40 @@ def test_results_files_have_the_users_mode(tmp_path: Path) -> None:
         assert (run / name).stat().st_mode & 0o777 == 0o644, name
     with pytest.raises(CheckpointNotFoundError):
         resume_config(tmp_path / "nowhere")
+
+
+# -- 12. the rl-zoo3 files build what they name --------------------------------------------------
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_zoo_hyperparameter_files_build_their_wrappers_and_safety_callback(
+    algo: str, tmp_path: Path
+) -> None:
+    """What rl-zoo3 does with the files: import each wrapper and callback by name and build it
+    with its keyword arguments (the Segway's shield states certify=warn)."""
+    import importlib
+    import warnings
+
+    import gymnasium as gym
+    import yaml
+
+    from agents.callbacks import SafetyCallback
+
+    def load(name: str):
+        module, _, cls = name.rpartition(".")
+        return getattr(importlib.import_module(module), cls)
+
+    conf = yaml.safe_load((REPO / "agents" / "configs" / "zoo" / f"{algo}.yml").read_text())
+    assert set(conf) == {"esor_gym/ACC-v0", "esor_gym/Segway-v0"}
+    for env_id, hp in conf.items():
+        env = gym.make(env_id)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for entry in hp["env_wrapper"]:
+                ((name, kwargs),) = entry.items()
+                env = load(name)(env, **(kwargs or {}))
+        env.reset(seed=0)
+        *_, info = env.step(env.action_space.sample())
+        assert {"cost", "period_interventions", "periods"} <= set(info)
+        ((cb_name, cb_kwargs),) = hp["callback"][0].items()
+        cb = load(cb_name)(**cb_kwargs)
+        assert isinstance(cb, SafetyCallback)
+        assert "ppo" in cb_kwargs["log_dir"] or "sac" in cb_kwargs["log_dir"]

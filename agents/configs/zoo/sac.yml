@@ -15,11 +15,17 @@ esor_gym/ACC-v0:
   learning_starts: 1000
   batch_size: 256
   gamma: 0.98
+  # Safety figures in rl-zoo3's logs: cost, violations and interventions per episode (TensorBoard
+  # "safety/*" and logs/zoo/safety-acc-sac/episodes.csv).
+  callback:
+    - agents.callbacks.SafetyCallback:
+        log_dir: logs/zoo/safety-acc-sac
 
 esor_gym/Segway-v0:
   env_wrapper:
     - shields.SafetyShield:
         method: esor
+        certify: warn  # the Segway shield is not certified (see README, Certified safety)
     - agents.envs.EstimateObservation:
         features: estimates
     - agents.envs.ActionRepeat:
@@ -32,3 +38,8 @@ esor_gym/Segway-v0:
   learning_starts: 1000
   batch_size: 256
   gamma: 0.98
+  # Safety figures in rl-zoo3's logs: cost, violations and interventions per episode (TensorBoard
+  # "safety/*" and logs/zoo/safety-segway-sac/episodes.csv).
+  callback:
+    - agents.callbacks.SafetyCallback:
+        log_dir: logs/zoo/safety-segway-sac
