@@ -1,14 +1,17 @@
-"""Every Python block of the README runs, in order, as a new user would paste it."""
+"""The README's Python blocks and the examples run as written, each on its own."""
 
 from __future__ import annotations
 
 import re
+import runpy
+import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 
 
 def _blocks() -> list[str]:
@@ -21,14 +24,21 @@ def test_readme_has_python_blocks_and_names_the_slow_marker() -> None:
     assert "pytest -m slow" in text  # and the marker exists on real tests (pyproject, tests)
     tests = Path(__file__).resolve().parent
     assert any("@pytest.mark.slow" in p.read_text() for p in tests.glob("test_*.py"))
+    for example in EXAMPLES:  # the README points at every example
+        assert example.name in text, example.name
 
 
-@pytest.mark.filterwarnings("ignore::shields.certificate.UncertifiedWarning")
-def test_readme_python_blocks_run() -> None:
-    # What the README leaves to the reader: a policy and a measurement log.
-    namespace: dict = {
-        "my_policy": lambda obs: np.zeros(1, dtype=np.float32),
-        "measurements_and_inputs": [(20.0 + 0.01 * k, 100.0) for k in range(20)],
-    }
-    for block in _blocks():
-        exec(compile(block, str(README), "exec"), namespace)
+@pytest.mark.parametrize("k", range(len(_blocks())))
+def test_readme_python_block_runs_on_its_own(k: int) -> None:
+    block = _blocks()[k]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # e.g. the Segway quickstart's uncertified shield
+        exec(compile(block, f"{README}:block{k}", "exec"), {"__name__": "__readme__"})
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=[p.name for p in EXAMPLES])
+def test_example_runs(path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        runpy.run_path(str(path), run_name="__main__")
+    assert capsys.readouterr().out.strip()  # every example reports what it did
