@@ -3,7 +3,6 @@
 Run: python examples/observer_bounds.py
 """
 
-import numpy as np
 
 from shields import DiscreteESO, disturbance_error_bound, eso_error_schedule, eso_gains
 
