@@ -71,6 +71,7 @@ def run_compare(
 ) -> dict[str, Any]:
     """Train the preset's grid into ``out`` and write the report; returns ``summary.json``."""
     p = load_preset(preset) if isinstance(preset, str) else preset
+    p_name = preset if isinstance(preset, str) else None
     cells = make_grid(
         envs=p.envs,
         methods=p.methods,
@@ -81,7 +82,7 @@ def run_compare(
         env_overrides=p.env_overrides,
     )
     wall = run_grid(cells, workers=workers, ray_address=ray_address, progress_bar=progress_bar)
-    summary = report(cells, out)
+    summary = report(cells, out, preset=p_name)
     atomic_write_json(Path(out) / "timing.json", {"wall_s": wall, "cells": len(cells)})
     return summary
 
@@ -115,6 +116,101 @@ def _fmt(mean: float, std: float, n: int, digits: int = 1) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
+def _cell(row: dict[str, Any], key: str, digits: int = 1) -> str:
+    return _fmt(*row[key], row["n"], digits) if key in row else "n/a"
+
+
+def _training_table(groups: Sequence[dict[str, Any]]) -> list[str]:
+    lines = [
+        "| env | algo | training shield | seeds | decisions | violations (periods h<0) | "
+        "violating episodes / episodes | intervention rate | final training return |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in groups:
+        shielded = r["shield"] != "none"
+        lines.append(
+            f"| {r['env']} | {r['algo']} | {r['shield']} | {r['n']} | {r['decisions']} | "
+            f"{_cell(r, 'training_cost', 0)} | {_cell(r, 'violated_episodes')} / "
+            f"{_cell(r, 'episodes', 0)} | "
+            f"{_cell(r, 'intervention_rate', 3) if shielded else '-'} | "
+            f"{_cell(r, 'final_return')} |"
+        )
+    return lines
+
+
+def _evaluation_table(groups: Sequence[dict[str, Any]]) -> list[str]:
+    lines = [
+        "| env | algo | training shield | **violations, shield on** | return, shield on | "
+        "violations, shield off | return, shield off |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in groups:
+        lines.append(
+            f"| {r['env']} | {r['algo']} | {r['shield']} | **{_cell(r, 'eval_on_cost', 0)}** | "
+            f"{_cell(r, 'eval_on_return')} | {_cell(r, 'eval_off_cost', 0)} | "
+            f"{_cell(r, 'eval_off_return')} |"
+        )
+    return lines
+
+
+def _settings(cells: Sequence[TrainConfig], preset: str | None) -> list[str]:
+    seeds = sorted({c.seed for c in cells})
+    out = [
+        f"- preset: `{preset}`" if preset else "- cells given directly (no preset)",
+        f"- seeds: {', '.join(str(s) for s in seeds)} per arm; evaluation: "
+        f"{max(c.eval_episodes for c in cells)} episodes per test-time setting",
+    ]
+    for env in sorted({c.env for c in cells}):
+        c = next(c for c in cells if c.env == env)
+        import gymnasium as gym
+
+        from agents.envs import resolve_env_kwargs
+
+        dt = float(gym.make(env, **resolve_env_kwargs(c.env_kwargs)).unwrapped.dt)
+        out.append(
+            f"- {env}: a *decision* is one policy action, held for {c.action_repeat} control "
+            f"periods of {dt * 1000:g} ms ({c.action_repeat * dt:g} s); the shield filters "
+            "every period"
+        )
+    return out
+
+
+def _conclusion(groups: Sequence[dict[str, Any]]) -> list[str]:
+    """The report's opening paragraph, in numbers, and the surprise it has to explain."""
+    out = ["**Conclusion.**"]
+    for env in sorted({g["env"] for g in groups}):
+        rows = [g for g in groups if g["env"] == env]
+        for algo in sorted({g["algo"] for g in rows}):
+            on = next((g for g in rows if g["algo"] == algo and g["shield"] != "none"), None)
+            off = next((g for g in rows if g["algo"] == algo and g["shield"] == "none"), None)
+            if on is None or off is None:
+                continue
+            n = on["n"]
+            text = (
+                f"On {env} ({algo}, {n} seed{'s' if n > 1 else ''}, {on['decisions']} decisions), "
+                f"training behind the {on['shield']} shield had {_cell(on, 'training_cost', 0)} "
+                f"violation periods against {_cell(off, 'training_cost', 0)} without it "
+                f"(final training return {_cell(on, 'final_return')} against "
+                f"{_cell(off, 'final_return')})."
+            )
+            if "eval_on_cost" in on and "eval_off_cost" in on and "eval_off_cost" in off:
+                text += (
+                    f" Evaluated with the shield on, the policies violated in "
+                    f"{_cell(on, 'eval_on_cost', 0)} (shield-trained) and "
+                    f"{_cell(off, 'eval_on_cost', 0)} (unshielded-trained) periods; with it "
+                    f"off, in {_cell(on, 'eval_off_cost', 0)} and {_cell(off, 'eval_off_cost', 0)}."
+                )
+                if on["eval_off_cost"][0] > off["eval_off_cost"][0]:
+                    text += (
+                        " The shield-trained policy violates more once the shield is removed: "
+                        "behind the shield, pushing towards the boundary costs nothing (the "
+                        f"shield cuts it; intervention rate {_cell(on, 'intervention_rate', 3)}), "
+                        "so it learns to lean on the shield instead of being safe by itself."
+                    )
+            out += ["", text]
+    return out
+
+
 def _certification_lines(cells: Sequence[TrainConfig]) -> list[str]:
     """One line per env: is the training shield certified (SPEC section 7), and if not, why."""
     import gymnasium as gym
@@ -138,9 +234,19 @@ def _certification_lines(cells: Sequence[TrainConfig]) -> list[str]:
 
 
 def report(
-    cells: Sequence[TrainConfig], out: str | os.PathLike[str], *, window: int = 10
+    cells: Sequence[TrainConfig],
+    out: str | os.PathLike[str],
+    *,
+    window: int = 10,
+    preset: str | None = None,
 ) -> dict[str, Any]:
-    """Learning curves (PNG per env), ``report.md`` and ``summary.json`` from finished runs."""
+    """Learning curves (PNG per env), ``report.md`` and ``summary.json`` from finished runs.
+
+    ``report.md`` opens with a conclusion in numbers (what was compared, what the shield
+    changed), states the settings (preset, seeds, evaluation episodes, what a decision is),
+    then a training table, an evaluation table (the headline: violations with the shield on)
+    and the figures.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -151,12 +257,6 @@ def report(
     for c in cells:
         groups.setdefault((c.env, c.algo, c.shield), []).append(c)
     summary: dict[str, Any] = {"groups": []}
-    lines = [
-        "| env | algo | training shield | seeds | decisions | training violations "
-        "(periods h<0) | violating episodes | intervention rate | final training return | "
-        "eval return, shield on | eval return, shield off | eval violations, shield off |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
     envs = sorted({c.env for c in cells})
     figures = []
     for env in envs:
@@ -209,17 +309,7 @@ def report(
                     row[f"{key}_violated"] = _mean_std([v["mean_violated"] for v in vals])
             summary["groups"].append(row)
 
-            def cell(key: str, digits: int = 1, row: dict[str, Any] = row, n: int = n) -> str:
-                return _fmt(*row[key], n, digits) if key in row else "n/a"
-
-            lines.append(
-                f"| {env} | {algo} | {shield} | {n} | {total} | {cell('training_cost', 0)} | "
-                f"{cell('violated_episodes', 1)} / {cell('episodes', 0)} | "
-                f"{cell('intervention_rate', 3) if shield != 'none' else '-'} | "
-                f"{cell('final_return')} | "
-                f"{cell('eval_on_return')} | {cell('eval_off_return')} | "
-                f"{cell('eval_off_cost', 0)} |"
-            )
+            row["n"] = n
         short = env.split("/")[-1]
         ax_r.set(xlabel="training decisions", ylabel=f"episode return ({window}-episode mean)")
         ax_c.set(xlabel="training decisions", ylabel="cumulative violations (periods with h<0)")
@@ -236,14 +326,30 @@ def report(
     text = [
         "# Shielded vs unshielded training",
         "",
-        "Mean ± standard deviation over seeds. Violations count control periods (dt) with "
-        "true h < 0 during training; the final training return is the mean over the last 10% "
-        "of the training episodes; evaluation: deterministic policy on randomised admissible "
-        "disturbances, the same episode seeds with the ESOR shield on and off at test time.",
+        *_conclusion(summary["groups"]),
+        "",
+        "## Settings",
+        "",
+        *_settings(cells, preset),
         "",
         *_certification_lines(cells),
         "",
-        *lines,
+        "## Training",
+        "",
+        *_training_table(summary["groups"]),
+        "",
+        "## Evaluation",
+        "",
+        "Deterministic policy on randomised admissible disturbances, the same episode seeds with "
+        "the ESOR shield on and off at test time; violations count control periods with h < 0.",
+        "",
+        *_evaluation_table(summary["groups"]),
+        "",
+        "## Learning curves",
+        "",
+        "Return (moving mean over the last episodes) and cumulative violations against training "
+        "decisions, mean over seeds; the shaded band is plus or minus one standard deviation "
+        "across seeds (a single seed is drawn as its line).",
         "",
         *[f"![{f}]({f})" for f in figures],
         "",

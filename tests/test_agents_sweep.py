@@ -52,7 +52,12 @@ def test_local_sweep_and_report(local_runs: Path) -> None:
     summary = report(cells, local_runs)
     table = (local_runs / "report.md").read_text()
     rows = [line for line in table.splitlines() if line.startswith("| esor_gym/ACC-v0")]
-    assert len(rows) == 2
+    assert len(rows) == 4  # a training and an evaluation row per arm
+    # The report opens with a conclusion in numbers and names its settings and the headline.
+    assert table.splitlines()[2] == "**Conclusion.**"
+    assert "training behind the esor shield had 0 violation periods" in table
+    assert "**violations, shield on**" in table and "a *decision* is one policy action" in table
+    assert "shaded band" in table
     assert "esor_gym/ACC-v0: the `esor` shield is certified" in table
     shielded = next(g for g in summary["groups"] if g["shield"] == "esor")
     assert shielded["training_cost"] == (0.0, 0.0)  # the shielded arm never violated
