@@ -31,6 +31,7 @@ __all__ = [
     "latest_checkpoint",
     "trim_episode_log",
     "trim_progress_logs",
+    "write_progress",
 ]
 
 #: Columns of ``episodes.csv``, one row per finished training episode.
@@ -101,6 +102,20 @@ class SafetyCallback(BaseCallback):
                 step_path, STEP_FIELDS, write_header=not step_path.exists()
             )
         self._acc = [_zero() for _ in range(self.training_env.num_envs)]
+        self._write_progress()
+
+    def _write_progress(self) -> None:
+        """``progress.json``: phase, decisions so far, episodes, cumulative cost, recent return."""
+        rets = self.recent_returns
+        recent = sum(rets) / len(rets) if rets else None
+        write_progress(
+            self.log_dir,
+            "training",
+            self.num_timesteps,
+            episodes=self.episodes,
+            cum_cost=self.cum_cost,
+            recent_return=recent,
+        )
 
     def _on_step(self) -> bool:
         infos: list[dict[str, Any]] = self.locals["infos"]
@@ -132,6 +147,8 @@ class SafetyCallback(BaseCallback):
             if dones[i]:
                 self._end_episode(i, info)
         self.logger.record_mean("safety/step_cost", sum(step_costs) / len(step_costs))
+        if self.n_calls % 256 == 0:  # the displays move between episodes too
+            self._write_progress()
         return True
 
     def _on_training_end(self) -> None:
@@ -177,15 +194,7 @@ class SafetyCallback(BaseCallback):
         lg.record("safety/cum_cost", self.cum_cost)
         lg.record("safety/cum_violated_episodes", self.cum_violated)
         self.recent_returns = [*self.recent_returns[-19:], float(ep.get("r", math.nan))]
-        atomic_write_json(
-            self.log_dir / "progress.json",
-            {
-                "timesteps": self.num_timesteps,
-                "episodes": self.episodes,
-                "cum_cost": self.cum_cost,
-                "recent_return": sum(self.recent_returns) / len(self.recent_returns),
-            },
-        )
+        self._write_progress()
         self._acc[i] = _zero()
 
     def close(self) -> None:
@@ -193,6 +202,21 @@ class SafetyCallback(BaseCallback):
         for fh in (self._ep_file, self._step_file):
             if fh is not None and not fh.closed:
                 fh.close()
+
+
+#: Phases a run reports in ``progress.json`` (in this order).
+PHASES: tuple[str, ...] = ("building", "training", "evaluating", "done")
+
+
+def write_progress(
+    run_dir: str | os.PathLike[str], phase: str, timesteps: int, **extra: Any
+) -> None:
+    """Rewrite ``run_dir/progress.json`` atomically: the run's phase and decisions so far."""
+    if phase not in PHASES:
+        raise ValueError(f"unknown phase {phase!r}; valid: {', '.join(PHASES)}")
+    atomic_write_json(
+        Path(run_dir) / "progress.json", {"phase": phase, "timesteps": int(timesteps), **extra}
+    )
 
 
 def _zero() -> dict[str, float]:
@@ -428,11 +452,17 @@ class TqdmCallback(BaseCallback):
     def _on_training_start(self) -> None:
         from tqdm.auto import tqdm
 
-        self._bar = tqdm(total=self.total, initial=self.num_timesteps, desc=self.desc, unit="step")
+        self._bar = tqdm(
+            total=self.total,
+            initial=min(self.num_timesteps, self.total),
+            desc=self.desc,
+            unit="step",
+        )
 
     def _on_step(self) -> bool:
         assert self._bar is not None
-        self._bar.update(self.num_timesteps - self._bar.n)
+        # PPO finishes its last rollout past the budget: the bar stops at its total.
+        self._bar.update(min(self.num_timesteps, self.total) - self._bar.n)
         s = self.safety
         if s is not None and s.recent_returns and self.n_calls % 200 == 0:
             mean = sum(s.recent_returns) / len(s.recent_returns)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from agents._io import atomic_write_text
+from agents.callbacks import PHASES
 from agents.config import TrainConfig, load_config
 from agents.envs import ENV_ALIASES, resolve_env_id
 from agents.errors import ConfigError
@@ -150,19 +151,26 @@ def run_ray(
             on_poll()
 
 
-def read_progress(cells: Iterable[TrainConfig]) -> int:
-    """Decisions trained so far over ``cells`` (from ``progress.json`` or ``result.json``)."""
+def read_progress(cells: Iterable[TrainConfig]) -> tuple[int, dict[str, int]]:
+    """Decisions trained so far over ``cells`` and how many cells are in each phase.
+
+    Each cell counts at most its own budget (PPO finishes its last rollout past it), so the
+    sum never exceeds the grid's total; a cell without ``progress.json`` yet is still starting.
+    """
     total = 0
+    phases = dict.fromkeys(PHASES, 0)
     for c in cells:
         out = Path(c.out)
-        if (out / "result.json").exists():
-            total += c.total_timesteps
-            continue
         try:
-            total += int(json.loads((out / "progress.json").read_text())["timesteps"])
+            data = json.loads((out / "progress.json").read_text())
+            steps, phase = int(data["timesteps"]), str(data.get("phase", "training"))
         except (OSError, ValueError, KeyError):
-            pass
-    return total
+            steps, phase = 0, "building"
+        if (out / "result.json").exists():
+            steps, phase = c.total_timesteps, "done"
+        total += min(steps, c.total_timesteps)
+        phases[phase if phase in phases else "training"] += 1
+    return total, phases
 
 
 def run_grid(
@@ -185,7 +193,9 @@ def run_grid(
 
     def poll() -> None:
         if bar is not None:
-            bar.update(read_progress(cells) - bar.n)
+            done, phases = read_progress(cells)
+            bar.update(done - bar.n)
+            bar.set_postfix_str(", ".join(f"{k} {v}" for k, v in phases.items() if v))
 
     t0 = time.perf_counter()
     try:

@@ -37,6 +37,7 @@ from agents.callbacks import (
     latest_checkpoint,
     trim_episode_log,
     trim_progress_logs,
+    write_progress,
 )
 from agents.config import RESUMABLE_KEYS, TrainConfig, algo_class, as_overrides, deep_merge
 from agents.envs import make_env
@@ -191,6 +192,8 @@ def train(
             )
         shutil.rmtree(run_dir)
 
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_progress(run_dir, "building", 0 if start is None else start[1])
     import torch
     from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.noise import NormalActionNoise
@@ -283,6 +286,7 @@ def train(
         "training": training_summary(run_dir),
     }
     if config.eval_episodes > 0:
+        write_progress(run_dir, "evaluating", int(model.num_timesteps))
         t1 = time.perf_counter()
         report = evaluate_settings(
             model,
@@ -299,6 +303,7 @@ def train(
         eval_time = 0.0
     atomic_write_json(run_dir / "result.json", summary)
     atomic_write_json(run_dir / "timing.json", {"train_s": train_time, "eval_s": eval_time})
+    write_progress(run_dir, "done", int(model.num_timesteps))
     return TrainResult(run_dir, model, int(model.num_timesteps), summary)
 
 

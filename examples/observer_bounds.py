@@ -3,7 +3,6 @@
 Run: python examples/observer_bounds.py
 """
 
-
 from shields import DiscreteESO, disturbance_error_bound, eso_error_schedule, eso_gains
 
 T, w, l_f = 0.01, 20.0, 0.5  # period [s], bandwidth [rad/s], |df/dt| bound

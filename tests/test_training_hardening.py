@@ -254,3 +254,35 @@ def test_zoo_hyperparameter_files_build_their_wrappers_and_safety_callback(
         cb = load(cb_name)(**cb_kwargs)
         assert isinstance(cb, SafetyCallback)
         assert "ppo" in cb_kwargs["log_dir"] or "sac" in cb_kwargs["log_dir"]
+
+
+# -- 15. progress: an accurate total and the phase ----------------------------------------------
+def test_progress_reports_phases_and_never_passes_the_budget(tmp_path: Path) -> None:
+    import json
+
+    from agents.callbacks import write_progress
+    from agents.sweep import read_progress
+
+    cells = [tiny(tmp_path / f"c{k}", total_timesteps=200) for k in range(4)]
+    for c in cells:
+        Path(c.out).mkdir(parents=True)
+    write_progress(cells[0].out, "training", 250)  # PPO's last rollout went past its budget
+    write_progress(cells[1].out, "evaluating", 200)
+    write_progress(cells[2].out, "training", 120)
+    done, phases = read_progress(cells)  # cells[3] has not written anything yet
+    assert done == 200 + 200 + 120 and phases == {
+        "building": 1, "training": 2, "evaluating": 1, "done": 0,
+    }  # fmt: skip
+
+    seen = []
+
+    class Probe(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.n_calls in (1, 300):
+                path = tmp_path / "run" / "progress.json"
+                seen.append(json.loads(path.read_text())["phase"])
+            return True
+
+    train(tiny(tmp_path, total_timesteps=400, eval_episodes=1), extra_callback=Probe)
+    final = json.loads((tmp_path / "run" / "progress.json").read_text())
+    assert seen == ["training", "training"] and final == {"phase": "done", "timesteps": 400}
