@@ -25,6 +25,7 @@ __all__ = [
     "evaluate",
     "evaluate_run",
     "evaluate_settings",
+    "evaluation_configs",
     "summarise",
 ]
 
@@ -171,19 +172,9 @@ def evaluate_settings(
     disturbances), on top of the training env kwargs. Returns ``{shield: summary}`` plus the
     per-episode rows under ``"episodes"``.
     """
-    extra = EVAL_ENV_KWARGS[env_config.env] if env_kwargs is None else dict(env_kwargs)
-    kwargs = {**dict(env_config.env_kwargs), **extra}
     rows: list[EpisodeResult] = []
     summary: dict[str, Any] = {}
-    for s in shields:
-        cfg = EnvConfig(
-            env=env_config.env,
-            shield=s,
-            shield_kwargs=env_config.shield_kwargs if s == env_config.shield else {},
-            action_repeat=env_config.action_repeat,
-            features=env_config.features,
-            env_kwargs=kwargs,
-        )
+    for s, cfg in evaluation_configs(env_config, shields, env_kwargs):
         res = evaluate(model, cfg, episodes=episodes, seed=seed)
         rows.extend(res)
         summary[s] = summarise(res)
@@ -194,6 +185,32 @@ def evaluate_settings(
         fields = list(EpisodeResult.__dataclass_fields__)
         atomic_write_csv(out / "eval.csv", (asdict(r) for r in rows), fields)
     return report
+
+
+def evaluation_configs(
+    env_config: EnvConfig,
+    shields: Iterable[str],
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> list[tuple[str, EnvConfig]]:
+    """The env config of each test-time shield setting: the training env with the evaluation's
+    env kwargs (default :data:`EVAL_ENV_KWARGS`), the training shield's kwargs for the same
+    method and none for the others."""
+    extra = EVAL_ENV_KWARGS[env_config.env] if env_kwargs is None else dict(env_kwargs)
+    kwargs = {**dict(env_config.env_kwargs), **extra}
+    return [
+        (
+            s,
+            EnvConfig(
+                env=env_config.env,
+                shield=s,
+                shield_kwargs=env_config.shield_kwargs if s == env_config.shield else {},
+                action_repeat=env_config.action_repeat,
+                features=env_config.features,
+                env_kwargs=kwargs,
+            ),
+        )
+        for s in shields
+    ]
 
 
 def evaluate_run(

@@ -109,33 +109,20 @@ def resume_config(
 
 
 def validate(config: TrainConfig) -> None:
-    """Build everything a run needs once, before training: the training env, every evaluation
-    env, and the model (policy and hyperparameters). Any bad setting raises
+    """Build the training env and every evaluation env once, before training (``train`` then
+    builds the model before it writes anything). Any bad setting raises
     :class:`~agents.errors.ConfigError` with one line, so no training time is wasted on a run
     whose evaluation would fail."""
     env_cfg = config.env_config()
     make_env(env_cfg, monitor=False).close()
     if config.eval_episodes > 0:
-        from agents.evaluation import EVAL_ENV_KWARGS
+        from agents.evaluation import evaluation_configs
 
-        extra = (
-            EVAL_ENV_KWARGS[env_cfg.env]
-            if config.eval_env_kwargs is None
-            else dict(config.eval_env_kwargs)
-        )
-        kwargs = {**dict(env_cfg.env_kwargs), **extra}
-        for s in config.eval_shields:
-            try:
-                cfg = env_cfg.__class__(
-                    env=env_cfg.env,
-                    shield=s,
-                    shield_kwargs=env_cfg.shield_kwargs if s == env_cfg.shield else {},
-                    action_repeat=env_cfg.action_repeat,
-                    features=env_cfg.features,
-                    env_kwargs=kwargs,
-                )
-            except ConfigError as exc:
-                raise ConfigError(f"evaluation: {exc}") from None
+        try:
+            configs = evaluation_configs(env_cfg, config.eval_shields, config.eval_env_kwargs)
+        except ConfigError as exc:
+            raise ConfigError(f"evaluation: {exc}") from None
+        for _, cfg in configs:
             try:
                 make_env(cfg, monitor=False).close()
             except ConfigError as exc:
