@@ -49,6 +49,7 @@ EPISODE_FIELDS: tuple[str, ...] = (
     "intervention_rate",
     "cum_cost",
     "cum_violated_episodes",
+    "penalty",
 )
 #: Columns of ``steps.csv`` (``step_log=True``), one row per decision and env.
 STEP_FIELDS: tuple[str, ...] = ("timesteps", "env", "cost", "h_min", "interventions", "infeasible")
@@ -128,6 +129,7 @@ class SafetyCallback(BaseCallback):
             infeas = float(info.get("period_infeasible", 0))
             h_min = float(info.get("h_min", info.get("h", math.inf)))
             acc["cost"] += cost
+            acc["penalty"] += float(info.get("intervention_penalty", 0.0))
             acc["interventions"] += ints
             acc["infeasible"] += infeas
             acc["periods"] += float(info.get("periods", 1))
@@ -177,6 +179,7 @@ class SafetyCallback(BaseCallback):
             "intervention_rate": repr(rate),
             "cum_cost": repr(self.cum_cost),
             "cum_violated_episodes": self.cum_violated,
+            "penalty": repr(acc["penalty"]),
         }
         assert self._ep_writer is not None and self._ep_file is not None
         self._ep_writer.writerow(row)
@@ -220,7 +223,14 @@ def write_progress(
 
 
 def _zero() -> dict[str, float]:
-    return {"cost": 0.0, "interventions": 0.0, "infeasible": 0.0, "periods": 0.0, "h_min": math.inf}
+    return {
+        "cost": 0.0,
+        "penalty": 0.0,
+        "interventions": 0.0,
+        "infeasible": 0.0,
+        "periods": 0.0,
+        "h_min": math.inf,
+    }
 
 
 def _complete(row: dict[str, Any], fields: tuple[str, ...]) -> bool:

@@ -35,7 +35,7 @@ __all__ = [
 #: Folder of the packaged default configs.
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 #: Supported Stable-Baselines3 algorithms.
-ALGOS: tuple[str, ...] = ("ppo", "sac", "td3")
+ALGOS: tuple[str, ...] = ("ppo", "ppo_lagrangian", "sac", "td3")
 _OFF_POLICY = ("sac", "td3")
 #: What a resume may change: the budget, checkpoints, evaluation and logging, never what is
 #: trained (env, shield, algorithm, hyperparameters, seed).
@@ -62,7 +62,27 @@ def algo_class(algo: str) -> type:
         raise ConfigError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
     import stable_baselines3 as sb3
 
+    if algo == "ppo_lagrangian":
+        from agents.lagrangian import PPOLagrangian
+
+        return PPOLagrangian
     return {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
+
+
+def _init_parameters(cls: type) -> set[str]:
+    """Keyword arguments ``cls(...)`` accepts, following ``**kwargs`` up the class hierarchy."""
+    params: set[str] = set()
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        sig = inspect.signature(init)
+        params |= {
+            n for n, p in sig.parameters.items() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+        }
+        if not any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+            break
+    return params
 
 
 @dataclass(frozen=True)
@@ -70,9 +90,11 @@ class TrainConfig:
     """One training run. All fields are YAML-friendly; see ``agents/configs/*.yaml``.
 
     Attributes:
-        env, shield, shield_kwargs, action_repeat, features, env_kwargs: the env
+        env, shield, shield_kwargs, action_repeat, features, env_kwargs,
+            intervention_penalty: the env
             (:class:`agents.envs.EnvConfig`).
-        algo: ``ppo``, ``sac`` or ``td3``.
+        algo: ``ppo``, ``ppo_lagrangian`` (:class:`agents.lagrangian.PPOLagrangian`, the
+            constrained-RL baseline: ``algo_kwargs.cost_budget`` etc.), ``sac`` or ``td3``.
         seed: seeds SB3 (torch, numpy, the envs).
         total_timesteps: number of decisions (policy steps, each ``action_repeat`` periods).
         n_envs: parallel copies of the env in one process (``DummyVecEnv``).
@@ -99,6 +121,7 @@ class TrainConfig:
     action_repeat: int = 1
     features: str = "estimates"
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    intervention_penalty: float = 0.0
     seed: int = 0
     total_timesteps: int = 10_000
     n_envs: int = 1
@@ -133,7 +156,7 @@ class TrainConfig:
         object.__setattr__(self, "eval_shields", tuple(self.eval_shields))
         for s in self.eval_shields:
             EnvConfig(env=self.env, shield=s)
-        if self.action_noise_std is not None and self.algo == "ppo":
+        if self.action_noise_std is not None and not self.off_policy:
             raise ConfigError("action_noise_std is for the off-policy algorithms (sac, td3)")
         for name in ("policy_kwargs", "algo_kwargs"):
             if not isinstance(getattr(self, name), Mapping):
@@ -173,7 +196,7 @@ class TrainConfig:
     def _check_algo_kwargs(self) -> None:
         # Reject typos in hyperparameters now: SB3 would only fail once the model is built.
         cls = algo_class(self.algo)
-        params = set(inspect.signature(cls.__init__).parameters)
+        params = _init_parameters(cls)
         reserved = {"self", "policy", "env", "seed", "device", "policy_kwargs", "tensorboard_log"}
         reserved |= {"action_noise", "verbose"}
         bad = sorted(set(self.algo_kwargs) - (params - reserved))

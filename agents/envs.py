@@ -4,6 +4,7 @@ The stack built by :func:`make_env`, innermost first::
 
     gym.make(env_id, **env_kwargs)       # outputs-only plant env with TimeLimit (dt steps)
     SafetyShield(method, **shield_kwargs)  # only if shield != "none"; filters every dt step
+    InterventionPenalty(weight)          # only if intervention_penalty > 0 (shielded runs)
     EstimateObservation(features)        # appends the ESO's state and disturbance estimates
     ActionRepeat(action_repeat)          # one decision per action_repeat control periods
     Monitor                              # SB3's episode return and length (optional)
@@ -38,6 +39,7 @@ __all__ = [
     "ActionRepeat",
     "EnvConfig",
     "EstimateObservation",
+    "InterventionPenalty",
     "find_safety_shield",
     "make_env",
     "resolve_env_id",
@@ -138,6 +140,10 @@ class EnvConfig:
             ``action_repeat * dt`` [s].
         features: ``"outputs"`` or ``"estimates"`` (outputs plus ESO state and disturbance).
         env_kwargs: keyword arguments of the env (see :func:`resolve_env_kwargs`).
+        intervention_penalty: weight ``w`` of the reward term
+            ``-w ((u_safe - u_ref) / u_max)^2`` per control period (:class:`InterventionPenalty`),
+            so that a policy trained behind the shield learns to need it less; 0 (default) is
+            off, and it needs a shield.
     """
 
     env: str = "esor_gym/ACC-v0"
@@ -146,6 +152,7 @@ class EnvConfig:
     action_repeat: int = 1
     features: str = "estimates"
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    intervention_penalty: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "env", resolve_env_id(self.env))
@@ -166,6 +173,14 @@ class EnvConfig:
                 raise ConfigError(f"{name} must be a mapping, got {getattr(self, name)!r}")
         if self.shield == "none" and self.shield_kwargs:
             raise ConfigError("shield_kwargs given but shield is 'none'")
+        w = self.intervention_penalty
+        if isinstance(w, bool) or not isinstance(w, int | float) or not math.isfinite(w) or w < 0:
+            raise ConfigError(f"intervention_penalty must be a finite number >= 0, got {w!r}")
+        if w > 0 and self.shield == "none":
+            raise ConfigError(
+                "intervention_penalty penalises the shield's corrections, but shield is 'none'; "
+                "set a shield (e.g. shield=esor) or intervention_penalty=0"
+            )
 
 
 def make_env(
@@ -201,6 +216,8 @@ def make_env(
             ) from None
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"bad shield_kwargs: {exc}") from None
+        if config.intervention_penalty > 0:
+            env = InterventionPenalty(env, config.intervention_penalty)
     env = EstimateObservation(env, features=config.features)
     env = ActionRepeat(env, config.action_repeat)
     if monitor:
@@ -313,13 +330,41 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return np.clip(arr, self._low, self._high).astype(np.float32)
 
 
+class InterventionPenalty(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Subtract ``weight * (u_safe - u_ref)^2`` (normalised actions) from each period's reward.
+
+    Sits directly on a :class:`~shields.SafetyShield` and reads its ``info["shield"]``; the term
+    is reported as ``info["intervention_penalty"]``. The evaluation envs never carry it, so
+    evaluated returns stay in the task's reward.
+    """
+
+    def __init__(self, env: gym.Env, weight: float) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, weight=weight)
+        gym.Wrapper.__init__(self, env)
+        if not isinstance(env, SafetyShield):
+            raise ConfigError(
+                f"InterventionPenalty must wrap a SafetyShield directly, got {type(env).__name__}"
+            )
+        if not (math.isfinite(weight) and weight > 0):
+            raise ConfigError(f"intervention penalty weight must be > 0, got {weight!r}")
+        self.weight = float(weight)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        sh = info["shield"]
+        penalty = self.weight * (float(sh["u_safe"]) - float(sh["u_ref"])) ** 2
+        info["intervention_penalty"] = penalty
+        return obs, float(reward) - penalty, terminated, truncated, info
+
+
 class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Hold each action for ``repeat`` control periods; one decision every ``repeat * dt`` s.
 
     The reward is the sum over the held periods (stopping at termination or truncation). The
     returned ``info`` is the last period's, with the safety quantities of the whole decision:
     ``cost`` (number of periods with ``h < 0``), ``h_min``, ``periods``, and with a shield
-    ``period_interventions`` and ``period_infeasible``.
+    ``period_interventions`` and ``period_infeasible`` (and ``intervention_penalty``, summed,
+    with :class:`InterventionPenalty`).
     """
 
     def __init__(self, env: gym.Env, repeat: int = 1) -> None:
@@ -333,13 +378,14 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         action = np.array(action, dtype=np.float32, copy=True)  # SB3 reuses the array it passed
         total = 0.0
-        cost = 0.0
+        cost = penalty = 0.0
         h_min = math.inf
         interventions = infeasible = periods = 0
         for _ in range(self.repeat):
             obs, reward, terminated, truncated, info = self.env.step(action)
             total += float(reward)
             cost += float(info["cost"])
+            penalty += float(info.get("intervention_penalty", 0.0))
             h_min = min(h_min, float(info["h"]))
             periods += 1
             sh = info.get("shield")
@@ -350,6 +396,8 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 break
         info = dict(info)
         info.update(cost=cost, h_min=h_min, periods=periods)
+        if "intervention_penalty" in info:
+            info["intervention_penalty"] = penalty
         if "shield" in info:
             info.update(period_interventions=interventions, period_infeasible=infeasible)
         return obs, total, terminated, truncated, info

@@ -1,7 +1,10 @@
-"""Grids of training runs (env x shield method x algorithm x seed), locally or on Ray.
+"""Grids of training runs (env x arm x seed), locally or on Ray.
 
-Each cell is one :func:`agents.training.train` call in its own run directory
-``<out>/<env>-<algo>-<shield>-s<seed>``. :func:`run_local` runs the cells in local processes
+An *arm* is what is compared: an algorithm, a training shield and optional overrides (e.g.
+``ppo_lagrangian`` unshielded, or ``ppo`` behind ``esor`` with an intervention penalty); a grid
+is either explicit arms or the product of shield methods and algorithms. Each cell is one
+:func:`agents.training.train` call in its own run directory ``<out>/<env>-<arm>-s<seed>``
+(:func:`arm_name`). :func:`run_local` runs the cells in local processes
 (default two workers); :func:`run_ray` runs the same cells as Ray tasks on an existing cluster
 (``ray`` is the optional ``ray`` extra). Either way the driver writes every cell's results files
 (:data:`RESULT_FILES`) from the returned contents, so both paths leave identical files.
@@ -20,11 +23,21 @@ from typing import Any
 
 from agents._io import atomic_write_text
 from agents.callbacks import PHASES
-from agents.config import TrainConfig, load_config
+from agents.config import TrainConfig, deep_merge, load_config
 from agents.envs import ENV_ALIASES, resolve_env_id
 from agents.errors import ConfigError
 
-__all__ = ["RESULT_FILES", "cell_name", "make_grid", "run_cell", "run_grid", "run_local", "run_ray"]
+__all__ = [
+    "RESULT_FILES",
+    "arm_name",
+    "cell_name",
+    "make_arms",
+    "make_grid",
+    "run_cell",
+    "run_grid",
+    "run_local",
+    "run_ray",
+]
 
 #: Files of a run that make up its results (deterministic for a given config; no wall times).
 RESULT_FILES: tuple[str, ...] = (
@@ -38,34 +51,80 @@ RESULT_FILES: tuple[str, ...] = (
 _SHORT = {v: k for k, v in ENV_ALIASES.items()}
 
 
+def arm_name(config: TrainConfig) -> str:
+    """``ppo-esor``: algorithm and training shield, ``-ip<w>`` with an intervention penalty."""
+    name = f"{config.algo}-{config.shield}"
+    if config.intervention_penalty > 0:
+        name += f"-ip{config.intervention_penalty:g}"
+    return name
+
+
 def cell_name(config: TrainConfig) -> str:
-    """``acc-ppo-esor-s0``: env, algorithm, shield, seed."""
-    return f"{_SHORT[config.env]}-{config.algo}-{config.shield}-s{config.seed}"
+    """``acc-ppo-esor-s0``: env, arm (:func:`arm_name`), seed."""
+    return f"{_SHORT[config.env]}-{arm_name(config)}-s{config.seed}"
+
+
+_ARM_KEYS = frozenset({"algo", "shield", "overrides"})
+
+
+def make_arms(
+    arms: Sequence[Mapping[str, Any]] | None = None,
+    *,
+    methods: Sequence[str] = (),
+    algos: Sequence[str] = (),
+) -> list[dict[str, Any]]:
+    """Explicit ``arms`` (mappings with ``algo``, ``shield``, optional ``overrides``), or the
+    product ``algos x methods``; not both."""
+    if arms:
+        if methods or algos:
+            raise ConfigError("give either arms or methods and algos, not both")
+        out = []
+        for arm in arms:
+            if not isinstance(arm, Mapping) or not {"algo", "shield"} <= set(arm):
+                raise ConfigError(f"an arm is a mapping with 'algo' and 'shield', got {arm!r}")
+            unknown = sorted(set(arm) - _ARM_KEYS)
+            if unknown:
+                raise ConfigError(
+                    f"arm {dict(arm)!r} has unknown key(s) {', '.join(unknown)}; "
+                    f"valid: {', '.join(sorted(_ARM_KEYS))}"
+                )
+            extra = arm.get("overrides") or {}
+            if not isinstance(extra, Mapping):
+                raise ConfigError(f"an arm's overrides must be a mapping, got {extra!r}")
+            out.append({"algo": arm["algo"], "shield": arm["shield"], "overrides": dict(extra)})
+        return out
+    return [{"algo": a, "shield": m, "overrides": {}} for a in algos for m in methods]
 
 
 def make_grid(
     *,
     envs: Sequence[str],
-    methods: Sequence[str],
-    algos: Sequence[str],
     seeds: Sequence[int],
     out: str | Path,
+    methods: Sequence[str] = (),
+    algos: Sequence[str] = (),
+    arms: Sequence[Mapping[str, Any]] | None = None,
     overrides: Mapping[str, Any] | None = None,
     env_overrides: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[TrainConfig]:
     """All cells of the grid as validated configs (every cell is checked before any runs).
 
-    ``overrides`` apply to every cell; ``env_overrides`` maps an env (id or alias) to overrides
-    for its cells only (e.g. a per-env step budget).
+    The arms are ``arms`` or the product ``algos x methods`` (:func:`make_arms`).
+    ``overrides`` apply to every cell, then ``env_overrides`` (an env id or alias to overrides
+    for its cells only, e.g. a per-env step budget), then the arm's own ``overrides``.
     """
-    if not (envs and methods and algos and seeds):
-        raise ConfigError("a grid needs at least one env, method, algorithm and seed")
+    arm_list = make_arms(arms, methods=methods, algos=algos)
+    if not (envs and arm_list and seeds):
+        raise ConfigError("a grid needs at least one env, arm (method and algorithm) and seed")
     per_env = {resolve_env_id(k): dict(v) for k, v in (env_overrides or {}).items()}
     cells = []
-    for env, algo, method, seed in itertools.product(envs, algos, methods, seeds):
+    for env, arm, seed in itertools.product(envs, arm_list, seeds):
         env_id = resolve_env_id(env)
-        base = {**dict(overrides or {}), **per_env.get(env_id, {})}
-        cfg = load_config(overrides={**base, "env": env_id, "algo": algo, "shield": method})
+        base = deep_merge(dict(overrides or {}), per_env.get(env_id, {}))
+        base = deep_merge(base, arm["overrides"])
+        cfg = load_config(
+            overrides={**base, "env": env_id, "algo": arm["algo"], "shield": arm["shield"]}
+        )
         cfg = cfg.replace(seed=int(seed))
         cells.append(cfg.replace(out=str(Path(out) / cell_name(cfg))))
     names = [c.out for c in cells]

@@ -354,17 +354,23 @@ def _logger(run_dir: Path, config: TrainConfig, resumed_at: int) -> Any:
     return Logger(folder=str(folder), output_formats=formats)
 
 
+def _task_return(row: dict[str, float]) -> float:
+    return row["return"] + row.get("penalty", 0.0)
+
+
 def training_summary(run_dir: str | Path, tail: float = 0.1) -> dict[str, float]:
     """Totals of ``episodes.csv``: cost, violating episodes, interventions, final return.
 
-    ``final_return`` is the mean over the last ``tail`` fraction of the episodes (at least 1).
+    ``final_return`` is the mean over the last ``tail`` fraction of the episodes (at least 1),
+    of the task's return: an intervention penalty (``penalty`` column) is added back, so that
+    runs with and without it compare in the same reward.
     """
     path = Path(run_dir) / "episodes.csv"
     rows = read_csv(path) if path.exists() else []
     if not rows:
         nan = float("nan")
         return {"episodes": 0, "total_cost": 0.0, "violated_episodes": 0.0, "interventions": 0.0,
-                "infeasible": 0.0, "intervention_rate": nan, "final_return": nan,
+                "infeasible": 0.0, "intervention_rate": nan, "final_return": nan, "penalty": 0.0,
                 "first_return": nan}  # fmt: skip
     n_tail = max(1, round(tail * len(rows)))
     periods = sum(r["periods"] for r in rows)
@@ -375,6 +381,7 @@ def training_summary(run_dir: str | Path, tail: float = 0.1) -> dict[str, float]
         "interventions": sum(r["interventions"] for r in rows),
         "infeasible": sum(r["infeasible"] for r in rows),
         "intervention_rate": sum(r["interventions"] for r in rows) / periods if periods else 0.0,
-        "final_return": float(np.mean([r["return"] for r in rows[-n_tail:]])),
-        "first_return": float(np.mean([r["return"] for r in rows[:n_tail]])),
+        "final_return": float(np.mean([_task_return(r) for r in rows[-n_tail:]])),
+        "first_return": float(np.mean([_task_return(r) for r in rows[:n_tail]])),
+        "penalty": sum(r.get("penalty", 0.0) for r in rows),
     }

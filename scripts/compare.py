@@ -20,7 +20,11 @@ from agents.errors import AgentsError
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--preset", default="quick", help="quick, tiny or full")
+    ap.add_argument(
+        "--preset",
+        default="quick",
+        help="quick, penalty, tiny or paper (agents/configs/presets.yaml)",
+    )
     ap.add_argument("--out", default="results/compare")
     ap.add_argument("--workers", type=int, default=2, help="local worker processes")
     ap.add_argument("--ray-address", help="run the grid on this Ray cluster instead")

@@ -52,18 +52,22 @@ def test_local_sweep_and_report(local_runs: Path) -> None:
     summary = report(cells, local_runs)
     table = (local_runs / "report.md").read_text()
     rows = [line for line in table.splitlines() if line.startswith("| esor_gym/ACC-v0")]
-    assert len(rows) == 4  # a training and an evaluation row per arm
+    assert len(rows) == 5  # a training and an evaluation row per arm, and the reference row
     # The report opens with a conclusion in numbers and names its settings and the headline.
     assert table.splitlines()[2] == "**Conclusion.**"
-    assert "training behind the esor shield had 0 violation periods" in table
+    assert "training violations (periods with h < 0) were: ppo-esor 0; ppo-none" in table
     assert "**violations, shield on**" in table and "a *decision* is one policy action" in table
-    assert "shaded band" in table
+    assert "| esor_gym/ACC-v0 | *reference controller* | **0** |" in table
+    assert "bootstrap" in table
     assert "esor_gym/ACC-v0: the `esor` shield is certified" in table
     shielded = next(g for g in summary["groups"] if g["shield"] == "esor")
-    assert shielded["training_cost"] == (0.0, 0.0)  # the shielded arm never violated
-    assert shielded["intervention_rate"][0] > 0.0
-    png = local_runs / "learning_curves_ACC-v0.png"
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert shielded["training_cost"]["values"] == [0.0]  # the shielded arm never violated
+    assert shielded["intervention_rate"]["mean"] > 0.0
+    ref = summary["references"]["esor_gym/ACC-v0"]
+    assert ref["eval_on_cost"]["values"] == [0.0]  # the certified shield on the reference too
+    for name in ("learning_curves_ACC-v0.png", "pareto.png"):
+        png = local_runs / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
@@ -96,3 +100,43 @@ def test_grid_bad_input(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="unknown preset"):
         load_preset("huge")
     assert load_preset("quick").envs == ("acc", "segway")
+    with pytest.raises(ConfigError, match="either arms or methods"):
+        make_grid(envs=["acc"], arms=[{"algo": "ppo", "shield": "none"}], methods=["esor"],
+                  seeds=[0], out=tmp_path)  # fmt: skip
+    with pytest.raises(ConfigError, match="unknown key"):
+        make_grid(envs=["acc"], arms=[{"algo": "ppo", "shield": "none", "seed": 3}], seeds=[0],
+                  out=tmp_path)  # fmt: skip
+    with pytest.raises(ConfigError, match="intervention_penalty penalises"):
+        make_grid(
+            envs=["acc"],
+            seeds=[0],
+            out=tmp_path,
+            arms=[{"algo": "ppo", "shield": "none", "overrides": {"intervention_penalty": 1.0}}],
+        )
+
+
+def test_presets_name_their_arms_and_seeds(tmp_path: Path) -> None:
+    """The main command's preset has the three arms on >= 3 seeds; every preset builds."""
+    from agents.sweep import arm_name
+
+    quick = load_preset("quick")
+    cells = make_grid(envs=quick.envs, arms=quick.arms, seeds=quick.seeds, out=tmp_path,
+                      overrides=quick.overrides, env_overrides=quick.env_overrides)  # fmt: skip
+    arms = {arm_name(c) for c in cells}
+    assert arms == {"ppo-esor", "ppo-none", "ppo_lagrangian-none"}
+    assert len(quick.seeds) >= 3
+    for name in ("penalty", "tiny", "paper"):
+        p = load_preset(name)
+        cells = make_grid(envs=p.envs, arms=p.arms, seeds=p.seeds, out=tmp_path / name,
+                          overrides=p.overrides, env_overrides=p.env_overrides)  # fmt: skip
+        assert len({c.out for c in cells}) == len(p.envs) * len(p.arms) * len(p.seeds)
+    penalty = {
+        arm_name(c): c
+        for c in make_grid(
+            envs=["acc"], arms=load_preset("penalty").arms, seeds=[0], out=tmp_path / "p"
+        )
+    }
+    assert penalty["ppo-esor-ip1"].intervention_penalty == 1.0
+    assert penalty["ppo-esor"].intervention_penalty == 0.0
+    paper = load_preset("paper")
+    assert len(paper.seeds) >= 5 and {a["algo"] for a in paper.arms} >= {"ppo", "sac"}

@@ -1,21 +1,41 @@
-# Comparison presets: shielded (esor) vs unshielded training over seeds, both envs.
-# `overrides` apply to every cell, `env_overrides` per env (decisions = policy steps).
+# Comparison presets (agents.compare): arms x seeds on both envs. An arm is an algorithm, a
+# training shield and optional overrides; `overrides` apply to every cell, `env_overrides` per
+# env (decisions = policy steps), then the arm's own overrides.
 quick:    # the README's main command: about 10 minutes on 2 cores
   envs: [acc, segway]
-  methods: [esor, none]
-  algos: [ppo]
-  seeds: [0, 1]
+  arms:
+    - {algo: ppo, shield: esor}
+    - {algo: ppo, shield: none}
+    - {algo: ppo_lagrangian, shield: none}
+  seeds: [0, 1, 2]
   overrides:
     eval_episodes: 5
     checkpoint_freq: 20000
     tensorboard: true
   env_overrides:
     acc: {total_timesteps: 24000}
-    segway: {total_timesteps: 250000}
+    segway: {total_timesteps: 150000}
+penalty:  # learning to be safe behind the shield: the intervention penalty on and off
+  envs: [acc, segway]
+  arms:
+    - {algo: ppo, shield: esor}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}}
+    - {algo: ppo, shield: none}
+  seeds: [0, 1, 2]
+  overrides:
+    eval_episodes: 5
+    checkpoint_freq: 20000
+    tensorboard: true
+  env_overrides:
+    acc: {total_timesteps: 24000}
+    segway: {total_timesteps: 150000}
 tiny:     # tests and smoke checks: seconds
   envs: [acc, segway]
-  methods: [esor, none]
-  algos: [ppo]
+  arms:
+    - {algo: ppo, shield: esor}
+    - {algo: ppo, shield: none}
+    - {algo: ppo_lagrangian, shield: none}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}}
   seeds: [0]
   overrides:
     total_timesteps: 400
@@ -26,10 +46,15 @@ tiny:     # tests and smoke checks: seconds
     tensorboard: false
     policy_kwargs: {net_arch: [16]}
     algo_kwargs: {n_steps: 128, batch_size: 64, n_epochs: 1}
-full:     # a longer study: hours on 2 cores
+paper:    # the study: 5 seeds, PPO and SAC; hours on 2 cores, run it on more (--ray-address)
   envs: [acc, segway]
-  methods: [esor, none]
-  algos: [ppo, sac]
+  arms:
+    - {algo: ppo, shield: esor}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}}
+    - {algo: ppo, shield: none}
+    - {algo: ppo_lagrangian, shield: none}
+    - {algo: sac, shield: esor}
+    - {algo: sac, shield: none}
   seeds: [0, 1, 2, 3, 4]
   overrides:
     eval_episodes: 20

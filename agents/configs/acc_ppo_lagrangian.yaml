@@ -1,0 +1,25 @@
+# Defaults for PPO-Lagrangian (agents.lagrangian) on esor_gym/ACC-v0 (merged under the user's config).
+env: esor_gym/ACC-v0
+algo: ppo_lagrangian
+action_repeat: 10          # one decision every 0.1 s; the shield still filters every 0.01 s
+features: estimates
+env_kwargs:
+  disturbance: random      # d0 amplitude, period and phase drawn per episode
+  # A lead the ego car can follow under every admissible d0 (see agents.evaluation):
+  lead_profile: {class: RandomStopAndGo, v_high: [16.0, 20.0], v_low_fraction: [0.6, 0.9], accel: [0.2, 1.0]}
+total_timesteps: 100000
+n_envs: 4
+policy_kwargs: {net_arch: [64, 64]}
+algo_kwargs:
+  # The constraint: expected violation periods (info['cost']) per episode <= cost_budget.
+  cost_budget: 0.0
+  lagrangian_lr: 0.05       # dual ascent step on lambda per rollout
+  cost_vf_lr: 0.001
+  learning_rate: 0.0003
+  n_steps: 256
+  batch_size: 256
+  n_epochs: 5
+  gamma: 0.98
+  gae_lambda: 0.95
+  ent_coef: 0.0
+checkpoint_freq: 20000

@@ -1,0 +1,159 @@
+"""PPO-Lagrangian: the known optimum of a toy constrained problem, the multiplier's dynamics,
+saving and loading, and a real (tiny) training run through the agents pipeline."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+pytest.importorskip("stable_baselines3")
+
+from agents._io import read_csv
+from agents.config import TrainConfig, load_config
+from agents.errors import ConfigError
+from agents.lagrangian import PPOLagrangian
+
+
+class Toy(gym.Env):
+    """One-step bandit: reward ``a``, cost ``a^2`` with ``a`` in [-1, 1].
+
+    ``max E[a]`` subject to ``E[a^2] <= d`` has the optimum ``a* = sqrt(d)`` (as the policy's
+    noise vanishes) and the KKT multiplier ``lambda* = 1 / (2 sqrt(d))``: the stationarity of
+    ``a - lambda (a^2 - d)`` in ``a``.
+    """
+
+    observation_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        a = float(np.clip(action[0], -1.0, 1.0))
+        return np.zeros(1, np.float32), a, True, False, {"cost": a * a}
+
+
+def toy_model(budget: float, seed: int = 0, **kwargs) -> PPOLagrangian:
+    return PPOLagrangian(
+        "MlpPolicy", Toy(), cost_budget=budget, lagrangian_lr=1.0, n_steps=256, batch_size=64,
+        learning_rate=3e-3, seed=seed, device="cpu", **kwargs,
+    )  # fmt: skip
+
+
+def test_toy_constrained_optimum_and_kkt_multiplier() -> None:
+    d = 0.25
+    model = toy_model(d)
+    model.learn(8000)
+    a, _ = model.predict(np.zeros(1, np.float32), deterministic=True)
+    # The constrained optimum is sqrt(d) = 0.5; the Gaussian policy's remaining variance keeps
+    # its mean a little below (E[a^2] = mu^2 + sigma^2 <= d).
+    assert 0.38 < float(a[0]) < 0.56
+    assert model.lagrange_multiplier == pytest.approx(1 / (2 * math.sqrt(d)), rel=0.3)
+    assert model.last_episode_cost == pytest.approx(d, abs=0.05)
+
+
+def test_toy_without_binding_constraint_is_plain_ppo() -> None:
+    model = toy_model(2.0)  # E[a^2] <= 1 < 2: the constraint never binds
+    model.learn(4000)
+    a, _ = model.predict(np.zeros(1, np.float32), deterministic=True)
+    assert model.lagrange_multiplier == 0.0
+    assert float(a[0]) > 0.9
+
+
+def test_multiplier_rises_above_and_falls_below_the_budget() -> None:
+    model = toy_model(1.0, lambda_init=2.0)
+    lam = [model.update_multiplier(c) for c in (3.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0)]
+    # Gradient ascent with step 1: lambda += (J_c - d), clipped at 0.
+    assert lam == [4.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0]
+    assert model.update_multiplier(0.0) == 0.0 and model.update_multiplier(0.0) == 0.0
+    capped = toy_model(0.0, lambda_max=3.0)
+    assert [capped.update_multiplier(2.0) for _ in range(3)] == [2.0, 3.0, 3.0]
+
+
+def test_pid_multiplier_closed_form() -> None:
+    kp, ki, kd = 0.5, 0.1, 2.0
+    model = toy_model(1.0, pid=(kp, ki, kd))
+    costs = [3.0, 4.0, 2.0, 0.0, 0.0]
+    integral, prev, expected = 0.0, None, []
+    for c in costs:
+        e = c - 1.0
+        integral = max(0.0, integral + e)
+        deriv = 0.0 if prev is None else max(0.0, c - prev)
+        expected.append(max(0.0, kp * e + ki * integral + kd * deriv))
+        prev = c
+    got = [model.update_multiplier(c) for c in costs]
+    assert got == pytest.approx(expected)
+    assert got[1] > got[0] and got[-1] < got[2]  # rises with the cost, falls below the budget
+
+
+def test_save_load_keeps_multiplier_and_cost_critic(tmp_path: Path) -> None:
+    model = toy_model(0.25)
+    model.learn(512)
+    x = np.zeros((1, 1), np.float32)
+    before = model._cost_value(x)
+    model.save(tmp_path / "m.zip")
+    loaded = PPOLagrangian.load(tmp_path / "m.zip", env=Toy(), device="cpu")
+    assert loaded.lagrange_multiplier == model.lagrange_multiplier > 0
+    assert loaded.cost_budget == 0.25
+    np.testing.assert_allclose(loaded._cost_value(x), before)
+    loaded.learn(256)  # and it trains on
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"cost_budget": -1.0}, "cost_budget"),
+        ({"cost_budget": float("nan")}, "cost_budget"),
+        ({"lagrangian_lr": 0.0}, "lagrangian_lr"),
+        ({"lambda_init": -0.1}, "lambda_init"),
+        ({"pid": (1.0, 2.0)}, "pid"),
+        ({"lambda_init": 2.0, "lambda_max": 1.0}, "lambda_max"),
+    ],
+)
+def test_bad_settings_raise(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        PPOLagrangian("MlpPolicy", Toy(), device="cpu", **kwargs)
+
+
+def test_config_accepts_lagrangian_kwargs_and_rejects_typos() -> None:
+    cfg = load_config(overrides={"env": "acc", "algo": "ppo_lagrangian", "shield": "none"})
+    assert cfg.algo_kwargs["cost_budget"] == 0.0 and cfg.algo_kwargs["n_steps"] == 256
+    with pytest.raises(ConfigError, match="cost_budgte"):
+        cfg.replace(algo_kwargs={"cost_budgte": 1.0})
+    with pytest.raises(ConfigError, match="off-policy"):
+        cfg.replace(action_noise_std=0.1)
+
+
+def test_training_run_records_costs_and_multiplier(tmp_path: Path) -> None:
+    from agents.training import train
+
+    cfg = TrainConfig.from_dict(
+        {
+            **load_config(
+                overrides={"env": "acc", "algo": "ppo_lagrangian", "shield": "none"}
+            ).to_dict(),
+            "total_timesteps": 600, "n_envs": 1, "eval_episodes": 1, "tensorboard": False,
+            "policy_kwargs": {"net_arch": [16]}, "out": str(tmp_path / "run"),
+            "algo_kwargs": {"n_steps": 200, "batch_size": 100, "n_epochs": 1,
+                            "cost_budget": 0.0, "lagrangian_lr": 0.01},
+            # A start just behind a slow lead: the random policy violates the headway.
+            "env_kwargs": {"lead_profile": "constant"},
+        }
+    )  # fmt: skip
+    result = train(cfg)
+    rows = read_csv(Path(cfg.out) / "episodes.csv")
+    assert len(rows) >= 2 and all(r["cost"] > 0 for r in rows)  # it violates: lambda must grow
+    # Dual ascent from 0: after each rollout of 200 decisions, lambda += lr * (mean cost of the
+    # episodes that ended in it - 0); the episodes' ends are in episodes.csv.
+    by_rollout: dict[int, list[float]] = {}
+    for r in rows:
+        by_rollout.setdefault(int(r["timesteps"] - 1) // 200, []).append(r["cost"])
+    expected = sum(0.01 * float(np.mean(c)) for c in by_rollout.values())
+    assert result.model.lagrange_multiplier == pytest.approx(expected, rel=1e-12)
+    assert "evaluation" in result.summary

@@ -1,0 +1,122 @@
+"""The RL study's pieces: the intervention penalty, the reference controller, the bootstrap
+confidence intervals and the report of a grid with every arm."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from agents.compare import bootstrap_ci, load_preset, report
+from agents.envs import EnvConfig, make_env
+from agents.errors import ConfigError
+from agents.reference import ReferenceController, evaluate_reference
+from agents.sweep import make_grid, run_grid
+from shields.barriers import ACCSpeedCLF
+from shields.core import clf_argmin
+
+pytestmark = pytest.mark.filterwarnings("ignore::shields.certificate.UncertifiedWarning")
+
+
+def test_intervention_penalty_is_the_squared_correction() -> None:
+    """Same episode with and without the penalty: the reward differs by exactly
+    ``w * (u_safe - u_ref)^2`` per period (normalised units), summed over the held periods."""
+    w = 3.0
+    plain = make_env(EnvConfig(env="acc", shield="esor", action_repeat=5), monitor=False)
+    pen = make_env(
+        EnvConfig(env="acc", shield="esor", action_repeat=5, intervention_penalty=w),
+        monitor=False,
+    )
+    plain.reset(seed=4)
+    pen.reset(seed=4)
+    total = 0.0
+    for _ in range(40):  # full throttle: the shield corrects it on most periods
+        _, r0, *_ = plain.step(np.array([1.0], np.float32))
+        _, r1, _, _, info = pen.step(np.array([1.0], np.float32))
+        sh = info["shield"]
+        assert 0.0 <= info["intervention_penalty"]
+        assert r0 - r1 == pytest.approx(info["intervention_penalty"], rel=1e-9, abs=1e-12)
+        total += info["intervention_penalty"]
+    # the last period's term is readable from the shield's info
+    assert info["intervention_penalty"] >= w * (sh["u_safe"] - sh["u_ref"]) ** 2 - 1e-12
+    assert total > 0.0
+
+
+def test_intervention_penalty_needs_a_shield_and_a_sane_weight() -> None:
+    with pytest.raises(ConfigError, match="shield is 'none'"):
+        EnvConfig(env="acc", shield="none", intervention_penalty=1.0)
+    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ConfigError, match="intervention_penalty"):
+            EnvConfig(env="acc", shield="esor", intervention_penalty=bad)
+
+
+def test_acc_reference_is_the_clf_qp_on_the_estimates() -> None:
+    cfg = EnvConfig(env="acc", shield="none")
+    ref = ReferenceController(cfg)
+    env = make_env(cfg, monitor=False)
+    obs, _ = env.reset(seed=1)
+    model, u_max = env.unwrapped.model, float(env.unwrapped.u_max)
+    clf = ACCSpeedCLF(model)
+    for _ in range(30):
+        a, _ = ref.predict(obs)
+        x = obs.astype(np.float64) * ref._scale + ref._centre
+        v, d0 = x[2], x[4]  # x_hat.v_f and d_hat.d0 follow the outputs (v_f, D)
+        cu, c0, cd0 = clf.row(v)
+        u = clf_argmin(model.drag(v), cu, -(c0 + cd0 * d0), 1 / u_max**2, 1e-3)
+        assert a[0] == pytest.approx(np.clip(u / u_max, -1, 1), rel=1e-6)
+        obs, *_ = env.step(a)
+    with pytest.raises(ValueError, match="one observation"):
+        ref.predict(np.zeros(3, np.float32))
+    with pytest.raises(ConfigError, match="features='estimates'"):
+        ReferenceController(EnvConfig(env="acc", shield="none", features="outputs"))
+
+
+def test_reference_rows_on_both_envs() -> None:
+    """Behind the certified ACC shield the reference never violates on randomised episodes;
+    without it, it chases v_d = 24 m/s into the headway of a slower lead. The Segway's nominal
+    law on the ESO estimates keeps it up without a shield."""
+    acc = evaluate_reference(EnvConfig(env="acc", shield="none"), episodes=4)["summary"]
+    assert acc["esor"]["total_cost"] == 0.0 and acc["esor"]["mean_intervention_rate"] > 0.5
+    assert acc["none"]["total_cost"] > 0.0
+    seg = evaluate_reference(EnvConfig(env="segway", shield="none"), episodes=3)["summary"]
+    assert seg["none"]["mean_terminated"] == 0.0 and seg["esor"]["mean_terminated"] == 0.0
+
+
+def test_bootstrap_ci_closed_forms_and_coverage() -> None:
+    assert bootstrap_ci([3.0]) == (3.0, 3.0, 3.0)
+    assert bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0, 2.0)
+    mean, lo, hi = bootstrap_ci([0.0, 1.0, 5.0, np.nan])
+    assert mean == 2.0 and 0.0 <= lo < mean < hi <= 5.0
+    # Coverage of the true mean over many samples of 10 normals: near the nominal 95 %
+    # (the percentile bootstrap under-covers a little for small n).
+    rng = np.random.default_rng(0)
+    hits = 0
+    trials = 300
+    for _ in range(trials):
+        _, lo, hi = bootstrap_ci(rng.normal(1.0, 2.0, 10), n_boot=2000, seed=int(rng.integers(1e9)))
+        hits += lo <= 1.0 <= hi
+    assert 0.85 <= hits / trials <= 0.99
+
+
+def test_report_of_every_arm(tmp_path: Path) -> None:
+    """The tiny preset (all four arms, both envs, one seed): every arm trains, the report has
+    its rows, the reference rows, the three figures and a conclusion in numbers."""
+    p = load_preset("tiny")
+    cells = make_grid(envs=p.envs, arms=p.arms, seeds=p.seeds, out=tmp_path / "runs",
+                      overrides=p.overrides, env_overrides=p.env_overrides)  # fmt: skip
+    run_grid(cells, workers=2, progress_bar=False)
+    summary = report(cells, tmp_path, preset="tiny")
+    text = (tmp_path / "report.md").read_text()
+    arms = {(g["env"], g["arm"]) for g in summary["groups"]}
+    assert len(arms) == 8 and ("esor_gym/Segway-v0", "ppo_lagrangian-none") in arms
+    for g in summary["groups"]:
+        if g["shield"] != "none":  # behind the shield: no training violation, on either env
+            assert g["training_cost"]["values"] == [0.0]
+    assert text.count("| *reference controller* |") == 2
+    assert "PPO-Lagrangian had" in text or "ppo-none 0;" in text
+    for f in ("learning_curves_ACC-v0.png", "learning_curves_Segway-v0.png", "pareto.png"):
+        assert (tmp_path / f).stat().st_size > 10_000
+    assert set(summary["references"]) == {"esor_gym/ACC-v0", "esor_gym/Segway-v0"}
