@@ -9,6 +9,7 @@ parsed as YAML). Unknown keys, algorithms, env ids and shield methods raise
 from __future__ import annotations
 
 import copy
+import math
 import dataclasses
 import inspect
 from collections.abc import Iterable, Mapping
@@ -102,6 +103,9 @@ class TrainConfig:
         policy_kwargs: e.g. ``{"net_arch": [64, 64]}``.
         algo_kwargs: keyword arguments of the SB3 algorithm (checked against its signature).
         action_noise_std: Gaussian exploration noise for TD3 (fraction of the action range).
+        reward_scale: factor on the reward the algorithm learns from (> 0; the logged and
+            evaluated returns stay unscaled). The Segway's returns are hundreds per
+            episode horizon; at 0.01 its value function can reach them.
         checkpoint_freq: decisions between checkpoints (model, and replay buffer off-policy).
         keep_checkpoints: how many checkpoints to keep (older ones are deleted).
         eval_episodes: episodes of the final evaluation, with and without the shield (0: none).
@@ -129,6 +133,7 @@ class TrainConfig:
     policy_kwargs: Mapping[str, Any] = field(default_factory=dict)
     algo_kwargs: Mapping[str, Any] = field(default_factory=dict)
     action_noise_std: float | None = None
+    reward_scale: float = 1.0
     checkpoint_freq: int = 10_000
     keep_checkpoints: int = 2
     eval_episodes: int = 5
@@ -156,6 +161,9 @@ class TrainConfig:
         object.__setattr__(self, "eval_shields", tuple(self.eval_shields))
         for s in self.eval_shields:
             EnvConfig(env=self.env, shield=s)
+        rs = self.reward_scale
+        if isinstance(rs, bool) or not isinstance(rs, int | float) or not (0 < rs < math.inf):
+            raise ConfigError(f"reward_scale must be a finite number > 0, got {rs!r}")
         if self.action_noise_std is not None and not self.off_policy:
             raise ConfigError("action_noise_std is for the off-policy algorithms (sac, td3)")
         for name in ("policy_kwargs", "algo_kwargs"):

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback
@@ -40,7 +41,7 @@ from agents.callbacks import (
     write_progress,
 )
 from agents.config import RESUMABLE_KEYS, TrainConfig, algo_class, as_overrides, deep_merge
-from agents.envs import make_env
+from agents.envs import EnvConfig, make_env
 from agents.errors import CheckpointNotFoundError, ConfigError, TrainingInterrupted
 from agents.evaluation import evaluate_settings
 
@@ -192,7 +193,7 @@ def train(
     validate(config)  # bad env, shield, evaluation or model settings fail here, not mid-run
     cls = algo_class(config.algo)
 
-    venv = DummyVecEnv([lambda: make_env(env_cfg) for _ in range(config.n_envs)])
+    venv = DummyVecEnv([lambda: _training_env(env_cfg, config.reward_scale)] * config.n_envs)
     if start is not None:
         trim_episode_log(run_dir, start[1])
         trim_progress_logs(run_dir / "logs", start[1])
@@ -352,6 +353,15 @@ def _logger(run_dir: Path, config: TrainConfig, resumed_at: int) -> Any:
         tb._is_closed = False
         formats.append(tb)
     return Logger(folder=str(folder), output_formats=formats)
+
+
+def _training_env(env_cfg: EnvConfig, reward_scale: float) -> gym.Env:
+    """:func:`make_env` with the reward the algorithm sees scaled by ``reward_scale`` (outside
+    the ``Monitor``: episode returns are logged unscaled)."""
+    env = make_env(env_cfg)
+    if reward_scale != 1.0:
+        env = gym.wrappers.TransformReward(env, lambda r: reward_scale * float(r))
+    return env
 
 
 def _task_return(row: dict[str, float]) -> float:

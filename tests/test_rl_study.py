@@ -120,3 +120,34 @@ def test_report_of_every_arm(tmp_path: Path) -> None:
     for f in ("learning_curves_ACC-v0.png", "learning_curves_Segway-v0.png", "pareto.png"):
         assert (tmp_path / f).stat().st_size > 10_000
     assert set(summary["references"]) == {"esor_gym/ACC-v0", "esor_gym/Segway-v0"}
+
+
+def test_reward_scale_scales_what_is_learned_not_what_is_logged(tmp_path: Path) -> None:
+    from agents._io import read_csv
+    from agents.config import load_config
+    from agents.training import _training_env, train
+
+    cfg = EnvConfig(env="acc", shield="none", action_repeat=5)
+    plain, scaled = make_env(cfg), _training_env(cfg, 0.01)
+    plain.reset(seed=3)
+    scaled.reset(seed=3)
+    for _ in range(20):
+        a = np.array([0.3], np.float32)
+        _, r0, *_ = plain.step(a)
+        _, r1, _, _, info = scaled.step(a)
+        assert r1 == pytest.approx(0.01 * r0, rel=1e-12) and r0 < 0
+    # The first episode ends before the first update (200 decisions < n_steps = 256), so both
+    # runs log the same unscaled return for it.
+    first = []
+    for scale in (1.0, 0.01):
+        run = load_config(overrides={
+            "env": "acc", "algo": "ppo", "shield": "none", "total_timesteps": 256, "n_envs": 1,
+            "eval_episodes": 0, "tensorboard": False, "reward_scale": scale,
+            "out": str(tmp_path / f"s{scale}"), "policy_kwargs": {"net_arch": [8]},
+        })  # fmt: skip
+        train(run)
+        first.append(read_csv(tmp_path / f"s{scale}" / "episodes.csv")[0]["return"])
+    assert first[0] == first[1] < -1.0
+    for bad in (0.0, -1.0, float("inf"), True):
+        with pytest.raises(ConfigError, match="reward_scale"):
+            load_config(overrides={"env": "acc", "reward_scale": bad})
