@@ -14,6 +14,15 @@ budget per episode (``cost_budget``, default 0). Its Lagrangian relaxation
   ``I <- max(0, I + e)``, ``lambda = max(0, Kp e + Ki I + Kd max(0, J_c - J_c_prev))``,
   ``e = J_c - d``.
 
+A termination (a fall, a collision) ends the episode in a state that stays unsafe: with
+``absorbing_failure=True`` (default) every remaining period up to the time limit counts as
+cost, in the measured episode cost (undiscounted) and in the cost returns (discounted). Without
+it, ending the episode early is the cheapest way to stop violating, and the Lagrangian learns to
+fall. This needs ``info["t"]`` and the env attributes ``max_episode_seconds`` and
+``decision_period`` (:func:`agents.envs.make_env` has them); elsewhere a termination adds
+nothing. The cost critic predicts values in units of ``cost_value_scale`` (costs are hundreds
+of periods per episode; an output layer starting near 0 reaches that only in units).
+
 It reuses SB3's PPO whole: the costs are recorded during ``collect_rollouts`` by a callback,
 the cost critic is evaluated on the rollout buffer's observations afterwards, and the combined
 advantage replaces the buffer's before SB3's ``train`` runs. Logged: ``lagrangian/lambda``,
@@ -60,6 +69,8 @@ class PPOLagrangian(PPO):
         cost_vf_lr: learning rate of the cost critic.
         cost_vf_epochs: regression epochs of the cost critic per rollout.
         cost_net_arch: hidden layers of the cost critic.
+        cost_value_scale: unit of the cost critic's output (> 0).
+        absorbing_failure: count the periods after a termination as cost (see above).
         **kwargs: SB3's PPO arguments.
     """
 
@@ -74,6 +85,8 @@ class PPOLagrangian(PPO):
         cost_vf_lr: float = 1e-3,
         cost_vf_epochs: int = 5,
         cost_net_arch: Sequence[int] = (64, 64),
+        cost_value_scale: float = 100.0,
+        absorbing_failure: bool = True,
         **kwargs: Any,
     ) -> None:
         if not np.isfinite(cost_budget) or cost_budget < 0:
@@ -90,6 +103,10 @@ class PPOLagrangian(PPO):
             )
         if int(cost_vf_epochs) < 1 or not np.isfinite(cost_vf_lr) or cost_vf_lr <= 0:
             raise ValueError("cost_vf_epochs must be >= 1 and cost_vf_lr > 0")
+        if not np.isfinite(cost_value_scale) or cost_value_scale <= 0:
+            raise ValueError(f"cost_value_scale must be > 0, got {cost_value_scale!r}")
+        self.cost_value_scale = float(cost_value_scale)
+        self.absorbing_failure = bool(absorbing_failure)
         self.lambda_max = None if lambda_max is None else float(lambda_max)
         self.cost_budget = float(cost_budget)
         self.lagrangian_lr = float(lagrangian_lr)
@@ -128,15 +145,46 @@ class PPOLagrangian(PPO):
         self._truncated_obs: list[list[tuple[int, np.ndarray]]] = []
         self._finished_costs: list[float] = []
 
+    def _horizon(self) -> tuple[float, float, float] | None:
+        """``(episode seconds, decision period, control period)`` of the training env, if known."""
+        if not hasattr(self, "_horizon_cache"):
+            try:
+                env: Any = self.env
+                self._horizon_cache: tuple[float, float, float] | None = tuple(  # type: ignore[assignment]
+                    float(env.get_attr(name, 0)[0])
+                    for name in ("max_episode_seconds", "decision_period", "dt")
+                )
+            except (AttributeError, TypeError, ValueError):
+                self._horizon_cache = None
+        return self._horizon_cache
+
+    def _failure_cost(self, info: dict[str, Any]) -> tuple[float, float]:
+        """(undiscounted, discounted) cost of the periods a termination cuts off: every period
+        left until the time limit, ``repeat`` per decision, discounting per decision."""
+        horizon = self._horizon() if self.absorbing_failure else None
+        if horizon is None or "t" not in info:
+            return 0.0, 0.0
+        t_max, period, dt = horizon
+        n_left = max(0, round((t_max - float(info["t"])) / period))  # decisions cut off
+        repeat = max(1, round(period / dt))
+        g = self.gamma
+        disc = repeat * g * (1.0 - g**n_left) / (1.0 - g) if g < 1 else float(repeat * n_left)
+        return float(n_left * repeat), float(disc)
+
     def _record_step(self, infos: list[dict[str, Any]], dones: np.ndarray) -> None:
         cost = np.array([float(i.get("cost", 0.0)) for i in infos])
         self._ep_cost += cost
         trunc = []
         for k, (info, done) in enumerate(zip(infos, dones, strict=True)):
             if done:
+                truncated = bool(info.get("TimeLimit.truncated", False))
+                if not truncated:  # an absorbing failure: the rest of the episode is unsafe
+                    extra, extra_disc = self._failure_cost(info)
+                    self._ep_cost[k] += extra
+                    cost[k] += extra_disc
                 self._finished_costs.append(float(self._ep_cost[k]))
                 self._ep_cost[k] = 0.0
-                if info.get("TimeLimit.truncated", False) and "terminal_observation" in info:
+                if truncated and "terminal_observation" in info:
                     trunc.append((k, np.asarray(info["terminal_observation"])))
         self._costs.append(cost)
         self._truncated_obs.append(trunc)
@@ -155,7 +203,7 @@ class PPOLagrangian(PPO):
     def _cost_value(self, obs: np.ndarray) -> np.ndarray:
         with th.no_grad():
             x = th.as_tensor(obs, dtype=th.float32, device=self.device).reshape(len(obs), -1)
-            return self.cost_critic(x).squeeze(-1).cpu().numpy()
+            return self.cost_value_scale * self.cost_critic(x).squeeze(-1).cpu().numpy()
 
     def _cost_advantages(self, buf: Any) -> None:
         """GAE of the cost over the rollout, with the cost critic, as SB3 does for the reward."""
@@ -220,7 +268,11 @@ class PPOLagrangian(PPO):
             dtype=th.float32,
             device=self.device,
         )
-        target = th.as_tensor(self._cost_returns.reshape(-1), dtype=th.float32, device=self.device)
+        target = th.as_tensor(
+            self._cost_returns.reshape(-1) / self.cost_value_scale,
+            dtype=th.float32,
+            device=self.device,
+        )
         batch = min(self.batch_size, n * m)
         loss_value = 0.0
         for _ in range(self.cost_vf_epochs):
@@ -246,6 +298,7 @@ class PPOLagrangian(PPO):
             "_finished_costs",
             "_cost_adv",
             "_cost_returns",
+            "_horizon_cache",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -123,7 +123,7 @@ def test_presets_name_their_arms_and_seeds(tmp_path: Path) -> None:
     cells = make_grid(envs=quick.envs, arms=quick.arms, seeds=quick.seeds, out=tmp_path,
                       overrides=quick.overrides, env_overrides=quick.env_overrides)  # fmt: skip
     arms = {arm_name(c) for c in cells}
-    assert arms == {"ppo-esor", "ppo-none", "ppo_lagrangian-none"}
+    assert arms == {"ppo-esor", "ppo-esor-ip1", "ppo-none", "ppo_lagrangian-none"}
     assert len(quick.seeds) >= 3
     for name in ("penalty", "tiny", "paper"):
         p = load_preset(name)

@@ -42,7 +42,7 @@ class Toy(gym.Env):
 def toy_model(budget: float, seed: int = 0, **kwargs) -> PPOLagrangian:
     return PPOLagrangian(
         "MlpPolicy", Toy(), cost_budget=budget, lagrangian_lr=1.0, n_steps=256, batch_size=64,
-        learning_rate=3e-3, seed=seed, device="cpu", **kwargs,
+        learning_rate=3e-3, seed=seed, device="cpu", cost_value_scale=1.0, **kwargs,
     )  # fmt: skip
 
 
@@ -130,7 +130,8 @@ def test_config_accepts_lagrangian_kwargs_and_rejects_typos() -> None:
         cfg.replace(action_noise_std=0.1)
 
 
-def test_training_run_records_costs_and_multiplier(tmp_path: Path) -> None:
+@pytest.mark.parametrize("absorbing", [True, False])
+def test_training_run_records_costs_and_multiplier(tmp_path: Path, absorbing: bool) -> None:
     from agents.training import train
 
     cfg = TrainConfig.from_dict(
@@ -141,19 +142,24 @@ def test_training_run_records_costs_and_multiplier(tmp_path: Path) -> None:
             "total_timesteps": 600, "n_envs": 1, "eval_episodes": 1, "tensorboard": False,
             "policy_kwargs": {"net_arch": [16]}, "out": str(tmp_path / "run"),
             "algo_kwargs": {"n_steps": 200, "batch_size": 100, "n_epochs": 1,
-                            "cost_budget": 0.0, "lagrangian_lr": 0.01},
-            # A start just behind a slow lead: the random policy violates the headway.
+                            "cost_budget": 0.0, "lagrangian_lr": 0.01,
+                            "absorbing_failure": absorbing},
+            # A start just behind a slow lead: the random policy violates the headway and
+            # collides before the time limit.
             "env_kwargs": {"lead_profile": "constant"},
         }
     )  # fmt: skip
     result = train(cfg)
     rows = read_csv(Path(cfg.out) / "episodes.csv")
     assert len(rows) >= 2 and all(r["cost"] > 0 for r in rows)  # it violates: lambda must grow
+    assert any(r["periods"] < 2000 for r in rows)  # and some episodes end in a collision
     # Dual ascent from 0: after each rollout of 200 decisions, lambda += lr * (mean cost of the
-    # episodes that ended in it - 0); the episodes' ends are in episodes.csv.
+    # episodes that ended in it - 0); the episodes' ends are in episodes.csv. A collision is
+    # absorbing: the decisions left until 20 s count 10 violation periods each.
     by_rollout: dict[int, list[float]] = {}
     for r in rows:
-        by_rollout.setdefault(int(r["timesteps"] - 1) // 200, []).append(r["cost"])
+        extra = 10 * round((2000 - r["periods"]) / 10) if absorbing else 0.0
+        by_rollout.setdefault(int(r["timesteps"] - 1) // 200, []).append(r["cost"] + extra)
     expected = sum(0.01 * float(np.mean(c)) for c in by_rollout.values())
     assert result.model.lagrange_multiplier == pytest.approx(expected, rel=1e-12)
     assert "evaluation" in result.summary

@@ -5,6 +5,7 @@ quick:    # the README's main command: about 10 minutes on 2 cores
   envs: [acc, segway]
   arms:
     - {algo: ppo, shield: esor}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}}
     - {algo: ppo, shield: none}
     - {algo: ppo_lagrangian, shield: none}
   seeds: [0, 1, 2]
@@ -14,7 +15,7 @@ quick:    # the README's main command: about 10 minutes on 2 cores
     tensorboard: true
   env_overrides:
     acc: {total_timesteps: 24000}
-    segway: {total_timesteps: 150000}
+    segway: {total_timesteps: 120000}
 penalty:  # learning to be safe behind the shield: the intervention penalty on and off
   envs: [acc, segway]
   arms:
