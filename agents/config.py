@@ -9,9 +9,9 @@ parsed as YAML). Unknown keys, algorithms, env ids and shield methods raise
 from __future__ import annotations
 
 import copy
-import math
 import dataclasses
 import inspect
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path

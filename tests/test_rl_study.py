@@ -134,7 +134,7 @@ def test_reward_scale_scales_what_is_learned_not_what_is_logged(tmp_path: Path) 
     for _ in range(20):
         a = np.array([0.3], np.float32)
         _, r0, *_ = plain.step(a)
-        _, r1, _, _, info = scaled.step(a)
+        _, r1, *_ = scaled.step(a)
         assert r1 == pytest.approx(0.01 * r0, rel=1e-12) and r0 < 0
     # The first episode ends before the first update (200 decisions < n_steps = 256), so both
     # runs log the same unscaled return for it.
