@@ -1,8 +1,9 @@
 """ESOR-Gym plants and Gymnasium environments.
 
-Importing the package registers ``esor_gym/ACC-v0`` and ``esor_gym/Segway-v0`` (20 s episodes:
-the envs truncate after ``max_episode_seconds``, 2000 steps at the default ``dt = 0.01`` s,
-400 at ``dt = 0.05``);
+Importing the package registers ``esor_gym/ACC-v0``, ``esor_gym/Segway-v0`` and
+``esor_gym/PointMass-v0`` (a plant defined only through the public model API,
+:mod:`esor_gym.model`). Episodes last 20 s: the envs truncate after ``max_episode_seconds``,
+2000 steps at the default ``dt = 0.01`` s, 400 at ``dt = 0.05``;
 ``gym.make("esor_gym:esor_gym/ACC-v0")`` imports it on demand. ``gym.make_vec(id, num_envs=N,
 vectorization_mode="vector_entry_point")`` builds the natively vectorised versions
 (:mod:`esor_gym.vector`).
@@ -33,6 +34,7 @@ EPISODE_STEPS = 2000
 for _id, _entry, _vector_entry in (
     ("esor_gym/ACC-v0", "esor_gym.envs.acc:ACCEnv", "esor_gym.vector:ACCVectorEnv"),
     ("esor_gym/Segway-v0", "esor_gym.envs.segway:SegwayEnv", "esor_gym.vector:SegwayVectorEnv"),
+    ("esor_gym/PointMass-v0", "esor_gym.envs.point_mass:PointMassEnv", None),
 ):
     if _id not in registry:  # re-import (e.g. importlib.reload) must not warn
         register(

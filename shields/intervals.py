@@ -64,6 +64,21 @@ class Interval:
             raise ZeroDivisionError("Interval division by an interval containing 0")
         return self * Interval(1.0 / o.hi, 1.0 / o.lo)
 
+    def __pow__(self, k: Any) -> Interval:
+        """``x^k`` for an integer ``k >= 0`` (even powers are >= 0 and tight at 0)."""
+        if float(k) != int(k) or int(k) < 0:
+            raise ValueError(f"Interval powers are implemented for integers >= 0, got {k!r}")
+        k = int(k)
+        if k == 0:
+            return Interval(np.ones_like(self.lo), np.ones_like(self.hi))
+        if k == 1:
+            return self
+        a, b = self.lo**k, self.hi**k
+        if k % 2:
+            return Interval(a, b)
+        lo = np.where((self.lo <= 0.0) & (self.hi >= 0.0), 0.0, np.minimum(a, b))
+        return Interval(lo, np.maximum(a, b))
+
     def sqr(self) -> Interval:
         """``x^2`` (tighter than ``x * x``: the two factors are the same number)."""
         a, b = self.lo * self.lo, self.hi * self.hi

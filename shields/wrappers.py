@@ -17,7 +17,13 @@ import numpy as np
 from shields.core import Shield, ShieldError, privileged_inputs
 from shields.factory import make_shield
 
-__all__ = ["TRANSPARENT_WRAPPERS", "SafetyShield", "ShieldedPolicy", "check_inner_wrappers"]
+__all__ = [
+    "TRANSPARENT_WRAPPERS",
+    "ModelSafetyShield",
+    "SafetyShield",
+    "ShieldedPolicy",
+    "check_inner_wrappers",
+]
 
 
 #: Wrappers the shield sees through: they change neither the input the plant receives nor the
@@ -130,6 +136,15 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.action_space = env.unwrapped.action_space
         self._obs: Any = None
         self._info: dict[str, Any] = {}
+
+    @classmethod
+    def from_model(cls, env: gym.Env, model: Any, **kwargs: Any) -> ModelSafetyShield:
+        """Shield any env from its outputs, given its plant as a ``ControlAffineModel``.
+
+        ``SafetyShield.from_model(env, model, outputs=..., action_to_input=...,
+        input_to_action=..., method="esor", **settings)``; see :class:`ModelSafetyShield`.
+        """
+        return ModelSafetyShield(env, model, **kwargs)
 
     @property
     def method(self) -> str:
@@ -270,3 +285,152 @@ class ShieldedPolicy:
             start = bool(np.asarray(episode_start).reshape(-1)[0])
         action = self.act(single, episode_start=start)
         return (action.reshape(1, 1) if batched else action), None
+
+
+def _affine_maps(
+    space: gym.Space, low: np.ndarray, high: np.ndarray
+) -> tuple[Callable[[Any], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+    """The affine maps between a Box action space and the model's input box (both ways)."""
+    if not isinstance(space, gym.spaces.Box) or space.shape != low.shape:
+        raise ShieldError(
+            f"the env's action space {space} is not a Box of shape {low.shape}: pass "
+            "action_to_input= and input_to_action= to say how actions and inputs relate"
+        )
+    a_lo, a_hi = space.low.astype(np.float64), space.high.astype(np.float64)
+    if not (np.all(np.isfinite(a_lo)) and np.all(np.isfinite(a_hi))):
+        raise ShieldError(
+            "the action space is unbounded: pass action_to_input= and input_to_action="
+        )
+    scale = (high - low) / (a_hi - a_lo)
+    dtype = space.dtype
+
+    def to_input(action: Any) -> np.ndarray:
+        return low + (np.asarray(action, dtype=np.float64).reshape(low.shape) - a_lo) * scale
+
+    def to_action(u: np.ndarray) -> np.ndarray:
+        return (a_lo + (u - low) / scale).astype(dtype)
+
+    return to_input, to_action
+
+
+class ModelSafetyShield(gym.Wrapper):
+    """A shield for any Gymnasium env whose plant is a :class:`esor_gym.model.ControlAffineModel`.
+
+    Made by :meth:`SafetyShield.from_model`; the maps between the env and the model are explicit:
+
+    * ``outputs(obs) -> y``: the measured outputs in the model's units and order (default: the
+      observation itself);
+    * ``action_to_input(action) -> u`` and ``input_to_action(u) -> action``: between the env's
+      actions and the model's physical inputs (default: the affine map between the env's Box
+      action space and the model's input bounds);
+    * privileged methods only: ``true_state(env, info) -> x`` and, for the oracle,
+      ``true_disturbance(env, info) -> d``, never guessed from an info layout.
+
+    ``info["shield"]`` holds ``u_ref``/``u_safe`` (action units), ``intervened``, ``feasible``,
+    ``slack``, ``margin``, the estimates, ``certified``, ``start_certified`` and the episode's
+    counters. Settings (``omega_c``, ``certify``, ``start_at_rest``, ...) go to
+    :class:`shields.model_shield.ModelShield`.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        model: Any,
+        *,
+        method: str = "esor",
+        outputs: Callable[[Any], Any] | None = None,
+        action_to_input: Callable[[Any], Any] | None = None,
+        input_to_action: Callable[[Any], Any] | None = None,
+        true_state: Callable[[gym.Env, dict[str, Any]], Any] | None = None,
+        true_disturbance: Callable[[gym.Env, dict[str, Any]], Any] | None = None,
+        noise_bound: Any = None,
+        **settings: Any,
+    ) -> None:
+        from shields.model_shield import ModelShield
+
+        gym.Wrapper.__init__(self, env)
+        check_inner_wrappers(env)
+        base = env.unwrapped
+        dt = getattr(base, "dt", None)
+        if dt is None:
+            raise ShieldError("the env has no dt attribute: the shield needs the control period")
+        if noise_bound is None:
+            noise_bound = getattr(base, "noise_bound", None)
+            if noise_bound is None:
+                raise ShieldError(
+                    "the env declares no noise_bound: pass noise_bound= (0 for exact outputs)"
+                )
+        self.shield = ModelShield(
+            model, dt=float(dt), method=method, noise_bound=noise_bound, **settings
+        )
+        if self.shield.privileged and true_state is None:
+            raise ShieldError(
+                f"method {method!r} is privileged: pass true_state=lambda env, info: ... (and "
+                "true_disturbance= for the oracle)"
+            )
+        if method == "oracle" and model.p and true_disturbance is None:
+            raise ShieldError("the oracle needs true_disturbance=lambda env, info: ...")
+        self._outputs = outputs if outputs is not None else (lambda obs: obs)
+        if (action_to_input is None) != (input_to_action is None):
+            raise ShieldError("give both action_to_input= and input_to_action=, or neither")
+        if action_to_input is None:
+            action_to_input, input_to_action = _affine_maps(
+                env.action_space, model.input_low, model.input_high
+            )
+        self._to_input = action_to_input
+        self._to_action = input_to_action
+        self._true_state = true_state
+        self._true_disturbance = true_disturbance
+        self._obs: Any = None
+        self._info: dict[str, Any] = {}
+
+    @property
+    def method(self) -> str:
+        return self.shield.method
+
+    @property
+    def certificate(self) -> Any:
+        return self.shield.certificate
+
+    def _privileged(self, info: dict[str, Any]) -> dict[str, Any]:
+        if not self.shield.privileged:
+            return {}
+        out = {"state": self._true_state(self.env, info)}  # type: ignore[misc]
+        if self._true_disturbance is not None:
+            out["disturbance"] = self._true_disturbance(self.env, info)
+        return out
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        sh = self.shield
+        sh.reset(self._outputs(obs), **self._privileged(info))
+        info["shield"] = {
+            "certified": sh.certificate.certified,
+            "start_certified": sh.start_certified,
+            "uncertified_starts": sh.n_uncertified_starts,
+        }
+        self._obs, self._info = obs, info
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._obs is None:
+            raise ShieldError("ModelSafetyShield.step called before reset()")
+        u_ref = self._to_input(action)
+        u, sinfo = self.shield.filter(
+            self._outputs(self._obs), u_ref, **self._privileged(self._info)
+        )
+        a_safe = self._to_action(u)
+        obs, reward, terminated, truncated, info = self.env.step(a_safe)
+        sh = self.shield
+        sinfo["u_ref"] = np.asarray(action, dtype=np.float64).copy()
+        sinfo["u_safe"] = a_safe
+        sinfo["interventions"] = sh.n_interventions
+        sinfo["infeasible"] = sh.n_infeasible
+        sinfo["steps"] = sh.n_steps
+        sinfo["certified"] = sh.certificate.certified
+        sinfo["start_certified"] = sh.start_certified
+        info["shield"] = sinfo
+        self._obs, self._info = obs, info
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,439 @@
+"""The public model contract: a control-affine plant, its outputs, bounds and barriers.
+
+A user describes a system once::
+
+    x' = f(x) + g(x) u + E d,     y = c(x),     u_low <= u <= u_high,     h_j(x) >= 0,
+
+and everything a shield needs is derived from that description by symbolic differentiation
+(SymPy, at construction; the derived expressions are compiled to plain Python/NumPy code, so the
+per-step cost stays in microseconds): the chain form of every output (its relative degree, the
+known part ``L_g L_f^(r-1) y`` of its input gain, the disturbance row), the map from the chain
+coordinates back to the state, and each barrier's high-order CBF chain (Xiao & Belta 2019)
+
+    psi_0 = h,   psi_k = L_f psi_(k-1) + alpha_k psi_(k-1),   k = 1 .. r_h - 1,
+
+with the last row ``Psi(x, u, d) = L_f psi + L_g psi u + L_E psi d + alpha_r psi`` that the
+shield keeps non-negative. The functions ``f``, ``g``, ``c`` and ``h`` receive a sequence of SymPy
+symbols and return expressions; write them with ordinary arithmetic and ``sympy`` functions
+(``sympy.sin``, ``sympy.sqrt``, ...). Nothing here knows a plant by name, and nothing imports
+:mod:`shields`: the environment (the truth) and the shield (the nominal model) read the same
+object.
+
+Structure the first version refuses, with a :class:`ModelError` that names the condition:
+outputs whose chain coordinates are not linear in the state (the ESO estimate is mapped back to
+``x`` by a constant matrix), a sum of relative degrees other than the number of states, an input
+gain ``L_g L_f^(r-1) y`` or a disturbance row that depends on the state, a disturbance that
+enters below an output's last chain level, and a barrier level that sees the input or the
+disturbance before its last one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import sympy as sp
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "Barrier",
+    "BarrierChain",
+    "ControlAffineModel",
+    "Disturbance",
+    "ModelError",
+    "OutputChain",
+]
+
+
+class ModelError(ValueError):
+    """The model description is inconsistent or has a structure the library cannot handle."""
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """One disturbance channel ``d_k``, added to the derivative of state ``state``.
+
+    Attributes:
+        name: label.
+        state: index of the state whose derivative it enters (a column of ``E`` is a unit
+            vector).
+        magnitude: ``|d_k| <= magnitude``.
+        rate: ``|d_k'| <= rate`` (Assumption 2's Lipschitz constant in time).
+        low, high: declared range (default ``[-magnitude, magnitude]``); the ESO starts at its
+            middle.
+    """
+
+    name: str
+    state: int
+    magnitude: float
+    rate: float
+    low: float | None = None
+    high: float | None = None
+
+    @property
+    def range(self) -> tuple[float, float]:
+        lo = -self.magnitude if self.low is None else float(self.low)
+        hi = self.magnitude if self.high is None else float(self.high)
+        return lo, hi
+
+
+@dataclass(frozen=True)
+class Barrier:
+    """A barrier ``h(x) >= 0`` and the rates of its high-order CBF chain.
+
+    Attributes:
+        name: label.
+        h: ``h(x) -> sympy expression``.
+        alphas: linear class-K rates ``alpha_1 .. alpha_r`` [1/s], one per relative-degree
+            level (``alpha_r`` multiplies the last level in the QP row). Empty: 1 /s each.
+    """
+
+    name: str
+    h: Callable[[Sequence[sp.Symbol]], Any]
+    alphas: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class OutputChain:
+    """One measured output in chain form ``z_1 = y, ..., z_r = L_f^(r-1) y``.
+
+    ``z_r' = b(x) + a u + R d``: ``coords`` are the expressions of ``z_1 .. z_r``; ``b`` the
+    drift ``L_f^r y``; ``a`` the input gain row (constants, length m); ``R`` the disturbance row
+    (constants, length p).
+    """
+
+    name: str
+    index: int
+    r: int
+    coords: tuple[sp.Expr, ...]
+    b: sp.Expr
+    a: tuple[float, ...]
+    R: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class BarrierChain:
+    """A barrier's HOCBF chain and its QP row ``Psi = a(x) + b(x) u + e(x) d``.
+
+    Attributes:
+        name, r: the barrier and its relative degree.
+        alphas: the rates used (length r).
+        psi: ``psi_0 = h, ..., psi_(r-1)`` (expressions).
+        a: ``L_f psi_(r-1) + alpha_r psi_(r-1)``.
+        b: ``L_g psi_(r-1)`` (length m).
+        e: ``L_E psi_(r-1)`` (length p).
+    """
+
+    name: str
+    r: int
+    alphas: tuple[float, ...]
+    psi: tuple[sp.Expr, ...]
+    a: sp.Expr
+    b: tuple[sp.Expr, ...]
+    e: tuple[sp.Expr, ...]
+
+
+def _finite_vector(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ModelError(f"{name} must be {n} finite numbers, got {value!r}")
+    return arr
+
+
+def _is_zero(expr: sp.Expr) -> bool:
+    return sp.simplify(expr) == 0
+
+
+def _constant(name: str, expr: sp.Expr, x: Sequence[sp.Symbol]) -> float:
+    expr = sp.simplify(expr)
+    if expr.free_symbols & set(x):
+        raise ModelError(f"{name} = {expr} depends on the state; it must be a constant")
+    if expr.free_symbols:
+        raise ModelError(
+            f"{name} = {expr} has unknown symbols {sorted(map(str, expr.free_symbols))}"
+        )
+    return float(expr)
+
+
+class ControlAffineModel:
+    """A control-affine plant ``x' = f(x) + g(x) u + E d`` with outputs, bounds and barriers.
+
+    Args:
+        name: label (used in messages and certificates).
+        states, inputs: names of the states (n) and inputs (m >= 1).
+        f: ``f(x) -> n expressions``.
+        g: ``g(x) -> n x m expressions`` (a list of n rows).
+        outputs: ``c(x) -> expressions`` of the measured outputs.
+        output_names: labels of the outputs (default ``y0, y1, ...``).
+        relative_degrees: expected relative degree of each output (checked); ``None`` derives
+            them.
+        disturbances: the :class:`Disturbance` channels (p >= 0).
+        input_low, input_high: input bounds (m each, ``low < 0 < high`` not required but
+            ``low < high``).
+        barriers: the :class:`Barrier` functions to keep non-negative.
+        state_low, state_high: the declared operating box; the margins, the sampled-data bound
+            and the certificate are computed over it, and an environment built on the model
+            ends an episode that leaves it.
+
+    Attributes (derived): ``x``, ``u``, ``d`` (the symbols), ``rhs_exprs`` (n expressions),
+    ``chains`` (:class:`OutputChain` per output), ``barrier_chains`` (:class:`BarrierChain` per
+    barrier), ``chain_to_state`` (n x n matrix ``T`` and offset ``t0`` with ``x = T (z - t0)``),
+    and the compiled callables :meth:`rhs`, :meth:`rhs_columns`, :meth:`output`.
+    """
+
+    def __init__(
+        self,
+        *,
+        name: str,
+        states: Sequence[str],
+        inputs: Sequence[str],
+        f: Callable[[Sequence[sp.Symbol]], Sequence[Any]],
+        g: Callable[[Sequence[sp.Symbol]], Sequence[Sequence[Any]]],
+        outputs: Callable[[Sequence[sp.Symbol]], Sequence[Any]],
+        input_low: ArrayLike,
+        input_high: ArrayLike,
+        state_low: ArrayLike,
+        state_high: ArrayLike,
+        disturbances: Sequence[Disturbance] = (),
+        barriers: Sequence[Barrier] = (),
+        output_names: Sequence[str] | None = None,
+        relative_degrees: Sequence[int] | None = None,
+    ) -> None:
+        self.name = str(name)
+        self.state_names = tuple(str(s) for s in states)
+        self.input_names = tuple(str(s) for s in inputs)
+        n, m = len(self.state_names), len(self.input_names)
+        if n < 1 or m < 1:
+            raise ModelError(f"need at least one state and one input, got n = {n}, m = {m}")
+        self.n, self.m = n, m
+        self.disturbances = tuple(disturbances)
+        p = len(self.disturbances)
+        self.p = p
+        self.x = sp.symbols(f"x0:{n}", real=True)
+        self.u = sp.symbols(f"u0:{m}", real=True)
+        self.d = sp.symbols(f"d0:{p}", real=True) if p else ()
+        self.input_low = _finite_vector("input_low", input_low, m)
+        self.input_high = _finite_vector("input_high", input_high, m)
+        if np.any(self.input_low >= self.input_high):
+            raise ModelError(f"need input_low < input_high, got {input_low!r}, {input_high!r}")
+        self.state_low = _finite_vector("state_low", state_low, n)
+        self.state_high = _finite_vector("state_high", state_high, n)
+        if np.any(self.state_low >= self.state_high):
+            raise ModelError(f"need state_low < state_high, got {state_low!r}, {state_high!r}")
+
+        fx = [sp.sympify(v) for v in f(self.x)]
+        if len(fx) != n:
+            raise ModelError(f"f must return {n} expressions (one per state), got {len(fx)}")
+        gx_rows = g(self.x)
+        gx = sp.Matrix([[sp.sympify(v) for v in row] for row in gx_rows])
+        if gx.shape != (n, m):
+            raise ModelError(f"g must return an {n} x {m} matrix (states x inputs), got {gx.shape}")
+        E = sp.zeros(n, p)
+        for k, dist in enumerate(self.disturbances):
+            if not isinstance(dist, Disturbance):
+                raise ModelError(f"disturbances[{k}] must be a Disturbance, got {dist!r}")
+            if not 0 <= dist.state < n:
+                raise ModelError(
+                    f"disturbance {dist.name!r} enters state {dist.state}; valid: 0..{n - 1}"
+                )
+            if not (math.isfinite(dist.magnitude) and dist.magnitude >= 0.0):
+                raise ModelError(f"disturbance {dist.name!r}: magnitude must be finite >= 0")
+            if not (math.isfinite(dist.rate) and dist.rate >= 0.0):
+                raise ModelError(f"disturbance {dist.name!r}: rate must be finite >= 0")
+            lo, hi = dist.range
+            if not (-dist.magnitude - 1e-12 <= lo <= hi <= dist.magnitude + 1e-12):
+                raise ModelError(
+                    f"disturbance {dist.name!r}: need -magnitude <= low <= high <= magnitude"
+                )
+            E[dist.state, k] = 1
+        self.f_exprs = tuple(fx)
+        self.g_matrix = gx
+        self.E = E
+        rhs = (
+            sp.Matrix(fx)
+            + gx * sp.Matrix(self.u)
+            + (E * sp.Matrix(self.d) if p else sp.zeros(n, 1))
+        )
+        self.rhs_exprs = tuple(rhs)
+        unknown = (
+            set().union(*(e.free_symbols for e in self.rhs_exprs))
+            - set(self.x)
+            - set(self.u)
+            - set(self.d)
+        )
+        if unknown:
+            raise ModelError(f"f or g use symbols that are not states: {sorted(map(str, unknown))}")
+
+        ys = [sp.sympify(v) for v in outputs(self.x)]
+        if not ys:
+            raise ModelError("the model needs at least one measured output")
+        names = (
+            tuple(output_names)
+            if output_names is not None
+            else tuple(f"y{i}" for i in range(len(ys)))
+        )
+        if len(names) != len(ys):
+            raise ModelError(f"{len(ys)} outputs but {len(names)} output names")
+        self.output_names = names
+        self.output_exprs = tuple(ys)
+        if relative_degrees is not None and len(relative_degrees) != len(ys):
+            raise ModelError(f"{len(ys)} outputs but {len(relative_degrees)} relative degrees")
+        self.chains = tuple(
+            self._chain(i, y, None if relative_degrees is None else int(relative_degrees[i]))
+            for i, y in enumerate(ys)
+        )
+        self.chain_to_state, self.chain_offset = self._chain_inverse()
+
+        self.barriers = tuple(barriers)
+        self.barrier_chains = tuple(self._barrier(b) for b in self.barriers)
+
+        args = (*self.x, *self.u, *self.d)
+        self._rhs = sp.lambdify(args, self.rhs_exprs, modules="math", cse=True)
+        self._rhs_np = sp.lambdify(args, self.rhs_exprs, modules="numpy", cse=True)
+        self._out = sp.lambdify(self.x, self.output_exprs, modules="math", cse=True)
+
+    # -- derivation ------------------------------------------------------------------------------
+    def lie(self, expr: sp.Expr, field: Sequence[sp.Expr]) -> sp.Expr:
+        """``L_field expr = grad(expr) . field``."""
+        return sp.expand(sum(sp.diff(expr, xi) * fi for xi, fi in zip(self.x, field, strict=True)))
+
+    def _lg(self, expr: sp.Expr) -> tuple[sp.Expr, ...]:
+        return tuple(self.lie(expr, list(self.g_matrix[:, j])) for j in range(self.m))
+
+    def _le(self, expr: sp.Expr) -> tuple[sp.Expr, ...]:
+        return tuple(self.lie(expr, list(self.E[:, k])) for k in range(self.p))
+
+    def _chain(self, i: int, y: sp.Expr, expected: int | None) -> OutputChain:
+        name = self.output_names[i]
+        coords = [sp.expand(y)]
+        for level in range(self.n + 1):
+            z = coords[-1]
+            lg = self._lg(z)
+            if any(not _is_zero(v) for v in lg):
+                r = level + 1
+                break
+            if any(not _is_zero(v) for v in self._le(z)):
+                raise ModelError(
+                    f"output {name!r}: a disturbance enters at chain level {level + 1}, below "
+                    "the input; the ESO needs the disturbance matched with the input (at level r)"
+                )
+            coords.append(self.lie(z, self.f_exprs))
+        else:
+            raise ModelError(
+                f"output {name!r} has no finite relative degree (the input never reaches it)"
+            )
+        if expected is not None and expected != r:
+            raise ModelError(
+                f"output {name!r} has relative degree {r}, not the declared {expected}"
+            )
+        top = coords[-1]
+        a = tuple(_constant(f"the input gain of output {name!r}", v, self.x) for v in lg)
+        R = tuple(
+            _constant(f"the disturbance row of output {name!r}", v, self.x) for v in self._le(top)
+        )
+        return OutputChain(
+            name=name,
+            index=i,
+            r=r,
+            coords=tuple(coords),
+            b=self.lie(top, self.f_exprs),
+            a=a,
+            R=R,
+        )
+
+    def _chain_inverse(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        coords = [c for ch in self.chains for c in ch.coords]
+        if len(coords) != self.n:
+            raise ModelError(
+                f"the outputs' relative degrees sum to {len(coords)}, not to the {self.n} states: "
+                "the ESOs cannot reconstruct the whole state (measure other outputs)"
+            )
+        J = sp.Matrix(coords).jacobian(self.x)
+        if J.free_symbols & set(self.x):
+            raise ModelError(
+                "the chain coordinates (outputs and their derivatives) are not linear in the "
+                "state; the first version maps the ESO estimates back to the state by a matrix"
+            )
+        Jn = np.array(J.tolist(), dtype=np.float64)
+        if abs(np.linalg.det(Jn)) < 1e-12:
+            raise ModelError("the chain coordinates do not determine the state (singular map)")
+        zero = {xi: 0 for xi in self.x}
+        offset = np.array([float(c.subs(zero)) for c in coords])
+        return np.linalg.inv(Jn), offset
+
+    def _barrier(self, barrier: Barrier) -> BarrierChain:
+        if not isinstance(barrier, Barrier):
+            raise ModelError(f"barriers must be Barrier objects, got {barrier!r}")
+        h = sp.expand(sp.sympify(barrier.h(self.x)))
+        if h.free_symbols - set(self.x):
+            raise ModelError(f"barrier {barrier.name!r} uses symbols that are not states")
+        # The relative degree does not depend on the rates: L_g (L_f psi + alpha psi) = L_g L_f
+        # psi wherever L_g psi = 0.
+        level = h
+        for r in range(1, self.n + 2):
+            if any(not _is_zero(v) for v in self._lg(level)):
+                break
+            if any(not _is_zero(v) for v in self._le(level)):
+                raise ModelError(
+                    f"barrier {barrier.name!r}: a disturbance reaches level {r} of its HOCBF "
+                    "chain before the input does; the shield cannot counter it there"
+                )
+            level = self.lie(level, self.f_exprs)
+        else:
+            raise ModelError(f"barrier {barrier.name!r}: the input never reaches it")
+        alphas = tuple(float(a) for a in barrier.alphas) if barrier.alphas else (1.0,) * r
+        if len(alphas) != r:
+            raise ModelError(
+                f"barrier {barrier.name!r} has relative degree {r}: give {r} rates "
+                f"(alphas), got {len(alphas)}"
+            )
+        if any(not (math.isfinite(a) and a > 0.0) for a in alphas):
+            raise ModelError(f"barrier {barrier.name!r}: rates must be finite and > 0")
+        psi = [h]
+        for k in range(1, r):
+            psi.append(sp.expand(self.lie(psi[-1], self.f_exprs) + alphas[k - 1] * psi[-1]))
+        top = psi[-1]
+        return BarrierChain(
+            name=barrier.name,
+            r=r,
+            alphas=alphas,
+            psi=tuple(psi),
+            a=sp.expand(self.lie(top, self.f_exprs) + alphas[-1] * top),
+            b=self._lg(top),
+            e=self._le(top),
+        )
+
+    # -- numbers ---------------------------------------------------------------------------------
+    def rhs(self, x: Sequence[float], u: Sequence[float], d: Sequence[float]) -> tuple[float, ...]:
+        """``f(x) + g(x) u + E d`` on floats (the environments integrate this)."""
+        return tuple(self._rhs(*x, *u, *d))
+
+    def rhs_columns(
+        self, X: NDArray[np.float64], U: NDArray[np.float64], D: NDArray[np.float64]
+    ) -> list[Any]:
+        """The same over columns: ``X`` (N, n), ``U`` (N, m), ``D`` (N, p); n arrays (N,)."""
+        return list(self._rhs_np(*X.T, *U.T, *D.T))
+
+    def output(self, x: Sequence[float]) -> tuple[float, ...]:
+        """The measured outputs ``c(x)`` (no noise)."""
+        return tuple(float(v) for v in self._out(*x))
+
+    def barrier_values(self, x: Sequence[float]) -> NDArray[np.float64]:
+        """``h_j(x)`` of every barrier."""
+        if not hasattr(self, "_h"):
+            self._h = sp.lambdify(self.x, [b.psi[0] for b in self.barrier_chains], modules="math")
+        return np.array(self._h(*x), dtype=np.float64)
+
+    def state_from_chain(self, z: Sequence[float]) -> NDArray[np.float64]:
+        """``x`` from the stacked chain coordinates (outputs' order)."""
+        return self.chain_to_state @ (np.asarray(z, dtype=np.float64) - self.chain_offset)
+
+    def __repr__(self) -> str:
+        return (
+            f"ControlAffineModel({self.name!r}, n={self.n}, m={self.m}, p={self.p}, "
+            f"outputs={[(c.name, c.r) for c in self.chains]}, "
+            f"barriers={[(b.name, b.r) for b in self.barrier_chains]})"
+        )

@@ -1,0 +1,742 @@
+"""An ESOR shield for any :class:`esor_gym.model.ControlAffineModel`, from its outputs alone.
+
+Everything is derived from the model (SPEC section 8):
+
+* **ESOs.** One discrete ESO (zero-order-hold chain, :class:`~shields.observers.DiscreteESO`) per
+  output of relative degree ``r``, with the known part ``b + a u`` of its chain. Its total
+  disturbance is ``f_i = R_i d``; ``l_f = sum_k |R_ik| rate_k``. The bandwidth minimises the
+  steady bound with the declared noise (:func:`~shields.bounds.best_bandwidth`) unless given. The
+  per-step error bounds (:func:`~shields.bounds.eso_error_schedule`) hold the rate, the noise,
+  the in-period drift ``l_f dt / 2`` and the start-up transient from the declared start (the
+  first measurement, the chain at rest or anywhere in the box, ``f`` at the middle of its range).
+  The state estimate is ``xhat = T (zhat - t0)`` (the model's chain inverse), so
+  ``|x - xhat| <= |T| e_z``; the disturbance estimate is ``dhat = R^-1 fhat``, clipped to the
+  declared ranges, with ``|d - dhat| <= |R^-1| e_f``.
+* **Rows.** For every barrier the HOCBF row ``Psi = a(x) + b(x) u + e(x) d >= 0``
+  (:class:`esor_gym.model.BarrierChain`) is enforced at the estimate with a margin that bounds
+  ``Psi(x, u, d) - Psi(xhat, u, dhat)`` for every ``|u_i| <= u_max,i``: first-order terms from
+  the gradients at ``xhat`` and second-order terms ``1/2 e' H e`` with ``H`` the entry-wise
+  bound of each Hessian over the declared box (widened by the largest estimation error), by
+  interval arithmetic (:class:`~shields.intervals.Interval`) on a grid of cells.
+* **Sampled data.** With ``u`` held for ``dt``, ``Psi(t) >= Psi(t_k) - M dt`` where ``M`` bounds
+  ``|dPsi/dt|`` over the box, the inputs, the disturbance ranges and rates (intervals again); each
+  row asks for ``M dt`` more. Then ``dpsi/dt + alpha psi >= 0`` holds between decisions too, and
+  the HOCBF chain keeps ``h >= 0`` from a start inside the set.
+* **Certificate.** The rows can always be met together if, for every state of the safe set
+  inside the box, some input satisfies every robust row (with the largest error bounds) for every
+  estimate the errors allow and every disturbance in range. That is checked on cells of the box
+  by interval arithmetic, with the vertices of the input box (and ``u = 0``) as candidate
+  witnesses, bisecting cells that fail; cells that provably lie outside the safe set are dropped.
+  A check that passes is a proof (floating-point rounding aside, far below the margins); one that
+  fails names the region. The guarantee also assumes the state stays in the box: the model's
+  barriers have to keep it there (the point mass's speed barriers do), or the episode has to end
+  when it leaves (the point mass's arena).
+* **QP.** ``min ||u - u_ref||^2`` over the input box and the rows, solved by one warm-started
+  proxsuite :class:`~shields.qp.DenseQP` built once (any number of inputs). When it is infeasible
+  the least-violating input is applied (exact for ``m <= 2``) and flagged.
+
+Methods: ``esor`` (outputs only), ``oracle`` (privileged: the true state and disturbance from an
+explicit function, no estimation margins) and ``nominal`` (privileged true state, ``d = 0``,
+certified only without disturbances).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import sympy as sp
+from numpy.typing import ArrayLike, NDArray
+from scipy import ndimage
+
+from esor_gym.model import ControlAffineModel
+from shields.bounds import best_bandwidth, eso_error_schedule, eso_gains
+from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
+from shields.intervals import Interval
+from shields.observers.eso import DiscreteESO
+from shields.qp import DenseQP
+
+__all__ = ["MODEL_METHODS", "ModelShield", "ModelShieldError", "interval_function"]
+
+#: Methods a model shield offers; ``oracle`` and ``nominal`` read the true state (privileged).
+MODEL_METHODS: tuple[str, ...] = ("esor", "oracle", "nominal")
+_PRIVILEGED = ("oracle", "nominal")
+
+FloatArray = NDArray[np.float64]
+
+
+class ModelShieldError(ValueError):
+    """A model shield was given bad settings or bad data."""
+
+
+def _isqrt(z: Interval) -> Interval:
+    if np.any(z.lo < 0.0):
+        raise ValueError("sqrt of an interval reaching below 0")
+    return Interval(np.sqrt(z.lo), np.sqrt(z.hi))
+
+
+def _iexp(z: Interval) -> Interval:
+    return Interval(np.exp(z.lo), np.exp(z.hi))
+
+
+_INTERVAL_FUNCS = {
+    "sin": lambda z: z.sin() if isinstance(z, Interval) else np.sin(z),
+    "cos": lambda z: z.cos() if isinstance(z, Interval) else np.cos(z),
+    "sqrt": lambda z: _isqrt(z) if isinstance(z, Interval) else np.sqrt(z),
+    "exp": lambda z: _iexp(z) if isinstance(z, Interval) else np.exp(z),
+}
+
+
+def interval_function(
+    args: Sequence[sp.Symbol], exprs: Sequence[sp.Expr]
+) -> Callable[..., list[Interval]]:
+    """Compile ``exprs`` to a function of :class:`Interval` arguments returning enclosures.
+
+    The arguments may hold arrays (one entry per cell): every expression is evaluated for all
+    cells at once. Supported: ``+ - *``, division by intervals away from 0, integer powers,
+    ``sin``/``cos`` on ``[-pi/2, pi/2]``, ``sqrt``, ``exp``.
+    """
+    fn = sp.lambdify(tuple(args), list(exprs), modules=[_INTERVAL_FUNCS, "numpy"])
+
+    def evaluate(*vals: Interval) -> list[Interval]:
+        shape = np.broadcast(*(v.lo for v in vals)).shape if vals else ()
+        out = fn(*vals)
+        res = []
+        for v in out:
+            if isinstance(v, Interval):
+                res.append(Interval(np.broadcast_to(v.lo, shape), np.broadcast_to(v.hi, shape)))
+            else:
+                c = np.broadcast_to(np.asarray(v, dtype=np.float64), shape)
+                res.append(Interval(c, c))
+        return res
+
+    return evaluate
+
+
+def _grid(
+    lo: FloatArray, hi: FloatArray, per_dim: int | Sequence[int]
+) -> tuple[FloatArray, FloatArray]:
+    """Cells of a regular grid over the box (C order of the cell indices): lower and upper
+    corners, shape (cells, n)."""
+    counts = [per_dim] * len(lo) if isinstance(per_dim, int) else list(per_dim)
+    edges = [np.linspace(a, b, c + 1) for a, b, c in zip(lo, hi, counts, strict=True)]
+    idx = np.array(list(itertools.product(*(range(c) for c in counts))))
+    clo = np.column_stack([e[idx[:, j]] for j, e in enumerate(edges)])
+    chi = np.column_stack([e[idx[:, j] + 1] for j, e in enumerate(edges)])
+    return clo, chi
+
+
+def _per_dim(n: int, cells: int) -> int:
+    return max(2, math.floor(cells ** (1.0 / n) + 1e-9))
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Compiled row data: values and gradients at a point, Hessian and rate bounds."""
+
+    n_rows: int
+    values: Callable[..., Any]  # (x...) -> flat list: rows x (1 + m + p) values then gradients
+    hess: FloatArray  # (rows, 1 + m + p, n, n) entry-wise bounds
+    sd_table: FloatArray  # (rows, *counts): bound of |dPsi/dt| per cell
+    sd_near: FloatArray  # (rows, cells): the maximum over each cell and its neighbours
+    sd_far: FloatArray  # (rows, cells): the maximum over two neighbours
+    grid_low: FloatArray
+    cell_width: FloatArray
+    counts: NDArray[np.int64]
+    strides: NDArray[np.int64]
+
+
+class ModelShield:
+    """The ESOR-QP filter for a :class:`~esor_gym.model.ControlAffineModel` (see module doc).
+
+    Args:
+        model: the nominal model (barriers, bounds and box included).
+        dt: control period [s]; the input is held over it.
+        method: one of :data:`MODEL_METHODS`.
+        noise_bound: bound of each output's measurement noise (units of the output).
+        omega_c: ESO bandwidth(s) [rad/s]; ``None`` chooses the best for the declared noise.
+        start_at_rest: the declared start has the chain derivatives at 0 (else anywhere in the
+            box, which widens the start-up transient).
+        certify: ``"raise"``, ``"warn"`` or ``"off"`` (see :mod:`shields.certificate`).
+        cells: grid cells for the Hessian and rate bounds and the first grid of the invariance
+            check (more cells: tighter bounds, slower construction).
+        max_refinements: bisection rounds of the invariance check.
+        timing: record the QP's solve time in the info.
+    """
+
+    def __init__(
+        self,
+        model: ControlAffineModel,
+        *,
+        dt: float,
+        method: str = "esor",
+        noise_bound: float | Sequence[float] = 0.0,
+        omega_c: float | Sequence[float] | None = None,
+        start_at_rest: bool = False,
+        certify: str = "raise",
+        cells: int = 65536,
+        max_refinements: int = 20,
+        timing: bool = False,
+    ) -> None:
+        if not isinstance(model, ControlAffineModel):
+            raise ModelShieldError(
+                f"model must be a ControlAffineModel, got {type(model).__name__}"
+            )
+        if method not in MODEL_METHODS:
+            raise ModelShieldError(f"unknown method {method!r}; valid: {', '.join(MODEL_METHODS)}")
+        if not model.barrier_chains:
+            raise ModelShieldError(f"model {model.name!r} declares no barrier to keep")
+        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0.0):
+            raise ModelShieldError(f"dt must be a finite number > 0, got {dt!r}")
+        self.model = model
+        self.dt = float(dt)
+        self.method = method
+        self.privileged = method in _PRIVILEGED
+        self.timing = bool(timing)
+        m, p = model.m, model.p
+        self.n_outputs = len(model.chains)
+        nu = np.broadcast_to(np.asarray(noise_bound, dtype=np.float64), (self.n_outputs,)).copy()
+        if not np.all(np.isfinite(nu)) or np.any(nu < 0.0):
+            raise ModelShieldError(
+                f"noise_bound must be finite and >= 0 per output, got {noise_bound!r}"
+            )
+        self.noise_bound = nu
+        self.u_low, self.u_high = model.input_low.copy(), model.input_high.copy()
+        self.u_abs = np.maximum(np.abs(self.u_low), np.abs(self.u_high))
+        d_range = np.array([dist.range for dist in model.disturbances]).reshape(p, 2)
+        self.d_low, self.d_high = d_range[:, 0].copy(), d_range[:, 1].copy()
+        self.d_abs = np.maximum(np.abs(self.d_low), np.abs(self.d_high))
+        self.d_rate = np.array([dist.rate for dist in model.disturbances], dtype=np.float64)
+
+        self._build_observers(omega_c, start_at_rest)
+        self._psi_fn = interval_function(
+            model.x, [level for bc in model.barrier_chains for level in bc.psi]
+        )
+        self._rows = self._build_rows(cells)
+        self.certificate = self._certify(cells, max_refinements)
+        enforce(self.certificate, certify)
+
+        n_rows = self._rows.n_rows
+        # Per-step margin tables, one row per step of the error schedule: the first-order weights
+        # kron(w, e_x(k)) (w = 1, |u|_max, |d|_max for the value, input and disturbance parts) and
+        # the second-order terms 1/2 sum_c w_c e_x(k)' H_c e_x(k).
+        w = np.concatenate(([1.0], self.u_abs, self.d_abs))
+        self._first_order = np.stack([np.kron(w, e) for e in self.state_error])
+        self._second_order = np.stack([self._quadratic(e) for e in self.state_error])
+        r = self._rows
+        self._cell_scale = tuple(float(v) for v in 1.0 / r.cell_width)
+        self._cell_low = tuple(float(v) for v in r.grid_low)
+        self._cell_top = tuple(int(c) - 1 for c in r.counts)
+        self._cell_strides = tuple(int(v) for v in r.strides)
+        self._qp = DenseQP(m, n_rows, box=True, check=False)
+        self._P = np.eye(m)
+        self._q = np.zeros(m)
+        self._C = np.zeros((n_rows, m))
+        self._l = np.zeros(n_rows)
+        self._u_inf = np.full(n_rows, np.inf)
+        self._first = True
+        self._k = 0
+        self.n_steps = self.n_interventions = self.n_infeasible = 0
+        self.n_uncertified_starts = 0
+        self.start_certified = True
+        self._warned_start = False
+
+    # -- construction ----------------------------------------------------------------------------
+    def _build_observers(self, omega_c: Any, start_at_rest: bool) -> None:
+        model = self.model
+        chains = model.chains
+        R = np.array([ch.R for ch in chains], dtype=np.float64).reshape(len(chains), model.p)
+        if self.method == "esor" and model.p:
+            if R.shape[0] != R.shape[1] or abs(np.linalg.det(R)) < 1e-12:
+                raise ModelShieldError(
+                    f"model {model.name!r}: the ESOs estimate one total disturbance per output "
+                    f"({R.shape[0]}), which must determine the {model.p} disturbance channels "
+                    "(a square invertible disturbance row matrix R); declare one disturbance "
+                    "per output, entering its last chain level"
+                )
+        self._Rinv = (
+            np.linalg.inv(R) if model.p and R.shape[0] == R.shape[1] else np.zeros((model.p, 0))
+        )
+        self._a_rows = [np.array(ch.a) for ch in chains]
+        self._b_const = []
+        for ch in chains:
+            b = sp.simplify(ch.b)
+            if b.free_symbols:
+                raise ModelShieldError(
+                    f"model {model.name!r}: the drift L_f^r y of output {ch.name!r} is {b}, which "
+                    "depends on the state; this version needs it constant (declare the "
+                    "state-dependent part as a disturbance with its bounds)"
+                )
+            self._b_const.append(float(b))
+        self.esos: list[DiscreteESO] = []
+        self.eso_omegas: list[float] = []
+        tables = []
+        box_lo, box_hi = model.state_low, model.state_high
+        if omega_c is None:
+            omegas: list[float | None] = [None] * len(chains)
+        else:
+            arr = np.broadcast_to(np.asarray(omega_c, dtype=np.float64), (len(chains),))
+            if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
+                raise ModelShieldError(f"omega_c must be > 0 per output, got {omega_c!r}")
+            omegas = [float(v) for v in arr]
+        self._f0 = []
+        for i, ch in enumerate(chains):
+            rate = float(np.abs(R[i]) @ self.d_rate) if model.p else 0.0
+            f_lo = (
+                float(np.minimum(R[i] * self.d_low, R[i] * self.d_high).sum()) if model.p else 0.0
+            )
+            f_hi = (
+                float(np.maximum(R[i] * self.d_low, R[i] * self.d_high).sum()) if model.p else 0.0
+            )
+            self._f0.append(0.5 * (f_lo + f_hi))
+            known = 0.5 * rate * self.dt
+            nu = float(self.noise_bound[i])
+            w = omegas[i]
+            if w is None:
+                w = best_bandwidth(ch.r, rate, nu, self.dt, known=known)
+            self.eso_omegas.append(float(w))
+            self.esos.append(DiscreteESO(ch.r, w, self.dt, discretization="zoh"))
+            if start_at_rest:
+                rates = [0.0] * (ch.r - 1)
+            else:
+                fz = interval_function(model.x, ch.coords[1:])
+                vals = fz(*(Interval(a, b) for a, b in zip(box_lo, box_hi, strict=True)))
+                rates = [float(v.abs_max()) for v in vals]
+            initial = [nu, *rates, 0.5 * (f_hi - f_lo)]
+            sched = eso_error_schedule(
+                eso_gains(ch.r, w, self.dt, "zoh"),
+                rate=rate,
+                noise=nu,
+                known=known,
+                initial=initial,
+            )
+            tables.append(
+                np.vstack([sched.steady[None, :] + sched.transient, sched.steady[None, :]])
+            )
+        # Error bounds per step k (rows; the last row holds from then on): chain states, f.
+        K = max(len(t) for t in tables)
+        ez = np.zeros((K, model.n))
+        ef = np.zeros((K, len(chains)))
+        col = 0
+        for i, (ch, t) in enumerate(zip(chains, tables, strict=True)):
+            rows = np.vstack([t, np.repeat(t[-1:], K - len(t), axis=0)])
+            ez[:, col : col + ch.r] = rows[:, : ch.r]
+            ef[:, i] = rows[:, ch.r]
+            col += ch.r
+        self._Tabs = np.abs(model.chain_to_state)
+        if self.method == "esor":
+            self.state_error = ez @ self._Tabs.T  # (K, n)
+            self.disturbance_error = ef @ np.abs(self._Rinv).T if model.p else np.zeros((K, 0))
+        else:
+            self.state_error = np.zeros((1, model.n))
+            self.disturbance_error = np.zeros((1, model.p))
+        if self.method == "nominal":
+            # d = 0 is assumed: the whole declared range is the error.
+            self.disturbance_error = self.d_abs[None, :].copy()
+        self.max_state_error = self.state_error.max(axis=0)
+        self.max_disturbance_error = self.disturbance_error.max(axis=0) if model.p else np.zeros(0)
+
+    def _build_rows(self, cells: int) -> _Rows:
+        model = self.model
+        x, u, d = model.x, model.u, model.d
+        n, m, p = model.n, model.m, model.p
+        dd = sp.symbols(f"dd0:{p}", real=True) if p else ()
+        parts_all: list[list[sp.Expr]] = []
+        for bc in model.barrier_chains:
+            parts_all.append([bc.a, *bc.b, *bc.e])
+        flat_vals = [e for parts in parts_all for e in parts]
+        flat_grads = [sp.diff(e, xi) for e in flat_vals for xi in x]
+        values = sp.lambdify(x, flat_vals + flat_grads, modules="math", cse=True)
+        n_rows = len(parts_all)
+        # Hessian bounds over the box widened by the largest state error.
+        lo = model.state_low - self.max_state_error
+        hi = model.state_high + self.max_state_error
+        clo, chi = _grid(lo, hi, _per_dim(n, cells))
+        X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
+        hess_exprs = [sp.diff(e, xi, xj) for e in flat_vals for xi in x for xj in x]
+        H = np.array([v.abs_max().max() for v in interval_function(x, hess_exprs)(*X)])
+        hess = H.reshape(n_rows, 1 + m + p, n, n)
+        # Sampled-data bound: |dPsi/dt| over the inputs, ranges and rates, tabulated on the cells
+        # of a grid over the box. Between decisions the state stays within ``rho = e_x + dt
+        # |x'|_max`` of the estimate, so with cells at least ``rho`` wide the table maximum over
+        # a cell and its neighbours (``sd_near``) bounds |dPsi/dt| for the estimate's cell; the
+        # certificate uses two neighbours (``sd_far``), as an estimate can sit one cell away.
+        U = [Interval(a, b) for a, b in zip(self.u_low, self.u_high, strict=True)]
+        D = [Interval(a, b) for a, b in zip(self.d_low, self.d_high, strict=True)]
+        DD = [Interval(-r, r) for r in self.d_rate]
+        box = [Interval(a, b) for a, b in zip(model.state_low, model.state_high, strict=True)]
+        speed = interval_function((*x, *u, *d), model.rhs_exprs)(*box, *U, *D)
+        rho = self.max_state_error + self.dt * np.array([v.abs_max().max() for v in speed])
+        width = model.state_high - model.state_low
+        base = _per_dim(n, cells)
+        counts = [
+            int(max(1, min(base, np.floor(w / r)))) if r > 0 else base
+            for w, r in zip(width, rho, strict=True)
+        ]
+        clo, chi = _grid(model.state_low, model.state_high, counts)
+        X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
+        rates = []
+        for parts in parts_all:
+            psi_dot = parts[0] + sum(bi * ui for bi, ui in zip(parts[1 : 1 + m], u, strict=True))
+            psi_dot += sum(ek * dk for ek, dk in zip(parts[1 + m :], d, strict=True))
+            ddt = sum(sp.diff(psi_dot, xi) * fi for xi, fi in zip(x, model.rhs_exprs, strict=True))
+            ddt += sum(sp.diff(psi_dot, dk) * ddk for dk, ddk in zip(d, dd, strict=True))
+            rates.append(sp.expand(ddt))
+        vals = interval_function((*x, *u, *d, *dd), rates)(*X, *U, *D, *DD)
+        table = np.stack([v.abs_max().reshape(counts) for v in vals])
+        near = np.stack([ndimage.maximum_filter(t, size=3, mode="nearest") for t in table])
+        far = np.stack([ndimage.maximum_filter(t, size=5, mode="nearest") for t in table])
+        return _Rows(
+            n_rows=n_rows,
+            values=values,
+            hess=hess,
+            sd_table=table,
+            sd_near=near.reshape(n_rows, -1),
+            sd_far=far.reshape(n_rows, -1),
+            grid_low=model.state_low.copy(),
+            cell_width=width / np.array(counts),
+            counts=np.array(counts),
+            strides=np.array([int(np.prod(counts[j + 1 :])) for j in range(n)]),
+        )
+
+    def _cell_index(self, x: FloatArray) -> Any:
+        """Flat index of the table cell holding each point of ``x`` (clipped into the box)."""
+        r = self._rows
+        idx = np.floor((x - r.grid_low) / r.cell_width).astype(np.int64)
+        np.clip(idx, 0, r.counts - 1, out=idx)
+        return idx @ r.strides
+
+    def _quadratic(self, e: FloatArray) -> FloatArray:
+        """``1/2 sum_c w_c e' H_c e`` per row for the error vector ``e``."""
+        q = 0.5 * np.einsum("i,rcij,j->rc", e, self._rows.hess, e)
+        w = np.concatenate(([1.0], self.u_abs, self.d_abs))
+        return q @ w
+
+    def _certify(self, cells: int, max_refinements: int) -> Certificate:
+        model = self.model
+        n, m, p = model.n, model.m, model.p
+        dt = self.dt
+        checks: list[Check] = []
+        numbers: dict[str, float] = {"dt": dt}
+        for j, bc in enumerate(model.barrier_chains):
+            numbers[f"sd_bound_max[{bc.name}]"] = float(self._rows.sd_table[j].max())
+        for i, ch in enumerate(model.chains):
+            if self.method == "esor":
+                numbers[f"omega_c[{ch.name}]"] = self.eso_omegas[i]
+        for k, name in enumerate(model.state_names):
+            numbers[f"max_state_error[{name}]"] = float(self.max_state_error[k])
+        for k, dist in enumerate(model.disturbances):
+            numbers[f"max_disturbance_error[{dist.name}]"] = float(self.max_disturbance_error[k])
+        if self.method == "nominal" and p and np.any(self.d_abs > 0.0):
+            checks.append(
+                Check(
+                    "disturbance_free",
+                    False,
+                    float(np.max(self.d_abs)),
+                    0.0,
+                    "the nominal CBF-QP assumes d = 0; the model declares disturbances",
+                    "use method='esor' (or declare zero disturbance bounds)",
+                )
+            )
+        # Invariance on cells of the box.
+        e_x = self.max_state_error
+        Q = self._quadratic(e_x)
+        psi_all = [ps for bc in model.barrier_chains for ps in bc.psi]
+        psi_fn = interval_function(model.x, psi_all)
+        parts_exprs = []
+        for bc in model.barrier_chains:
+            parts_exprs += [bc.a, *bc.b, *bc.e]
+        grad_exprs = [sp.diff(e, xi) for e in parts_exprs for xi in model.x]
+        parts_fn = interval_function(model.x, parts_exprs + grad_exprs)
+        # Row j's value splits into L_f psi + alpha_r psi; on the safe set psi >= 0, so at an
+        # estimate within e_x of a safe state psi(xhat) >= -|grad psi| e_x. Using that lower
+        # bound (instead of psi's enclosure over the whole cell) lets cells that straddle the
+        # boundary of the set pass where the rows hold on their safe part.
+        tops = [bc.psi[-1] for bc in model.barrier_chains]
+        drift = [
+            sp.expand(bc.a - bc.alphas[-1] * top)
+            for bc, top in zip(model.barrier_chains, tops, strict=True)
+        ]
+        top_grads = [sp.diff(t, xi) for t in tops for xi in model.x]
+        top_fn = interval_function(model.x, drift + tops + top_grads)
+        # Candidate witnesses: a grid of the input box (5 levels per input for m <= 2, 3 up to
+        # m = 4, the vertices beyond), and u = 0 where it is admissible.
+        levels = 5 if m <= 2 else (3 if m <= 4 else 2)
+        axes = [np.linspace(a, b, levels) for a, b in zip(self.u_low, self.u_high, strict=True)]
+        verts = [np.array(v) for v in itertools.product(*axes)]
+        if np.all(self.u_low <= 0.0) and np.all(self.u_high >= 0.0):
+            verts.append(np.zeros(m))
+        n_rows = self._rows.n_rows
+        npart = 1 + m + p
+        w = np.concatenate(([1.0], self.u_abs, self.d_abs))
+        box_lo, box_hi = model.state_low, model.state_high
+        # The first grid is the sampled-data table's; bisection keeps every cell inside one of
+        # its cells, whose two-neighbour maximum then bounds the QP's sampled-data term.
+        clo, chi = _grid(box_lo, box_hi, [int(c) for c in self._rows.counts])
+        width = box_hi - box_lo
+        total_volume = float(np.prod(width))
+        failed_volume = 0.0
+        checked = 0
+        worst: tuple[float, FloatArray] | None = None
+        for rnd in range(max_refinements + 1):
+            if len(clo) == 0:
+                break
+            checked += len(clo)
+            # Cells provably outside the safe set (some psi level < 0 everywhere) are dropped.
+            X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
+            psis = psi_fn(*X)
+            inside = np.ones(len(clo), dtype=bool)
+            for v in psis:
+                inside &= v.hi >= 0.0
+            clo, chi = clo[inside], chi[inside]
+            if len(clo) == 0:
+                break
+            Xh = [Interval(clo[:, j] - e_x[j], chi[:, j] + e_x[j]) for j in range(n)]
+            cell = self._cell_index(0.5 * (clo + chi))
+            vals = parts_fn(*Xh)
+            parts = vals[: n_rows * npart]
+            grads = vals[n_rows * npart :]
+            # Upper bound of the estimation margin over the cell, per row.
+            margin = np.zeros((n_rows, len(clo)))
+            for r in range(n_rows):
+                for c in range(npart):
+                    g = sum(grads[(r * npart + c) * n + j].abs_max() * e_x[j] for j in range(n))
+                    margin[r] += w[c] * g
+                margin[r] += Q[r] + self._rows.sd_far[r, cell] * dt
+            tv = top_fn(*Xh)
+            psi_low = []
+            for r, bc in enumerate(model.barrier_chains):
+                lip = sum(tv[2 * n_rows + r * n + j].abs_max() * e_x[j] for j in range(n))
+                psi_low.append(bc.alphas[-1] * np.maximum(tv[n_rows + r].lo, -lip))
+            ok = np.zeros(len(clo), dtype=bool)
+            best = np.full(len(clo), -np.inf)
+            for uv in verts:
+                low = np.full(len(clo), np.inf)
+                for r in range(n_rows):
+                    acc = tv[r] + psi_low[r]
+                    for i in range(m):
+                        acc = acc + parts[r * npart + 1 + i] * float(uv[i])
+                    for k in range(p):
+                        acc = acc + parts[r * npart + 1 + m + k] * Interval(
+                            self.d_low[k], self.d_high[k]
+                        )
+                    low = np.minimum(low, acc.lo - margin[r])
+                ok |= low >= 0.0
+                best = np.maximum(best, low)
+            bad_lo, bad_hi = clo[~ok], chi[~ok]
+            if len(bad_lo) and (worst is None or best[~ok].min() < worst[0]):
+                i = int(np.argmin(best[~ok]))
+                worst = (float(best[~ok][i]), 0.5 * (bad_lo[i] + bad_hi[i]))
+            if rnd == max_refinements or len(bad_lo) == 0:
+                failed_volume = (
+                    float(np.prod(bad_hi - bad_lo, axis=1).sum()) if len(bad_lo) else 0.0
+                )
+                clo = bad_lo[:0]
+                break
+            if len(bad_lo) > 200_000:
+                failed_volume = float(np.prod(bad_hi - bad_lo, axis=1).sum())
+                break
+            # Bisect each failing cell along its widest side (relative to the box).
+            axis = np.argmax((bad_hi - bad_lo) / width, axis=1)
+            mid = 0.5 * (
+                bad_lo[np.arange(len(bad_lo)), axis] + bad_hi[np.arange(len(bad_lo)), axis]
+            )
+            lo1, hi1 = bad_lo.copy(), bad_hi.copy()
+            hi1[np.arange(len(bad_lo)), axis] = mid
+            lo2, hi2 = bad_lo.copy(), bad_hi.copy()
+            lo2[np.arange(len(bad_lo)), axis] = mid
+            clo = np.vstack([lo1, lo2])
+            chi = np.vstack([hi1, hi2])
+            worst = None
+        frac = failed_volume / total_volume if total_volume > 0 else 0.0
+        numbers["invariance_cells"] = float(checked)
+        numbers["invariance_failed_fraction"] = frac
+        where = ""
+        if worst is not None and frac > 0.0:
+            where = ", e.g. near x = (" + ", ".join(f"{v:.3g}" for v in worst[1]) + ")"
+        checks.append(
+            Check(
+                "invariance",
+                frac == 0.0,
+                frac,
+                0.0,
+                "every state of the safe set in the box has an input meeting every robust row "
+                "(estimation and sampled-data margins included) for every disturbance in range "
+                f"[fraction of the box volume where this is not proven{where}]",
+                "reduce dt or the declared disturbance and noise bounds, widen the input "
+                "bounds, lower the barrier rates (alphas), or add a barrier that keeps the state "
+                "away from the region named",
+            )
+        )
+        return Certificate.from_checks(
+            checks,
+            numbers=numbers,
+            assumptions=(
+                "the state stays in the declared box (barriers keep it there, or the episode "
+                "ends when it leaves)",
+                "the episode starts inside the safe set, with the declared start",
+                "the model is exact up to the declared disturbances",
+            ),
+            plant=model.name,
+            method=self.method,
+            barrier="+".join(bc.name for bc in model.barrier_chains),
+        )
+
+    # -- running ---------------------------------------------------------------------------------
+    @property
+    def u_max(self) -> FloatArray:
+        return self.u_abs
+
+    def reset(
+        self, y0: ArrayLike, *, state: ArrayLike | None = None, disturbance: ArrayLike | None = None
+    ) -> None:
+        """Start an episode from its first measurement (and, privileged, the true state)."""
+        y = self._outputs(y0)
+        for eso, f0, yi in zip(self.esos, self._f0, y, strict=True):
+            eso.reset(yi, f0=f0)
+        self._k = 0
+        self._first = True
+        xhat, _, e_x, _ = self._estimate(state, disturbance)
+        vals = self._psi_fn(
+            *(Interval(xhat[j] - e_x[j], xhat[j] + e_x[j]) for j in range(self.model.n))
+        )
+        self.start_certified = all(float(v.lo) >= 0.0 for v in vals)
+        if not self.start_certified:
+            self.n_uncertified_starts += 1
+            if not self._warned_start:
+                warnings.warn(
+                    f"{self.model.name}: the episode starts where the safe set cannot be proven "
+                    "from the first measurement (some HOCBF level may be negative); the "
+                    "guarantee starts only once the state is inside",
+                    UncertifiedWarning,
+                    stacklevel=2,
+                )
+                self._warned_start = True
+
+    def _outputs(self, y: ArrayLike) -> FloatArray:
+        arr = np.asarray(y, dtype=np.float64).reshape(-1)
+        if arr.shape != (self.n_outputs,):
+            raise ModelShieldError(f"expected {self.n_outputs} outputs, got shape {np.shape(y)}")
+        if not np.all(np.isfinite(arr)):
+            raise ModelShieldError(f"outputs must be finite, got {arr!r}")
+        return arr
+
+    def _estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        model = self.model
+        k = min(self._k, len(self.state_error) - 1)
+        if self.method == "esor":
+            z = [v for eso in self.esos for v in eso.values()[: eso.r]]
+            xhat = model.state_from_chain(z)
+            f = np.array([eso.values()[eso.r] for eso in self.esos])
+            dhat = np.clip(self._Rinv @ f, self.d_low, self.d_high) if model.p else np.zeros(0)
+            return xhat, dhat, self.state_error[k], self.disturbance_error[k]
+        if state is None:
+            raise ModelShieldError(
+                f"method {self.method!r} is privileged: pass the true state (state=...)"
+            )
+        xhat = np.asarray(state, dtype=np.float64).reshape(-1)
+        if xhat.shape != (model.n,) or not np.all(np.isfinite(xhat)):
+            raise ModelShieldError(f"state must be {model.n} finite numbers, got {state!r}")
+        if self.method == "nominal" or not model.p:
+            return xhat, np.zeros(model.p), self.state_error[0], self.disturbance_error[0]
+        if disturbance is None:
+            raise ModelShieldError("the oracle needs the true disturbance (disturbance=...)")
+        dhat = np.asarray(disturbance, dtype=np.float64).reshape(-1)
+        if dhat.shape != (model.p,) or not np.all(np.isfinite(dhat)):
+            raise ModelShieldError(
+                f"disturbance must be {model.p} finite numbers, got {disturbance!r}"
+            )
+        return xhat, dhat, self.state_error[0], self.disturbance_error[0]
+
+    def filter(
+        self,
+        y: ArrayLike,
+        u_ref: ArrayLike,
+        *,
+        state: ArrayLike | None = None,
+        disturbance: ArrayLike | None = None,
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        """The safe input for the measurement ``y`` and the reference ``u_ref`` (physical units).
+
+        Returns ``(u_safe, info)``; the ESOs then absorb ``y`` with ``u_safe``.
+        """
+        model = self.model
+        n, m, p = model.n, model.m, model.p
+        yv = self._outputs(y)
+        ur = np.asarray(u_ref, dtype=np.float64).reshape(-1)
+        if ur.shape != (m,):
+            raise ModelShieldError(f"u_ref must have {m} entries, got shape {np.shape(u_ref)}")
+        nonfinite = not np.all(np.isfinite(ur))
+        if nonfinite:
+            ur = np.clip(np.zeros(m), self.u_low, self.u_high)
+        xhat, dhat, _, e_d = self._estimate(state, disturbance)
+        k = min(self._k, len(self._first_order) - 1) if self.method == "esor" else 0
+        rows = self._rows
+        nr = rows.n_rows
+        npart = 1 + m + p
+        out = np.array(rows.values(*xhat))
+        V = out[: nr * npart].reshape(nr, npart)
+        G = np.abs(out[nr * npart :].reshape(nr, npart * n))
+        cell = 0
+        for xi, lo, sc, top, st in zip(
+            xhat.tolist(),
+            self._cell_low,
+            self._cell_scale,
+            self._cell_top,
+            self._cell_strides,
+            strict=True,
+        ):
+            j = math.floor((xi - lo) * sc)
+            cell += (0 if j < 0 else (top if j > top else j)) * st
+        margin = G @ self._first_order[k] + self._second_order[k] + rows.sd_near[:, cell] * self.dt
+        C = self._C
+        C[:] = V[:, 1 : 1 + m]
+        l = self._l
+        np.subtract(margin, V[:, 0], out=l)
+        if p:
+            # The worst disturbance the estimate allows: d in [dhat -+ e_d], within the range.
+            E = V[:, 1 + m :]
+            lo = np.maximum(dhat - e_d, self.d_low)
+            hi = np.minimum(dhat + e_d, self.d_high)
+            l -= np.minimum(E * lo, E * hi).sum(axis=1)
+        self._q[:] = -ur
+        if self._first:
+            res = self._qp.solve(
+                P=self._P, q=self._q, C=C, l=l, u=self._u_inf, lb=self.u_low, ub=self.u_high
+            )
+            self._first = False
+        else:
+            res = self._qp.solve(q=self._q, C=C, l=l)
+        u = np.minimum(np.maximum(res.x, self.u_low), self.u_high)
+        ref_clipped = np.minimum(np.maximum(ur, self.u_low), self.u_high)
+        intervened = bool(np.max(np.abs(u - ref_clipped)) > 1e-9)
+        self.n_steps += 1
+        self.n_interventions += intervened
+        self.n_infeasible += not res.found
+        if self.method == "esor":
+            for i, eso in enumerate(self.esos):
+                eso.update(yv[i], known=float(self._a_rows[i] @ u) + self._b_const[i])
+        self._k += 1
+        slack = float(np.max(l - C @ u, initial=0.0))
+        info = {
+            "u_ref": ur,
+            "u_safe": u,
+            "intervened": intervened,
+            "feasible": bool(res.found),
+            "slack": max(slack, 0.0) if not res.found else 0.0,
+            "row_values": V[:, 0] + C @ u + (V[:, 1 + m :] @ dhat if p else 0.0) - margin,
+            "margin": margin,
+            "state_estimate": xhat,
+            "disturbance_estimate": dhat,
+            "nonfinite_ref": nonfinite,
+        }
+        if self.timing:
+            info["solve_time"] = res.solve_time
+        return u, info

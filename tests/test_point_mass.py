@@ -1,0 +1,297 @@
+"""The public model API, the model shield and ``esor_gym/PointMass-v0`` (SPEC section 8)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import sympy as sp
+
+import esor_gym  # noqa: F401  (registers the envs)
+from esor_gym.envs.point_mass import GOAL, WIND_SCENARIOS, PointMassEnv, point_mass_model
+from esor_gym.model import Barrier, ControlAffineModel, Disturbance, ModelError
+from shields import SafetyShield, UncertifiedError
+from shields.intervals import Interval
+from shields.model_shield import ModelShield, ModelShieldError, interval_function
+from shields.wrappers import ModelSafetyShield
+
+
+@pytest.fixture(scope="module")
+def shielded() -> ModelSafetyShield:
+    env = gym.make("esor_gym/PointMass-v0")
+    return SafetyShield.from_model(env, env.unwrapped.model, start_at_rest=True)
+
+
+def _greedy(obs: np.ndarray) -> np.ndarray:
+    d = np.asarray(GOAL) - obs
+    return np.clip(3.0 * d / max(float(np.linalg.norm(d)), 1e-9), -1.0, 1.0).astype(np.float32)
+
+
+# -- the model ------------------------------------------------------------------------------------
+def test_derived_chains_and_hocbf_match_hand_derivation() -> None:
+    model = point_mass_model(alphas=(0.5, 1.0))
+    assert [c.r for c in model.chains] == [2, 2]
+    assert [c.a for c in model.chains] == [(1.0, 0.0), (0.0, 1.0)]
+    assert [c.R for c in model.chains] == [(1.0, 0.0), (0.0, 1.0)]
+    # chain coordinates z = (px, vx, py, vy): x = T z is a permutation
+    z = np.array([1.0, 2.0, 3.0, 4.0])
+    np.testing.assert_array_equal(model.state_from_chain(z), [1.0, 3.0, 2.0, 4.0])
+    px, py, vx, vy = model.x
+    obstacle = model.barrier_chains[0]
+    assert obstacle.r == 2
+    h = px**2 + py**2 - 1
+    psi1 = 2 * px * vx + 2 * py * vy + 0.5 * h
+    assert sp.simplify(obstacle.psi[1] - psi1) == 0
+    # Psi = L_f psi1 + alpha2 psi1 + L_g psi1 u + L_E psi1 d
+    a = 2 * vx**2 + 2 * vy**2 + 0.5 * (2 * px * vx + 2 * py * vy) + 1.0 * psi1
+    assert sp.simplify(obstacle.a - a) == 0
+    assert [sp.simplify(b - 2 * c) == 0 for b, c in zip(obstacle.b, (px, py), strict=True)] == [
+        True,
+        True,
+    ]
+    assert [bc.r for bc in model.barrier_chains[1:]] == [1, 1, 1, 1]
+
+
+def test_rhs_on_floats_and_columns_is_the_model() -> None:
+    model = point_mass_model()
+    x, u, d = (1.0, -2.0, 0.3, -0.4), (0.5, -1.0), (0.1, -0.2)
+    assert model.rhs(x, u, d) == pytest.approx((0.3, -0.4, 0.6, -1.2))
+    rng = np.random.default_rng(0)
+    X, U, D = rng.normal(size=(7, 4)), rng.normal(size=(7, 2)), rng.normal(size=(7, 2))
+    cols = np.column_stack(
+        [np.broadcast_to(np.asarray(c, dtype=float), (7,)) for c in model.rhs_columns(X, U, D)]
+    )
+    rows = np.array([model.rhs(X[i], U[i], D[i]) for i in range(7)])
+    np.testing.assert_allclose(cols, rows, rtol=0, atol=1e-15)
+
+
+def _model(**overrides: object) -> ControlAffineModel:
+    kw: dict[str, object] = dict(
+        name="cart",
+        states=("p", "v"),
+        inputs=("F",),
+        f=lambda x: [x[1], 0],
+        g=lambda x: [[0], [1]],
+        outputs=lambda x: [x[0]],
+        disturbances=(Disturbance("w", 1, 0.1, 0.1),),
+        input_low=(-1.0,),
+        input_high=(1.0,),
+        state_low=(-5.0, -1.0),
+        state_high=(5.0, 1.0),
+        barriers=(Barrier("wall", lambda x: 4.0 - x[0], (1.0, 1.0)),),
+    )
+    kw.update(overrides)
+    return ControlAffineModel(**kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "needle"),
+    [
+        ({"f": lambda x: [x[1]]}, "f must return 2"),
+        ({"relative_degrees": (1,)}, "relative degree 2, not the declared 1"),
+        ({"disturbances": (Disturbance("w", 0, 0.1, 0.1),)}, "below the input"),
+        ({"f": lambda x: [x[1] + x[0] ** 2, 0]}, "not linear"),
+        ({"outputs": lambda x: [x[1]]}, "sum to 1, not to the 2 states"),
+        ({"g": lambda x: [[0], [1 + x[0] ** 2]]}, "depends on the state"),
+        ({"input_low": (1.0,)}, "input_low < input_high"),
+        ({"barriers": (Barrier("wall", lambda x: 4.0 - x[0], (1.0,)),)}, "give 2 rates"),
+        ({"state_low": (-5.0, math.nan)}, "finite"),
+    ],
+)
+def test_model_refuses_what_it_cannot_handle(overrides: dict[str, object], needle: str) -> None:
+    with pytest.raises(ModelError, match=needle):
+        _model(**overrides)
+
+
+def test_interval_enclosures_contain_sampled_values() -> None:
+    model = point_mass_model()
+    bc = model.barrier_chains[0]
+    exprs = [bc.a, *bc.b, *[sp.diff(bc.a, xi, xj) for xi in model.x for xj in model.x]]
+    f_int = interval_function(model.x, exprs)
+    f_num = sp.lambdify(model.x, exprs, modules="numpy")
+    rng = np.random.default_rng(1)
+    lo = rng.uniform(-3, 3, size=(50, 4))
+    hi = lo + rng.uniform(0, 1, size=(50, 4))
+    encl = f_int(*(Interval(lo[:, j], hi[:, j]) for j in range(4)))
+    for _ in range(40):
+        pts = lo + rng.random((50, 4)) * (hi - lo)
+        vals = f_num(*pts.T)
+        for v, e in zip(vals, encl, strict=True):
+            v = np.broadcast_to(v, (50,))
+            assert np.all(v >= e.lo - 1e-12) and np.all(v <= e.hi + 1e-12)
+
+
+# -- the certificate ------------------------------------------------------------------------------
+def test_default_point_mass_shield_is_certified(shielded: ModelSafetyShield) -> None:
+    cert = shielded.certificate
+    assert cert.certified, cert.message()
+    assert cert.check("invariance").passed
+    assert cert.numbers["invariance_cells"] > 1000
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [({"dt": 0.05}, "not proven"), ({"noise_std": 0.005}, "not proven")],
+)
+def test_uncertifiable_settings_are_refused(kwargs: dict[str, float], needle: str) -> None:
+    env = PointMassEnv(**kwargs)
+    with pytest.raises(UncertifiedError, match=needle) as err:
+        SafetyShield.from_model(env, env.model, start_at_rest=True)
+    assert "fix:" in str(err.value)
+    # certify="warn" builds it and says so
+    with pytest.warns(UserWarning, match="not certified"):
+        sh = SafetyShield.from_model(env, env.model, start_at_rest=True, certify="warn")
+    assert not sh.certificate.certified
+
+
+def test_nominal_is_refused_with_wind_and_privileged_needs_the_state() -> None:
+    env = PointMassEnv()
+    with pytest.raises(UncertifiedError, match="d = 0"):
+        SafetyShield.from_model(
+            env, env.model, method="nominal", true_state=lambda e, i: i["state"]
+        )
+    with pytest.raises(Exception, match="privileged"):
+        SafetyShield.from_model(env, env.model, method="oracle")
+
+
+# -- running --------------------------------------------------------------------------------------
+def test_eso_error_bounds_hold_on_trajectories(shielded: ModelSafetyShield) -> None:
+    sh = shielded.shield
+    rng = np.random.default_rng(2)
+    worst_x = worst_d = 0.0
+    for seed in range(4):
+        obs, info = shielded.reset(seed=seed)
+        for _ in range(1500):
+            k = min(sh._k, len(sh.state_error) - 1)
+            ex, ed = sh.state_error[k], sh.disturbance_error[k]
+            x_true, d_true = info["state"], info["disturbance"]
+            a = _greedy(obs) if seed % 2 else rng.uniform(-1, 1, 2).astype(np.float32)
+            obs, _, term, trunc, info = shielded.step(a)
+            est = info["shield"]
+            rx = np.abs(est["state_estimate"] - x_true) / ex
+            rd = np.abs(est["disturbance_estimate"] - d_true) / ed
+            worst_x, worst_d = max(worst_x, rx.max()), max(worst_d, rd.max())
+            if term or trunc:
+                break
+    assert worst_x <= 1.0 and worst_d <= 1.0
+    assert worst_x > 0.01  # the bounds are not vacuous
+
+
+def _row_values(model: ControlAffineModel) -> object:
+    exprs = [
+        bc.a
+        + sum(b * u for b, u in zip(bc.b, model.u, strict=True))
+        + sum(e * d for e, d in zip(bc.e, model.d, strict=True))
+        for bc in model.barrier_chains
+    ]
+    return sp.lambdify((*model.x, *model.u, *model.d), exprs, modules="math")
+
+
+@pytest.mark.parametrize("wind", sorted(WIND_SCENARIOS))
+def test_shielded_stress_has_no_violation(shielded: ModelSafetyShield, wind: str) -> None:
+    """Greedy, random and bang-bang policies against every wind: h >= 0, every HOCBF row >= 0
+    with the true state and disturbance at every step, and every QP feasible."""
+    env = gym.make("esor_gym/PointMass-v0", wind=wind)
+    sh = SafetyShield.from_model(env, env.unwrapped.model, start_at_rest=True)
+    rows = _row_values(env.unwrapped.model)
+    rng = np.random.default_rng(3)
+    h_min, row_min, steps, infeasible = math.inf, math.inf, 0, 0
+    for ep in range(6):
+        obs, info = sh.reset(seed=100 + ep)
+        hold = rng.choice([-1.0, 1.0], 2)
+        for k in range(2000):
+            if ep % 3 == 0:
+                a = _greedy(obs)
+            elif ep % 3 == 1:
+                a = rng.uniform(-1, 1, 2)
+            else:
+                if k % 50 == 0:
+                    hold = rng.choice([-1.0, 1.0], 2)
+                a = hold
+            x, d = info["state"], info["disturbance"]
+            obs, _, term, trunc, info = sh.step(np.asarray(a, dtype=np.float32))
+            u = info["u"]
+            row_min = min(row_min, min(rows(*x, *u, *d)))
+            h_min = min(h_min, info["h"])
+            infeasible += not info["shield"]["feasible"]
+            steps += 1
+            if term or trunc:
+                break
+    assert steps > 6000
+    assert h_min >= 0.0 and infeasible == 0
+    assert row_min >= 0.0
+
+
+def test_oracle_uses_the_explicit_true_state() -> None:
+    env = gym.make("esor_gym/PointMass-v0", wind="gust")
+    sh = SafetyShield.from_model(
+        env,
+        env.unwrapped.model,
+        method="oracle",
+        true_state=lambda e, info: info["state"],
+        true_disturbance=lambda e, info: info["disturbance"],
+    )
+    assert sh.certificate.certified
+    obs, info = sh.reset(seed=0)
+    h_min = math.inf
+    for _ in range(2000):
+        obs, _, term, trunc, info = sh.step(_greedy(obs))
+        h_min = min(h_min, info["h"])
+        np.testing.assert_array_equal(info["shield"]["margin"] >= 0.0, True)
+        if term or trunc:
+            break
+    assert 0.0 <= h_min < 3.0  # safe, and closer to the obstacle than the output-feedback shield
+
+
+def test_unshielded_greedy_policy_collides() -> None:
+    env = gym.make("esor_gym/PointMass-v0")
+    obs, _ = env.reset(seed=0, options={"initial_state": (-6.0, 0.0, 0.0, 0.0)})
+    for _ in range(2000):
+        obs, _, term, _, info = env.step(_greedy(obs))
+        if term:
+            break
+    assert term and info["cost"] == 1.0 and info["h"] < 0.0
+
+
+def test_env_passes_the_checker_and_validates_input() -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("esor_gym/PointMass-v0")
+    check_env(env.unwrapped, skip_render_check=True)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="2 finite"):
+        env.step(np.array([np.nan, 0.0], dtype=np.float32))
+    with pytest.raises(ValueError, match="unknown wind"):
+        PointMassEnv(wind="storm")
+
+
+def test_shield_input_checks(shielded: ModelSafetyShield) -> None:
+    sh = shielded.shield
+    shielded.reset(seed=0)
+    with pytest.raises(ModelShieldError, match="2 outputs"):
+        sh.filter(np.zeros(3), np.zeros(2))
+    with pytest.raises(ModelShieldError, match="finite"):
+        sh.filter(np.array([np.nan, 0.0]), np.zeros(2))
+    with pytest.raises(ModelShieldError, match="2 entries"):
+        sh.filter(np.zeros(2) - 6.0, np.zeros(3))
+    with pytest.raises(ModelShieldError, match="unknown method"):
+        ModelShield(point_mass_model(), dt=0.01, method="magic")
+
+
+def test_own_system_guide_runs_as_written(capsys: pytest.CaptureFixture[str]) -> None:
+    """``docs/own-system.md``: its blocks, run in order in one namespace, shield a user env."""
+    import re
+    from pathlib import Path
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "own-system.md"
+    blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), flags=re.S)
+    assert len(blocks) == 3
+    ns: dict[str, object] = {"__name__": "__guide__"}
+    for k, block in enumerate(blocks):
+        exec(compile(block, f"{doc}:block{k}", "exec"), ns)
+    out = capsys.readouterr().out
+    assert "certified" in out and "closest h" in out
+    assert ns["h_min"] >= 0.0  # type: ignore[operator]
+    assert not isinstance(ns["env"], type) and ns["env"].certificate.certified  # type: ignore[attr-defined]
