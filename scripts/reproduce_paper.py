@@ -6,7 +6,7 @@ Usage::
 
 Writes ``DIR/fig1_acc_speed_input.png``, ``fig2_acc_h.png``, ``fig4_segway_p_phi.png``,
 ``fig5_segway_h.png``, ``summary.json`` and ``report.md``, each atomically. The experiments,
-metrics and claim checks are in :mod:`shields.paper`, the figures in :mod:`shields.plots`.
+metrics and claim checks are in :mod:`experiments.paper` (`scripts/experiments/`), the figures in :mod:`experiments.plots`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from shields import paper, plots
+from experiments import paper, plots
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:

@@ -3,6 +3,7 @@
 Usage:
     python scripts/stress.py --campaign --out results/campaign [--episodes 150] [--quick]
     python scripts/stress.py --conservatism
+    python scripts/stress.py --point-mass [--episodes 25]
     python scripts/stress.py [--seeds 50]
 
 ``--campaign`` (SPEC section 7): every named scenario of both envs x five policies (full +1,
@@ -16,7 +17,12 @@ a rerun continues where it stopped). About 100,000 episodes with the defaults.
 and intervention rate, certified default against the paper's settings, on the paper scenario
 and the RL comparison's env.
 
-Without either: the worst true h of every shield method (the paper's modes and
+``--point-mass``: ``esor_gym/PointMass-v0`` behind ``SafetyShield.from_model`` (the public model
+API), every wind x four policies (straight at the goal through the obstacle, full +x, uniform
+random, bang-bang switching every 0.5 s): episodes, violations, worst true h, smallest true HOCBF
+row, infeasible steps, interventions.
+
+Without any: the worst true h of every shield method (the paper's modes and
 baselines uncertified) over aggressive policies and ``--seeds`` random admissible
 disturbances, from the paper's start.
 """
@@ -35,7 +41,7 @@ from agents.envs import resolve_env_kwargs
 from agents.evaluation import ACC_FOLLOWABLE_LEAD
 from esor_gym.disturbances import RandomStopAndGo
 from shields import make_shield
-from shields.campaign import format_table, iterate, run_campaign, totals
+from experiments.campaign import format_table, iterate, run_campaign, totals
 from shields.certificate import UncertifiedWarning
 from shields.evaluation import rollout
 
@@ -157,6 +163,69 @@ def conservatism(episodes: int = 20) -> list[dict[str, Any]]:
     return out
 
 
+def _bar(items: range, desc: str) -> Any:
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        print(desc, flush=True)
+        return items
+    return tqdm(items, desc=desc, unit="episode", leave=False)
+
+
+def point_mass_stress(episodes: int) -> list[dict[str, Any]]:
+    """The ``--point-mass`` table (see the module docstring)."""
+    import sympy as sp
+
+    from esor_gym.envs.point_mass import GOAL, WIND_SCENARIOS
+    from shields import SafetyShield
+
+    def goal(obs: np.ndarray, rng: Any, k: int, hold: np.ndarray) -> np.ndarray:
+        d = np.asarray(GOAL) - obs
+        return np.clip(3.0 * d / max(float(np.linalg.norm(d)), 1e-9), -1.0, 1.0)
+
+    pols = {
+        "to goal": goal,
+        "+x": lambda o, rng, k, hold: np.array([1.0, 0.0]),
+        "random": lambda o, rng, k, hold: rng.uniform(-1.0, 1.0, 2),
+        "bang-bang": lambda o, rng, k, hold: hold,
+    }
+    out = []
+    for wind in WIND_SCENARIOS:
+        env = gym.make("esor_gym/PointMass-v0", wind=wind)
+        model = env.unwrapped.model
+        sh = SafetyShield.from_model(env, model, start_at_rest=True)
+        rows = [
+            bc.a
+            + sum(b * u for b, u in zip(bc.b, model.u, strict=True))
+            + sum(e * d for e, d in zip(bc.e, model.d, strict=True))
+            for bc in model.barrier_chains
+        ]
+        row_fn = sp.lambdify((*model.x, *model.u, *model.d), rows, modules="math")
+        for name, pol in pols.items():
+            rng = np.random.default_rng(0)
+            r = {"wind": wind, "policy": name, "episodes": episodes, "steps": 0}
+            r.update(violations=0, min_h=np.inf, min_row=np.inf, infeasible=0, interventions=0)
+            for ep in _bar(range(episodes), f"{wind}/{name}"):
+                obs, info = sh.reset(seed=ep)
+                hold = rng.choice([-1.0, 1.0], 2)
+                for k in range(10**9):
+                    if k % 50 == 0:
+                        hold = rng.choice([-1.0, 1.0], 2)
+                    x, d = info["state"], info["disturbance"]
+                    a = np.asarray(pol(obs, rng, k, hold), dtype=np.float32)
+                    obs, _, term, trunc, info = sh.step(a)
+                    r["min_row"] = min(r["min_row"], min(row_fn(*x, *info["u"], *d)))
+                    r["min_h"] = min(r["min_h"], info["h"])
+                    r["violations"] += info["cost"] > 0.0
+                    r["infeasible"] += not info["shield"]["feasible"]
+                    r["interventions"] += info["shield"]["intervened"]
+                    r["steps"] += 1
+                    if term or trunc:
+                        break
+            out.append(r)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--campaign", action="store_true", help="run the stress campaign")
@@ -166,8 +235,22 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="episode length [s]")
     ap.add_argument("--attacker-decisions", type=int, default=200_000)
     ap.add_argument("--quick", action="store_true", help="three configurations (seconds)")
+    ap.add_argument("--point-mass", action="store_true", help="PointMass-v0 via the model API")
     ap.add_argument("--seeds", type=int, default=50, help="without --campaign: random seeds")
     args = ap.parse_args()
+    if args.point_mass:
+        episodes = 25 if args.episodes == 150 else args.episodes
+        print(
+            f"{'wind':<8}{'policy':<11}{'episodes':>9}{'steps':>9}{'viol':>6}{'min h':>8}", end=""
+        )
+        print(f"{'min row':>9}{'infeas':>8}{'interv':>8}")
+        for r in point_mass_stress(episodes):
+            print(
+                f"{r['wind']:<8}{r['policy']:<11}{r['episodes']:>9}{r['steps']:>9}"
+                f"{r['violations']:>6}{r['min_h']:>8.3f}{r['min_row']:>9.3f}{r['infeasible']:>8}"
+                f"{r['interventions'] / r['steps']:>8.1%}"
+            )
+        return
     if args.conservatism:
         head = f"{'env':<8}{'shield':<16}{'policy':<15}{'mean h':>9}{'min h':>9}"
         print(head + f"{'v rmse':>9}{'interv':>8}{'start D':>9}")

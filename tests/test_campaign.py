@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from shields.campaign import (
+from experiments.campaign import (
     POLICIES,
     campaign_configs,
     format_table,

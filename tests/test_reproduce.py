@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from shields import paper
-from shields.plots import FIGURE_FILES
+from experiments import paper
+from experiments.plots import FIGURE_FILES
 
 HORIZON = 8.0  # s: long enough for the nominal Segway QP to leave the safe set (t ~ 4.8 s)
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "reproduce_paper.py"

@@ -1,6 +1,6 @@
 """Figures of the paper reproduction (Figs. 1, 2, 4, 5), drawn with matplotlib's Agg backend.
 
-Each function takes the rows of one scenario from :func:`shields.paper.run_all` and returns a
+Each function takes the rows of one scenario from :func:`experiments.paper.run_all` and returns a
 :class:`matplotlib.figure.Figure`; :func:`save_figure` writes it atomically. Only the paper's rows
 (``RunSpec.paper``) are drawn, so every ESOR-QP curve uses the paper's margin mode
 (``steady_state``, Lemma 1 at T = 1e-4 s); the titles say so.
@@ -21,7 +21,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from shields._io import write_atomic
-from shields.paper import PHI_LIMIT, RunResult
+from experiments.paper import PHI_LIMIT, RunResult
 
 __all__ = ["FIGURE_FILES", "fig1_acc", "fig2_acc_h", "fig4_segway", "fig5_segway_h", "save_figure"]
 
