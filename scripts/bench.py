@@ -161,26 +161,66 @@ def _median_per_item(fn: Callable[[], int], repeats: int) -> float:
     return statistics.median(samples)
 
 
-def qp_times(env_id: str, repeats: int) -> tuple[float, float, float]:
+@dataclass(frozen=True)
+class QPTimes:
+    """Per-solve QP times [s] on one recorded episode (see :func:`qp_times`)."""
+
+    n: int
+    m: int
+    exact: float  # the shield's exact backend, through the shield
+    shield: float  # the shield's proxsuite backend, through the shield (builds the matrices)
+    dense: float  # DenseQP.solve alone on the recorded matrices (all seven passed, as the shield)
+    proxsuite: float  # proxsuite's own update + solve on the same data (the floor under DenseQP)
+    fresh: float  # a fresh qpsolvers.solve_qp(..., solver="proxqp") per step
+    dense_p50: float  # median of the individual DenseQP.solve times
+
+
+def _interleaved_medians(fns: Sequence[Callable[[], int]], repeats: int) -> list[float]:
+    """Like :func:`_median_per_item` for several functions, their repeats taken in turn.
+
+    On a shared machine a burst of load then hits every function alike instead of one of
+    them, which keeps the ratios of one run meaningful.
+    """
+    for fn in fns:
+        fn()  # warm-up
+    samples: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, store in zip(fns, samples, strict=True):
+            t0 = time.perf_counter()
+            n = fn()
+            store.append((time.perf_counter() - t0) / n)
+    return [statistics.median(store) for store in samples]
+
+
+def qp_times(env_id: str, repeats: int, **shield_settings: Any) -> QPTimes:
     """Per-step QP time of the shield (exact, proxsuite backends) and of a fresh solve_qp [s].
 
     The QPs are recorded from a shielded episode with random actions; each is then solved by
-    the shield's own solver path and by ``qpsolvers.solve_qp`` called afresh, as a per-step
-    user of a general QP layer would.
+    the shield's own solver path, by :class:`~shields.qp.DenseQP` alone, by proxsuite's
+    ``update`` + ``solve`` alone, and by ``qpsolvers.solve_qp`` called afresh, as a per-step
+    user of a general QP layer would. Times are the mean per solve (outliers such as
+    proxsuite's rare iteration-limit stops included), median over at least 5 interleaved
+    repeats; ``dense_p50`` is the median single DenseQP solve.
     """
     import qpsolvers
 
     from shields import make_shield
     from shields.evaluation import rollout
+    from shields.qp import DenseQP
 
     env = gym.make(env_id)
-    settings = _uncertified(env_id)
+    settings = {**_uncertified(env_id), **shield_settings}
     rec = make_shield(env, "esor", record=True, **settings)
     rng = np.random.default_rng(0)
     rollout(env, lambda o, i: rng.uniform(-1, 1), rec, seed=0, max_steps=1000)
     recs = [r for r in rec.records if r["feasible"]]
     prox = make_shield(env, "esor", qp_backend="proxsuite", **settings)
     mats = [rec.record_matrices(r) for r in recs]
+    n, m = mats[0]["q"].size, mats[0]["l"].size
+    dense = DenseQP(n, m, box=True, check=False)  # as the shield builds it
+    raw = DenseQP(n, m, box=True, check=False)
+    raw.solve(**mats[0])
+    raw_qp = raw.solver
 
     def exact() -> int:
         for r in recs:
@@ -192,17 +232,36 @@ def qp_times(env_id: str, repeats: int) -> tuple[float, float, float]:
             prox.solve_record(r)
         return len(recs)
 
+    def dense_solve() -> int:
+        for mat in mats:
+            dense.solve(**mat)
+        return len(mats)
+
+    def proxsuite_only() -> int:
+        update, solve = raw_qp.update, raw_qp.solve
+        for mat in mats:
+            update(None, mat["q"], None, None, mat["C"], mat["l"], mat["u"], None, None)
+            solve()
+        return len(mats)
+
     def fresh() -> int:
-        for m in mats:  # l <= C x <= u  as  [C; -C] x <= [u; -l] (finite rows only)
-            G = np.vstack([m["C"], -m["C"]])
-            h = np.concatenate([m["u"], -m["l"]])
+        for mat in mats:  # l <= C x <= u  as  [C; -C] x <= [u; -l] (finite rows only)
+            G = np.vstack([mat["C"], -mat["C"]])
+            h = np.concatenate([mat["u"], -mat["l"]])
             keep = np.isfinite(h)
             qpsolvers.solve_qp(
-                m["P"], m["q"], G[keep], h[keep], lb=m["lb"], ub=m["ub"], solver="proxqp"
+                mat["P"], mat["q"], G[keep], h[keep], lb=mat["lb"], ub=mat["ub"], solver="proxqp"
             )
         return len(mats)
 
-    return tuple(_median_per_item(f, repeats) for f in (exact, proxsuite_path, fresh))  # type: ignore[return-value]
+    fns = (exact, proxsuite_path, dense_solve, proxsuite_only, fresh)
+    t = _interleaved_medians(fns, max(repeats, 5))
+    singles = []
+    for mat in mats:
+        t0 = time.perf_counter()
+        dense.solve(**mat)
+        singles.append(time.perf_counter() - t0)
+    return QPTimes(n, m, *t, dense_p50=statistics.median(singles))
 
 
 # -- vectorised envs, batched shield, training, profile ----------------------------------------
@@ -372,14 +431,25 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"{env_id:<22} {plain.median * 1e6:11.2f} {shielded.median * 1e6:14.2f} {ratio:7.2f}")
     print("\nShield QP per step vs a fresh qpsolvers.solve_qp (proxqp) per step, recorded QPs")
     print(
-        f"{'env':<22} {'exact [us]':>11} {'proxsuite [us]':>15} {'fresh [us]':>11} "
-        f"{'exact/fresh':>12} {'prox/fresh':>11}  goal <= 0.2"
+        "mean per solve [us], median over repeats; shield = the shield's proxsuite path (builds\n"
+        "the matrices), DenseQP = DenseQP.solve alone, proxsuite = its update+solve alone,\n"
+        "p50 = median single DenseQP.solve; ratios against fresh, goal <= 0.2"
     )
-    for env_id in ("esor_gym/ACC-v0", "esor_gym/Segway-v0"):
-        t_exact, t_prox, t_fresh = qp_times(env_id, args.repeats)
+    print(
+        f"{'case':<24} {'n':>1} {'m':>1} {'exact':>7} {'shield':>7} {'DenseQP':>8} "
+        f"{'proxsuite':>9} {'fresh':>7} {'p50':>6}  {'exact/':>6} {'shield/':>7} {'Dense/':>6}"
+    )
+    for label, env_id, extra in (
+        ("ACC-v0", "esor_gym/ACC-v0", {}),
+        ("ACC-v0 + CLF", "esor_gym/ACC-v0", {"clf": True}),
+        ("Segway-v0", "esor_gym/Segway-v0", {}),
+    ):
+        qt = qp_times(env_id, args.repeats, **extra)
+        us = [v * 1e6 for v in (qt.exact, qt.shield, qt.dense, qt.proxsuite, qt.fresh)]
         print(
-            f"{env_id:<22} {t_exact * 1e6:11.2f} {t_prox * 1e6:15.2f} {t_fresh * 1e6:11.2f} "
-            f"{t_exact / t_fresh:12.3f} {t_prox / t_fresh:11.3f}"
+            f"{label:<24} {qt.n:>1} {qt.m:>1} {us[0]:7.2f} {us[1]:7.2f} {us[2]:8.2f} "
+            f"{us[3]:9.2f} {us[4]:7.2f} {qt.dense_p50 * 1e6:6.2f}  {qt.exact / qt.fresh:6.3f} "
+            f"{qt.shield / qt.fresh:7.3f} {qt.dense / qt.fresh:6.3f}"
         )
     vec_budget = 20_000 if args.quick else 200_000  # sub-env steps per measurement
     print("\nNative vector env vs SB3 DummyVecEnv of N gym.make envs [sub-env steps/s]")

@@ -411,3 +411,316 @@ def test_public_api_is_documented() -> None:
     for func in (solve_small_qp_batch, solve_with_qpsolvers):
         for arg in ("P", "q", "C", "lb"):
             assert f"    {arg}" in (func.__doc__ or ""), (func.__name__, arg)
+
+
+# --- DenseQP against the exact solver: random, warm sequences, infeasible, recorded shields ----
+
+
+def _exact(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The exact solver on a stacked batch (keys P, q, C, l, u, lb, ub)."""
+    return solve_small_qp_batch(**data)
+
+
+def _stack(seq: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {key: np.stack([step[key] for step in seq]) for key in seq[0]}
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+@pytest.mark.parametrize("warm", [True, False])
+def test_dense_matches_exact_on_random_problems(
+    rng: np.random.Generator, n: int, m: int, warm: bool
+) -> None:
+    """One solver object, unrelated problems back to back: the active set changes every call."""
+    N = 200
+    data = random_feasible(rng, N, n, m)
+    x_ex, found = _exact(data)
+    assert found.all()
+    qp = DenseQP(n, m, warm_start=warm, check=False)
+    solver = qp.solver
+    results = [qp.solve(**item(data, k)) for k in range(N)]
+    assert qp.solver is solver and qp.n_solves == N
+    assert all(r.found for r in results)
+    status = np.array([r.status for r in results])
+    assert set(status) <= {QPStatus.SOLVED, QPStatus.SOLVED_EXACT_FALLBACK}
+    # proxsuite itself solves nearly all of them; the exact fallback is the exception.
+    assert np.mean(status == QPStatus.SOLVED) >= 0.95
+    x = np.array([r.x for r in results])
+    assert_allclose(x, x_ex, atol=1e-7, rtol=0)
+    assert_allclose([r.obj for r in results], objective(data["P"], data["q"], x_ex), atol=1e-7)
+    for r in results:
+        assert r.z is not None and r.z.shape == (m,)
+        assert r.z_box is not None and r.z_box.shape == (n,)
+
+
+def moving_sequence(n: int, m: int, steps: int, seed: int = 3) -> list[dict[str, np.ndarray]]:
+    """A smoothly moving feasible QP whose active set changes several times.
+
+    Rows l_i < c_i(t) x < u_i with l_i < 0 < u_i (x = 0 stays feasible) and rotating (n = 2)
+    or sign-changing (n = 1) coefficients; the unconstrained minimiser circles at radius 2.
+    """
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    P = A @ A.T + 0.5 * np.eye(n)
+    C0 = rng.normal(size=(m, n))
+    phase = rng.uniform(0.0, 2.0 * np.pi, m)
+    lower_inf = rng.random(m) < 0.5
+    seq = []
+    for t in np.linspace(0.0, 4.0 * np.pi, steps):
+        if n == 1:
+            C = C0 * np.cos(t + phase)[:, None] + 0.05
+            x_ref = np.array([2.0 * np.sin(t)])
+        else:
+            rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+            C = C0 @ rot
+            x_ref = 2.0 * np.array([np.cos(0.7 * t), np.sin(1.3 * t)])
+        l = -0.3 - 0.2 * (1.0 + np.sin(t + phase))
+        l[lower_inf] = -np.inf
+        u = 0.3 + 0.2 * (1.0 + np.cos(0.5 * t + phase))
+        seq.append(
+            {
+                "P": P,
+                "q": -P @ x_ref,
+                "C": C,
+                "l": l,
+                "u": u,
+                "lb": np.full(n, -1.0),
+                "ub": np.r_[np.inf, np.full(n - 1, 0.8)] if n == 2 else np.full(n, 1.0),
+            }
+        )
+    return seq
+
+
+def _active_sets(data: dict[str, np.ndarray], x: np.ndarray, tol: float = 1e-7) -> set[bytes]:
+    cx = np.einsum("nij,nj->ni", data["C"], x)
+    act = np.concatenate(
+        [
+            np.abs(cx - data["u"]) < tol,
+            np.abs(cx - data["l"]) < tol,
+            np.abs(x - data["ub"]) < tol,
+            np.abs(x - data["lb"]) < tol,
+        ],
+        axis=1,
+    )
+    return {row.tobytes() for row in act}
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+def test_dense_warm_sequence_follows_active_set_changes(n: int, m: int) -> None:
+    seq = moving_sequence(n, m, 300)
+    data = _stack(seq)
+    x_ex, found = _exact(data)
+    assert found.all()
+    assert len(_active_sets(data, x_ex)) >= 3  # the sequence does cross active-set changes
+
+    warm, cold = DenseQP(n, m, check=False), DenseQP(n, m, check=False, warm_start=False)
+    # The multi-input shield's calling pattern: the same arrays refilled in place every step.
+    bufs = {key: np.empty_like(value) for key, value in seq[0].items()}
+    refill = DenseQP(n, m, check=False)
+    res_w, res_c, res_r = [], [], []
+    for step in seq:
+        res_w.append(warm.solve(**step))
+        res_c.append(cold.solve(**step))
+        for key, value in step.items():
+            bufs[key][...] = value
+        res_r.append(refill.solve(**bufs))
+    for results in (res_w, res_c, res_r):
+        assert all(r.found for r in results)
+        assert_allclose(np.array([r.x for r in results]), x_ex, atol=1e-7, rtol=0)
+    # In-place refills are seen exactly as fresh arrays are (bitwise the same solves).
+    for a, b in zip(res_w, res_r, strict=True):
+        assert np.array_equal(a.x, b.x) and a.iterations == b.iterations
+    # Warm starting pays on a slowly moving problem.
+    assert np.mean([r.iterations for r in res_w]) < np.mean([r.iterations for r in res_c])
+
+
+def test_dense_fast_path_equals_checked_path(rng: np.random.Generator) -> None:
+    """check=False skips validation only: every result is bitwise the checked one."""
+    for n, m in ((1, 2), (2, 3)):
+        data = random_feasible(rng, 100, n, m)
+        seq = [item(data, k) for k in range(100)] + moving_sequence(n, m, 100)
+        fast, checked = DenseQP(n, m, check=False), DenseQP(n, m, check=True)
+        for step in seq:
+            a, b = fast.solve(**step), checked.solve(**step)
+            assert a.status == b.status and a.iterations == b.iterations
+            assert np.array_equal(a.x, b.x) and a.obj == b.obj
+            assert np.array_equal(a.z, b.z) and np.array_equal(a.z_box, b.z_box)
+
+
+def infeasible_instances(rng: np.random.Generator, N: int, n: int, m: int) -> dict[str, np.ndarray]:
+    """Random problems whose first row cannot be met anywhere in the box [-1, 1]^n."""
+    data = random_feasible(rng, N, n, m)
+    data["lb"][:] = -1.0
+    data["ub"][:] = 1.0
+    reach = np.abs(data["C"][:, 0, :]).sum(axis=1)  # max of |c_0 x| over the box
+    gap = rng.uniform(0.05, 1.0, N)
+    upper = rng.random(N) < 0.5
+    data["l"][:, 0] = np.where(upper, -np.inf, reach + gap)
+    data["u"][:, 0] = np.where(upper, -reach - gap, np.inf)
+    return data
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+def test_dense_infeasible_gives_least_violation_and_recovers(
+    rng: np.random.Generator, n: int, m: int
+) -> None:
+    """Infeasible steps interleaved with feasible ones, on one warm-started solver."""
+    N = 40
+    bad = infeasible_instances(rng, N, n, m)
+    good = random_feasible(rng, N, n, m)
+    x_bad, f_bad = _exact(bad)
+    x_good, f_good = _exact(good)
+    assert not f_bad.any() and f_good.all()
+    qp = DenseQP(n, m, check=False)
+    for k in range(N):
+        r = qp.solve(**item(bad, k))
+        assert not r.found and r.status == QPStatus.PRIMAL_INFEASIBLE
+        assert np.all(np.isfinite(r.x)) and np.isfinite(r.obj)
+        assert_allclose(r.x, x_bad[k], atol=1e-9, rtol=0)  # the documented least-violation x
+        assert np.all(r.x >= -1.0) and np.all(r.x <= 1.0)  # the box stays hard
+        r = qp.solve(**item(good, k))
+        assert r.found and r.status in (QPStatus.SOLVED, QPStatus.SOLVED_EXACT_FALLBACK)
+        assert_allclose(r.x, x_good[k], atol=1e-7, rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "settings"),
+    [
+        ("esor_gym/ACC-v0", {}),
+        ("esor_gym/ACC-v0", {"clf": True}),  # two variables (u, CLF slack), two rows
+        ("esor_gym/Segway-v0", {"certify": "off"}),
+    ],
+)
+def test_dense_matches_exact_on_recorded_shield_qps(env_id: str, settings: dict) -> None:
+    import gymnasium as gym
+
+    import esor_gym  # noqa: F401  (registers the environments)
+    from shields import make_shield
+    from shields.evaluation import rollout
+
+    env = gym.make(env_id)
+    rec = make_shield(env, "esor", record=True, **settings)
+    policy_rng = np.random.default_rng(0)
+    rollout(env, lambda o, i: policy_rng.uniform(-1, 1), rec, seed=0, max_steps=300)
+    mats = [rec.record_matrices(r) for r in rec.records]
+    x_ex, found = _exact(_stack(mats))
+    n, m = mats[0]["q"].size, mats[0]["l"].size
+    # The shields' call: every array passed, fresh, each step.
+    qp = DenseQP(n, m, check=False)
+    results = [qp.solve(**step) for step in mats]
+    assert np.array_equal([r.found for r in results], found)
+    assert np.mean([r.status == QPStatus.SOLVED for r in results]) >= 0.95 * found.mean()
+    assert_allclose(np.array([r.x for r in results]), x_ex, atol=1e-7, rtol=0)
+    # And end to end: the shield's proxsuite path gives the exact backend's input.
+    prox = make_shield(env, "esor", qp_backend="proxsuite", **settings)
+    u_max = float(env.unwrapped.u_max)  # type: ignore[attr-defined]
+    u_exact = np.array([rec.solve_record(r)[0] for r in rec.records])
+    u_prox = np.array([prox.solve_record(r)[0] for r in rec.records])
+    assert_allclose(u_prox, u_exact, atol=1e-7 * u_max, rtol=0)
+
+
+def test_dense_results_are_private_copies() -> None:
+    qp = DenseQP(2, 1, check=False)
+    base = {
+        "P": np.diag([2.0, 4.0]),
+        "C": np.array([[1.0, 1.0]]),
+        "l": np.array([-np.inf]),
+        "u": np.array([0.5]),
+        "lb": np.array([-1.0, -1.0]),
+        "ub": np.array([1.0, 1.0]),
+    }
+    r1 = qp.solve(q=np.array([-2.0, -4.0]), **base)  # unconstrained optimum (1, 1): row active
+    x1 = r1.x.copy()
+    r2 = qp.solve(q=np.array([2.0, 0.0]))
+    assert np.array_equal(r1.x, x1)
+    res = qp.solver.results
+    for arr in (r2.x, r2.z, r2.z_box):
+        assert arr is not None
+        assert not np.shares_memory(arr, res.x) and not np.shares_memory(arr, res.z)
+        assert not np.shares_memory(arr, r1.x)
+    assert_allclose(r1.x, [0.0, 0.5], atol=1e-8)
+    assert_allclose(r2.x, [-1.0, 0.0], atol=1e-8)
+    # Built like any QPResult: equal to one made through the constructor, and frozen.
+    same = QPResult(
+        found=r2.found,
+        x=r2.x,
+        obj=r2.obj,
+        iterations=r2.iterations,
+        solve_time=r2.solve_time,
+        status=r2.status,
+        z=r2.z,
+        z_box=r2.z_box,
+    )
+    assert same == r2
+    assert all(getattr(same, f.name) is getattr(r2, f.name) for f in dataclasses.fields(r2))
+    assert type(r2.iterations) is int and type(r2.obj) is float
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r2.x = x1  # type: ignore[misc]
+
+
+def test_dense_fast_path_converts_loose_input_and_rejects_bad_shapes() -> None:
+    data = {
+        "P": np.array([[2.0, 0.0], [0.0, 2.0]]),
+        "q": np.array([-1.0, -3.0]),
+        "C": np.array([[1.0, 1.0]]),
+        "l": np.array([-np.inf]),
+        "u": np.array([1.0]),
+        "lb": np.array([-1.0, -1.0]),
+        "ub": np.array([1.0, 1.0]),
+    }
+    ref = DenseQP(2, 1).solve(**data)
+    qp = DenseQP(2, 1, check=False)
+    qp.solve(**data)
+    loose = {
+        "P": [[2, 0], [0, 2]],  # nested list of ints
+        "q": np.array([-1.0, -3.0], dtype=np.float32),
+        "C": np.array([1.0, 1.0]),  # flat for a (1, 2) matrix
+        "l": -np.inf,  # scalar for a 1-vector
+        "u": np.array([1]),  # integers
+        "lb": np.array([-1.0, -1.0]).astype(">f8"),  # non-native byte order
+        "ub": np.ones((2, 2))[:, 0],  # a strided view
+    }
+    r = qp.solve(**loose)
+    assert r.found
+    assert_allclose(r.x, ref.x, atol=1e-9, rtol=0)
+    again = qp.solve(**data)  # nothing changed: the warm start is the solution
+    assert again.iterations == 0 and np.array_equal(again.x, r.x)
+    with pytest.raises(QPError, match=r"C must have shape \(1, 2\)"):
+        qp.solve(q=np.array([3.0, 1.0]), C=np.ones((2, 2)))
+    # The failed call changed nothing: the new q is still new to the solver.
+    r = qp.solve(q=np.array([3.0, 1.0]))
+    assert_allclose(r.x, DenseQP(2, 1).solve(**{**data, "q": np.array([3.0, 1.0])}).x, atol=1e-9)
+    with pytest.raises(QPError, match="box=False"):
+        DenseQP(2, 1, box=False, check=False).solve(P=np.eye(2), q=np.zeros(2), ub=np.ones(2))
+
+
+def test_dense_without_box_and_with_more_variables(rng: np.random.Generator) -> None:
+    """box=False (no z_box), and n = 3, where only proxsuite and qpsolvers apply."""
+    data = random_feasible(rng, 60, 2, 3)
+    data["lb"][:] = -np.inf
+    data["ub"][:] = np.inf
+    x_ex, found = _exact(data)
+    assert found.all()  # random_feasible problems stay feasible without their box
+    qp = DenseQP(2, 3, box=False, check=False)
+    for k in range(60):
+        d = {key: v for key, v in item(data, k).items() if key not in ("lb", "ub")}
+        r = qp.solve(**d)
+        assert r.found and r.z_box is None and r.z is not None
+        assert_allclose(r.x, x_ex[k], atol=1e-7, rtol=0)
+
+    # n = 3 has no exact fallback: proxsuite's rare max-iteration stops come back found=False.
+    data3 = random_feasible(rng, 40, 3, 2)
+    qp3 = DenseQP(3, 2, check=False)
+    n_found = 0
+    for k in range(40):
+        d = item(data3, k)
+        r = qp3.solve(**d)
+        assert np.all(np.isfinite(r.x))
+        assert_allclose(r.obj, objective(d["P"], d["q"], r.x), rtol=1e-12, atol=1e-12)
+        ref = solve_with_qpsolvers(**d, **TIGHT)
+        if r.found and ref.found:
+            n_found += 1
+            assert_allclose(r.x, ref.x, atol=1e-6, rtol=0)
+    assert n_found >= 30

@@ -19,20 +19,27 @@ from .exact import _solve_batch
 
 __all__ = ["DenseQP"]
 
+_F64 = np.dtype(np.float64)
+_NAMES = ("P", "q", "C", "l", "u", "lb", "ub")
+_clock = time.perf_counter
+
 
 class DenseQP:
     """Warm-started proxsuite ``proxqp.dense.QP`` for a QP of fixed dimensions.
 
     The proxsuite object is built once here; the first :meth:`solve` calls ``init`` and later
-    calls ``update`` with only the data that was passed (matrices only when they changed, since
-    a new P or C forces a refactorisation), then ``solve`` from the previous primal-dual point.
+    calls ``update`` with only the data that changed since the previous call (a new P or C
+    forces a refactorisation; when nothing changed, ``update`` is skipped), then ``solve``
+    from the previous primal-dual point. Changes are detected by value, so the caller may pass
+    fresh arrays every step or refill the same arrays in place.
 
     Settings differ from proxsuite's defaults on purpose:
 
     * ``eps_abs`` 1e-9 and ``eps_rel`` 0: the shield compares u_safe with u_ref and with other
       methods, so the solution has to be tight, not 1e-5.
     * ``check_duality_gap`` on: without it proxsuite can stop on small primal and dual residuals
-      with a wrong active set after a warm start (x off by ~1e-6 on a 2-variable box QP).
+      with a wrong active set after a warm start (x off by ~1e-6 on a 2-variable box QP, up to
+      ~1e-3 on the shields' recorded QPs).
     * ``max_iter`` 200, ``max_iter_in`` 200: proxsuite rarely detects infeasibility of these
       problems; it runs to the iteration limit (up to seconds with its defaults, 10^4 outer x
       1500 inner). A feasible problem here converges in tens of iterations.
@@ -45,6 +52,12 @@ class DenseQP:
     last iterate instead). The next solve after a failure starts cold, because the diverged
     multipliers are a poor warm start.
 
+    Cost, for n <= 2 (measured on a 2-core x86 machine): proxsuite's ``update`` + ``solve``
+    take ~1-2 us per call plus ~2.5-3 us per iteration, and the shields' QPs need 2-5 of them
+    after a warm start, so ~10-20 us per step; with ``check=False`` this class adds ~4-6 us of
+    Python (the change test of each array passed, the copies of x and z, the result). With
+    ``check=True`` the validation of every call dominates (~40 us).
+
     Args:
         n: Number of variables.
         m: Number of general rows (l <= C x <= u).
@@ -53,7 +66,9 @@ class DenseQP:
         max_iter: Outer (proximal) iterations before giving up.
         max_iter_in: Inner iterations per outer iteration.
         warm_start: Start each solve from the previous result.
-        check: Validate the data on every call; when False only the first call is validated.
+        check: Validate the data on every call; when False only the first call is validated
+            (later calls still convert non-float64 or wrongly shaped input, without the
+            finiteness and sign checks).
         exact_fallback: On a proxsuite failure of a feasible problem, return the exact solution.
         eps_infeasible: proxsuite's ``eps_primal_inf``/``eps_dual_inf``. Its default 1e-4
             declares about 1 % of random feasible 1- and 2-variable problems infeasible.
@@ -106,34 +121,37 @@ class DenseQP:
             proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED: QPStatus.MAX_ITER_REACHED,
         }
         self._solved = proxqp.QPSolverOutput.PROXQP_SOLVED
-        # Current problem data, overwritten in place: change detection and the fallback read it.
-        self._P = np.full((n, n), np.nan)
-        self._q = np.full(n, np.nan)
-        self._C = np.full((m, n), np.nan)
-        self._l = np.full(m, -np.inf)
-        self._u = np.full(m, np.inf)
-        self._lb = np.full(n, -np.inf)
-        self._ub = np.full(n, np.inf)
+        self._shapes = ((n, n), (n,), (m, n), (m,), (m,), (n,), (n,))
+        # The current problem data as float64 C-order bytes, in the order of _NAMES: comparing
+        # bytes is the cheapest exact change test, and the fallback rebuilds arrays from them.
+        self._raw = [
+            np.full((n, n), np.nan).tobytes(),
+            np.full(n, np.nan).tobytes(),
+            np.full((m, n), np.nan).tobytes(),
+            np.full(m, -np.inf).tobytes(),
+            np.full(m, np.inf).tobytes(),
+            np.full(n, -np.inf).tobytes(),
+            np.full(n, np.inf).tobytes(),
+        ]
+        # P and q as Python floats for the objective (n <= 2), refreshed when they change.
+        self._P_list: list[list[float]] = []
+        self._q_list: list[float] = []
         self._initialised = False
         self._restart_cold = False
         self.n_solves = 0
+        # Views of proxsuite's result storage (fixed size, so they stay valid); set by init.
+        self._info: Any = None
+        self._rx: FloatArray = np.empty(0)
+        self._rz: FloatArray = np.empty(0)
 
     @property
     def solver(self) -> Any:
         """The underlying ``proxsuite.proxqp.dense.QP`` (the same object for every solve)."""
         return self._qp
 
-    def _store(
-        self, name: str, value: FloatArray | None, buf: FloatArray, validate: bool
-    ) -> FloatArray | None:
-        """Copy ``value`` into ``buf``; return what to hand to proxsuite (None = unchanged)."""
-        if value is None:
-            return None
-        arr = as_float_array(name, value, buf.shape) if validate else value
-        if buf.ndim == 2 and self._initialised and np.array_equal(arr, buf):
-            return None
-        np.copyto(buf, arr)
-        return buf
+    def _array(self, k: int) -> FloatArray:
+        """A private copy of the current value of field ``k`` (see ``_NAMES``)."""
+        return np.frombuffer(self._raw[k], dtype=_F64).reshape(self._shapes[k]).copy()
 
     def solve(
         self,
@@ -150,79 +168,153 @@ class DenseQP:
 
         Arguments left as None keep their value from the previous call (P is typically
         constant). The first call needs P, q and C (when m > 0); bounds default to +-inf.
-        Never raises for an infeasible problem; raises QPInputError for bad data.
+        The arrays are copied, never kept. Never raises for an infeasible problem; raises
+        QPInputError for bad data.
         """
+        if not self.box and (lb is not None or ub is not None):
+            raise QPInputError("lb/ub given to a DenseQP built with box=False")
+        if self.check or not self._initialised:
+            return self._solve_checked(P, q, C, l, u, lb, ub)
+        # Fast path: find the changed data, hand only that over, build the result directly.
+        raw = self._raw
+        new: list[Any] = [None, None, None, None, None, None, None]
+        changed: list[tuple[int, bytes]] = []
+        k = 0
+        for v in (P, q, C, l, u, lb, ub):
+            if v is not None:
+                # Equal float64 bytes mean equal data: the common, unchanged case stops here.
+                # (``dtype is`` catches the usual singleton; ``==`` an unpickled float64.)
+                b = (
+                    v.tobytes()
+                    if type(v) is np.ndarray and (v.dtype is _F64 or v.dtype == _F64)
+                    else None
+                )
+                if b != raw[k]:
+                    if b is None or v.shape != self._shapes[k]:
+                        v = as_float_array(_NAMES[k], v, self._shapes[k])
+                        b = v.tobytes()
+                    if b != raw[k]:
+                        new[k] = v
+                        changed.append((k, b))
+            k += 1
+        qp = self._qp
+        t0 = _clock()
+        if changed:
+            if self.box:
+                qp.update(new[0], new[1], None, None, new[2], new[3], new[4], new[5], new[6])
+            else:
+                qp.update(new[0], new[1], None, None, new[2], new[3], new[4])
+            # Stored only now: a bad argument above raised before anything was changed.
+            for k, b in changed:
+                raw[k] = b
+        qp.solve()
+        solve_time = _clock() - t0
+        self.n_solves += 1
+        if changed:
+            if new[0] is not None:
+                self._P_list = new[0].tolist()
+            if new[1] is not None:
+                self._q_list = new[1].tolist()
+        info = self._info
+        if info.status != self._solved:
+            return self._failure(solve_time)
+        return self._success(info.iter, solve_time)
+
+    def _solve_checked(
+        self,
+        P: object,
+        q: object,
+        C: object,
+        l: object,
+        u: object,
+        lb: object,
+        ub: object,
+    ) -> QPResult:
+        """:meth:`solve` with validation: the first call, and every call when ``check``."""
         first = not self._initialised
         if first and (P is None or q is None or (self.m > 0 and C is None)):
             raise QPInputError("the first solve needs P, q and C (when m > 0)")
-        if not self.box and (lb is not None or ub is not None):
-            raise QPInputError("lb/ub given to a DenseQP built with box=False")
-        validate = self.check or first
-        P_new = self._store("P", P, self._P, validate)
-        q_new = self._store("q", q, self._q, validate)
-        C_new = self._store("C", C, self._C, validate)
-        l_new = self._store("l", l, self._l, validate)
-        u_new = self._store("u", u, self._u, validate)
-        lb_new = self._store("lb", lb, self._lb, validate)
-        ub_new = self._store("ub", ub, self._ub, validate)
-        if validate:
-            check_problem(
-                self._P, self._q, self._C, self._l, self._u, self._lb, self._ub, require_pd=False
-            )
+        raw = self._raw
+        new: list[FloatArray | None] = [None] * 7
+        for k, v in enumerate((P, q, C, l, u, lb, ub)):
+            if v is None:
+                continue
+            arr = as_float_array(_NAMES[k], v, self._shapes[k])
+            b = arr.tobytes()
+            if first or b != raw[k]:
+                new[k] = arr
+        # Validate the data as it would be after this call, before storing any of it.
+        data = [self._array(k) if a is None else a for k, a in enumerate(new)]
+        check_problem(*data, require_pd=False)
+        for k, a in enumerate(new):
+            if a is not None:
+                raw[k] = a.tobytes()
+        self._P_list = data[0].tolist()
+        self._q_list = data[1].tolist()
 
         qp = self._qp
-        t0 = time.perf_counter()
+        t0 = _clock()
         if first:
             if self.box:
-                qp.init(self._P, self._q, None, None, self._C, self._l, self._u, self._lb, self._ub)
+                qp.init(data[0], data[1], None, None, data[2], data[3], data[4], data[5], data[6])
             else:
-                qp.init(self._P, self._q, None, None, self._C, self._l, self._u)
+                qp.init(data[0], data[1], None, None, data[2], data[3], data[4])
             self._initialised = True
-        elif self.box:
-            qp.update(P_new, q_new, None, None, C_new, l_new, u_new, lb_new, ub_new)
-        else:
-            qp.update(P_new, q_new, None, None, C_new, l_new, u_new)
+        elif any(a is not None for a in new):
+            if self.box:
+                qp.update(new[0], new[1], None, None, new[2], new[3], new[4], new[5], new[6])
+            else:
+                qp.update(new[0], new[1], None, None, new[2], new[3], new[4])
         qp.solve()
-        solve_time = time.perf_counter() - t0
+        solve_time = _clock() - t0
         self.n_solves += 1
-
-        res = qp.results
-        info = res.info
+        if first:
+            self._bind_results()
+        info = self._info
         if info.status == self._solved:
-            if self._restart_cold:
-                qp.settings.initial_guess = self._warm_guess
-                self._restart_cold = False
-            x = res.x.copy()
-            z_all = res.z
-            return QPResult(
-                found=True,
-                x=x,
-                # info.objValue is evaluated off the returned x (~1e-9 relative); recompute.
-                obj=self._objective(x),
-                iterations=int(info.iter),
-                solve_time=solve_time,
-                status=QPStatus.SOLVED,
-                z=z_all[: self.m].copy(),
-                z_box=z_all[self.m :].copy() if self.box else None,
-            )
-        return self._failure(res, solve_time)
+            return self._success(info.iter, solve_time)
+        return self._failure(solve_time)
 
-    def _failure(self, res: Any, solve_time: float) -> QPResult:
+    def _bind_results(self) -> None:
+        """Keep views of proxsuite's result vectors and info (their storage never moves)."""
+        res = self._qp.results
+        self._info = res.info
+        self._rx = res.x
+        self._rz = res.z
+
+    def _success(self, iterations: int, solve_time: float) -> QPResult:
+        """The result of a successful proxsuite solve (copies of its x and z)."""
+        if self._restart_cold:
+            self._qp.settings.initial_guess = self._warm_guess
+            self._restart_cold = False
+        x = self._rx.copy()
+        z = self._rz.copy()
+        m = self.m
+        # Positional: cheaper than keywords for the frozen dataclass (it runs every step).
+        return QPResult(
+            True,
+            x,
+            self._objective(x),
+            iterations,
+            solve_time,
+            QPStatus.SOLVED,
+            z[:m],
+            z[m:] if self.box else None,
+        )
+
+    def _failure(self, solve_time: float) -> QPResult:
         """Build the result of an unsuccessful proxsuite solve (see the class docstring)."""
         self._qp.settings.initial_guess = self._cold_guess
         self._restart_cold = True
-        status = self._status_names.get(res.info.status, QPStatus.FAILED)
-        iterations = int(res.info.iter)
-        x_iter = np.array(res.x, dtype=np.float64)
+        self._bind_results()
+        info = self._info
+        status = self._status_names.get(info.status, QPStatus.FAILED)
+        iterations = int(info.iter)
+        x_iter = np.array(self._rx, dtype=np.float64)
+        P, q, C, l, u, lb, ub = (self._array(k) for k in range(7))
         if self.n <= 2:
             x_ex, found_ex, lam = _solve_batch(
-                self._P[None],
-                self._q[None],
-                self._C[None],
-                self._l[None],
-                self._u[None],
-                self._lb[None],
-                self._ub[None],
+                P[None], q[None], C[None], l[None], u[None], lb[None], ub[None]
             )
             if not found_ex[0]:
                 return self._result(
@@ -243,12 +335,23 @@ class DenseQP:
                 )
         if not np.all(np.isfinite(x_iter)):
             # Keep x finite: the box-clipped unconstrained minimiser replaces bad entries.
-            x_free = np.clip(np.linalg.solve(self._P, -self._q), self._lb, self._ub)
+            x_free = np.clip(np.linalg.solve(P, -q), lb, ub)
             x_iter = np.where(np.isfinite(x_iter), x_iter, x_free)
         return self._result(False, x_iter, iterations, solve_time, status)
 
     def _objective(self, x: FloatArray) -> float:
-        return float(0.5 * x @ self._P @ x + self._q @ x)
+        """1/2 x'Px + q'x; plain floats for n <= 2, where numpy's call overhead dominates."""
+        n = self.n
+        if n == 1:
+            x0 = float(x[0])
+            return (0.5 * self._P_list[0][0] * x0 + self._q_list[0]) * x0
+        if n == 2:
+            x0, x1 = x.tolist()
+            (p00, p01), (p10, p11) = self._P_list
+            q0, q1 = self._q_list
+            return (0.5 * (p00 * x0 + p01 * x1) + q0) * x0 + (0.5 * (p10 * x0 + p11 * x1) + q1) * x1
+        P, q = self._array(0), self._array(1)
+        return float(0.5 * x @ P @ x + q @ x)
 
     def _result(
         self, found: bool, x: FloatArray, iterations: int, solve_time: float, status: str
