@@ -241,7 +241,7 @@ class ModelShield:
         self._u_inf = np.full(n_rows, np.inf)
         self._first = True
         self._k = 0
-        self.n_steps = self.n_interventions = self.n_infeasible = 0
+        self.n_steps = self.n_interventions = self.n_infeasible = self.n_nonfinite = 0
         self.n_uncertified_starts = 0
         self.start_certified = True
         self._warned_start = False
@@ -720,6 +720,7 @@ class ModelShield:
         self.n_steps += 1
         self.n_interventions += intervened
         self.n_infeasible += not res.found
+        self.n_nonfinite += nonfinite
         if self.method == "esor":
             for i, eso in enumerate(self.esos):
                 eso.update(yv[i], known=float(self._a_rows[i] @ u) + self._b_const[i])

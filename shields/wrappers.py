@@ -92,6 +92,26 @@ def _reference(action: Any, u_max: float) -> float:
     return float(arr.reshape(())) * u_max
 
 
+def _reset_info(shield: Any) -> dict[str, Any]:
+    """``info["shield"]`` at a reset: the certificate and whether this start is inside."""
+    return {
+        "certified": shield.certificate.certified,
+        "start_certified": shield.start_certified,
+        "uncertified_starts": shield.n_uncertified_starts,
+    }
+
+
+def _add_counters(sinfo: dict[str, Any], shield: Any) -> dict[str, Any]:
+    """The episode's counters and the certificate flags, added to a step's shield info."""
+    sinfo["interventions"] = shield.n_interventions
+    sinfo["infeasible"] = shield.n_infeasible
+    sinfo["nonfinite"] = shield.n_nonfinite
+    sinfo["steps"] = shield.n_steps
+    sinfo["certified"] = shield.certificate.certified
+    sinfo["start_certified"] = shield.start_certified
+    return sinfo
+
+
 class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter every action of the wrapped ``esor_gym`` environment through a shield.
 
@@ -156,11 +176,7 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, info = self.env.reset(seed=seed, options=options)
         sh = self.shield
         sh.reset(obs, **self._privileged(info))
-        info["shield"] = {
-            "certified": sh.certificate.certified,
-            "start_certified": sh.start_certified,
-            "uncertified_starts": sh.n_uncertified_starts,
-        }
+        info["shield"] = _reset_info(sh)
         self._obs, self._info = obs, info
         return obs, info
 
@@ -176,13 +192,7 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         sh = self.shield
         sinfo["u_ref"] = sinfo["u_ref"] / self.u_max
         sinfo["u_safe"] = a_safe
-        sinfo["interventions"] = sh.n_interventions
-        sinfo["infeasible"] = sh.n_infeasible
-        sinfo["nonfinite"] = sh.n_nonfinite
-        sinfo["steps"] = sh.n_steps
-        sinfo["certified"] = sh.certificate.certified
-        sinfo["start_certified"] = sh.start_certified
-        info["shield"] = sinfo
+        info["shield"] = _add_counters(sinfo, sh)
         self._obs, self._info = obs, info
         return obs, reward, terminated, truncated, info
 
@@ -406,11 +416,7 @@ class ModelSafetyShield(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         sh = self.shield
         sh.reset(self._outputs(obs), **self._privileged(info))
-        info["shield"] = {
-            "certified": sh.certificate.certified,
-            "start_certified": sh.start_certified,
-            "uncertified_starts": sh.n_uncertified_starts,
-        }
+        info["shield"] = _reset_info(sh)
         self._obs, self._info = obs, info
         return obs, info
 
@@ -426,11 +432,6 @@ class ModelSafetyShield(gym.Wrapper):
         sh = self.shield
         sinfo["u_ref"] = np.asarray(action, dtype=np.float64).copy()
         sinfo["u_safe"] = a_safe
-        sinfo["interventions"] = sh.n_interventions
-        sinfo["infeasible"] = sh.n_infeasible
-        sinfo["steps"] = sh.n_steps
-        sinfo["certified"] = sh.certificate.certified
-        sinfo["start_certified"] = sh.start_certified
-        info["shield"] = sinfo
+        info["shield"] = _add_counters(sinfo, sh)
         self._obs, self._info = obs, info
         return obs, reward, terminated, truncated, info
