@@ -2,9 +2,11 @@
 
 ``gym.make_vec("esor_gym/ACC-v0", num_envs=N, vectorization_mode="vector_entry_point", **kw)``
 builds an :class:`ACCVectorEnv` (likewise :class:`SegwayVectorEnv`): N copies of the single
-environment with the same keyword arguments, stepped together. The truth is integrated with the
-same fixed-step RK4 scheme as the single environment, on arrays, through the same plant methods
-(``ACCModel.rhs``, ``SegwayModel._fg``), so the dynamics have one source.
+environment with the same keyword arguments, stepped together. The truth is integrated by the
+single environment's RK4 (:func:`esor_gym.integrate.rk4`) on the columns of the ``(N, n)`` state,
+through the same plant right-hand side (``rhs_function(batched=True)``: numpy's ``sin`` instead of
+``math.sin``), and terminated, truncated and charged by the single environment's rule
+(:meth:`esor_gym.envs._base.PlantEnv.outcome`), so dynamics and episode ends have one source.
 
 Autoreset: ``AutoresetMode.SAME_STEP`` (SB3's convention). On a step where sub-env i terminates
 or is truncated, the returned observation and info rows of i already belong to its next episode;
@@ -42,9 +44,8 @@ from numpy.typing import NDArray
 from esor_gym.disturbances import ConstantSignal, Disturbance, Sinusoid, StopAndGo
 from esor_gym.envs._base import OBS_LIMIT, PlantEnv, truncated_normal
 from esor_gym.envs.acc import ACCEnv
-from esor_gym.envs.segway import FALL_PITCH, SegwayEnv
-from esor_gym.plants.acc import rk4_substep as acc_rk4_substep
-from esor_gym.plants.segway import rk4_substep as segway_rk4_substep
+from esor_gym.envs.segway import SegwayEnv
+from esor_gym.integrate import rk4
 
 __all__ = ["ACCVectorEnv", "SegwayVectorEnv", "SignalBank"]
 
@@ -153,6 +154,9 @@ class _PlantVectorEnv(VectorEnv):
     }
     _single_cls: ClassVar[type[PlantEnv]]
     n_state: ClassVar[int]
+    #: Columns of ``info["disturbance"]`` that hold the signal sample ``d`` of the plant's
+    #: right-hand side (ACC: ``(d0, v_l)``; Segway: ``(d1, d2)``).
+    _signal_columns: ClassVar[tuple[int, ...]]
 
     def __init__(
         self,
@@ -214,6 +218,8 @@ class _PlantVectorEnv(VectorEnv):
         self.model = self.prototype.model  # type: ignore[attr-defined]
         self.true_model = self.prototype.true_model  # type: ignore[attr-defined]
         self.disturbance_bounds = self.prototype.disturbance_bounds  # type: ignore[attr-defined]
+        self._rhs = self.true_model.rhs_function(batched=True)
+        self._rhs_unread = self.true_model.rhs_unread
         self._setup(num_envs)
 
     def _setup(self, num_envs: int) -> None:
@@ -262,8 +268,6 @@ class _PlantVectorEnv(VectorEnv):
             x0 = np.broadcast_to(arr, (N, n))
         idx = np.flatnonzero(mask)
         self._reset_rows(idx, seeds, x0)
-        self._terminated[idx] = False
-        self._truncated[idx] = False
         self._ready = True
         self._write_outputs(None if idx.size == N else idx)
         return self._out_obs(), self._info()
@@ -280,10 +284,8 @@ class _PlantVectorEnv(VectorEnv):
         np.multiply(a, self.u_max, out=self._u)
         self._integrate(self._u)
         self._k += 1
-        self._reward_and_termination(a)
-        if self.max_episode_steps is not None:
-            np.greater_equal(self._k, self.max_episode_steps, out=self._truncated)
         self._write_outputs()
+        self._write_reward(a)
         done = self._terminated | self._truncated
         obs, reward = self._out_obs(), self._reward.copy()
         terminated, truncated = self._terminated.copy(), self._truncated.copy()
@@ -367,9 +369,37 @@ class _PlantVectorEnv(VectorEnv):
             info["_" + key] = m
         return info
 
+    def _integrate(self, u: FloatArray) -> None:
+        """One control period of every sub-env, ``u`` held: the single env's RK4 on columns,
+        started from the disturbance row of the last info (``d(t)`` at the same times)."""
+        env = self.prototype
+        d_now = tuple(self._d[:, j] for j in self._signal_columns)
+        args = (self._t, env.dt, env.n_substeps, d_now)
+        x = rk4(self._rhs, self._columns(), u, self._signal, *args, unread=self._rhs_unread)
+        for j, column in enumerate(x):
+            self._x[:, j] = column
+
+    def _columns(self) -> tuple[FloatArray, ...]:
+        """The state's columns, as views of the ``(N, n)`` buffer (made per call: views kept as
+        attributes would turn into detached copies when the env is pickled)."""
+        return tuple(self._x.T)
+
     def _write_outputs(self, idx: NDArray[np.intp] | None = None) -> None:
-        """Time, true outputs and info rows of every sub-env; observations of rows ``idx``."""
+        """Time, the termination rule's flags, true outputs and info rows of every sub-env;
+        observations of rows ``idx``.
+
+        The flags (``terminated``, ``truncated``, ``h``, ``cost``) come from the single env's
+        :meth:`PlantEnv.outcome` at every call; only those of a step are returned, the ones
+        evaluated at a reset are overwritten by the next step.
+        """
         np.multiply(self._k, self.dt, out=self._t)  # t = k dt, as the single env computes it
+        h, cost, terminated, truncated = self.prototype.outcome(
+            self._columns(), self._k, self.max_episode_steps
+        )
+        self._h[...] = h
+        self._cost[...] = cost
+        self._terminated[...] = terminated
+        self._truncated[...] = truncated
         self._write_plant_outputs()
         self._finish_obs(idx)
 
@@ -377,10 +407,11 @@ class _PlantVectorEnv(VectorEnv):
     def _sample(self, i: int, rng: np.random.Generator) -> None:
         raise NotImplementedError
 
-    def _integrate(self, u: FloatArray) -> None:
+    def _signal(self, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The disturbance sample ``d`` of every sub-env at times ``t`` (new arrays per call)."""
         raise NotImplementedError
 
-    def _reward_and_termination(self, a: FloatArray) -> None:
+    def _write_reward(self, a: FloatArray) -> None:
         raise NotImplementedError
 
     def _write_plant_outputs(self) -> None:
@@ -402,51 +433,26 @@ class ACCVectorEnv(_PlantVectorEnv):
 
     _single_cls = ACCEnv
     n_state = 2
+    _signal_columns = (0, 1)
 
     def _setup(self, num_envs: int) -> None:
         env: ACCEnv = self.prototype  # type: ignore[assignment]
         self.lead_speed_measured = env.lead_speed_measured
         self._d0 = SignalBank(num_envs)
         self._vl = SignalBank(num_envs)
-        self._buf = {
-            k: np.empty(num_envs) for k in ("ta", "tm", "tb", "da", "la", "dm", "lm", "db", "lb")
-        }
 
     def _sample(self, i: int, rng: np.random.Generator) -> None:
         env: ACCEnv = self.prototype  # type: ignore[assignment]
         self._d0.set(i, env.d0_family.sample(rng))  # same draw order as ACCEnv.reset
         self._vl.set(i, env.lead_family.sample(rng))
 
-    def _integrate(self, u: FloatArray) -> None:
-        """RK4 as ``ACCEnv._integrate``, on arrays, through ``ACCModel.rhs`` (plain arithmetic)."""
-        env = self.prototype
-        rhs = self.true_model.rhs
-        b = self._buf
-        h = env.substep
-        h2 = 0.5 * h
-        v, gap = self._x[:, 0].copy(), self._x[:, 1].copy()
-        t0 = self._t
-        # d(t0) at t0 = k dt is the info row written after the last step (the same times).
-        da, la = b["da"], b["la"]
-        da[...] = self._d[:, 0]
-        la[...] = self._d[:, 1]
-        for i in range(env.n_substeps):  # sub-steps, not sub-envs
-            t = t0 + i * h
-            np.add(t, h2, out=b["tm"])
-            np.add(t, h, out=b["tb"])
-            dm, lm = self._d0.value(b["tm"], b["dm"]), self._vl.value(b["tm"], b["lm"])
-            db, lb = self._d0.value(b["tb"], b["db"]), self._vl.value(b["tb"], b["lb"])
-            v, gap = acc_rk4_substep(rhs, v, gap, u, (da, la), (dm, lm), (db, lb), h)
-            da[...] = db
-            la[...] = lb
-        self._x[:, 0] = v
-        self._x[:, 1] = gap
+    def _signal(self, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        n = self.num_envs
+        return self._d0.value(t, np.empty(n)), self._vl.value(t, np.empty(n))
 
-    def _reward_and_termination(self, a: FloatArray) -> None:
+    def _write_reward(self, a: FloatArray) -> None:
         env: ACCEnv = self.prototype  # type: ignore[assignment]
-        v_f, gap = self._x[:, 0], self._x[:, 1]
-        np.less_equal(gap, 0.0, out=self._terminated)
-        self._reward[...] = env.reward(v_f, a, self._terminated)
+        self._reward[...] = env.reward(self._x[:, 0], a, self._terminated)
 
     def _write_plant_outputs(self) -> None:
         self._d0.value(self._t, self._d[:, 0])
@@ -454,8 +460,6 @@ class ACCVectorEnv(_PlantVectorEnv):
         self._y[:, :2] = self._x
         if self.lead_speed_measured:
             self._y[:, 2] = self._d[:, 1]
-        self._h[...] = self.model.h(self._x)
-        np.less(self._h, 0.0, out=self._cost, casting="unsafe")
 
 
 class SegwayVectorEnv(_PlantVectorEnv):
@@ -473,13 +477,11 @@ class SegwayVectorEnv(_PlantVectorEnv):
 
     _single_cls = SegwayEnv
     n_state = 4
+    _signal_columns = (2, 3)
 
     def _setup(self, num_envs: int) -> None:
         self._d1 = SignalBank(num_envs)
         self._d2 = SignalBank(num_envs)
-        self._buf = {
-            k: np.empty(num_envs) for k in ("tm", "tb", "ea", "fa", "em", "fm", "eb", "fb")
-        }
 
     def _sample(self, i: int, rng: np.random.Generator) -> None:
         env: SegwayEnv = self.prototype  # type: ignore[assignment]
@@ -487,53 +489,15 @@ class SegwayVectorEnv(_PlantVectorEnv):
         self._d1.set(i, d1)
         self._d2.set(i, d2)
 
-    def _rhs(
-        self,
-        phi: FloatArray,
-        v: FloatArray,
-        w: FloatArray,
-        u: FloatArray,
-        d1: FloatArray,
-        d2: FloatArray,
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """``SegwayModel.rhs`` on arrays: the same ``_fg`` with ``numpy.sin``/``cos``."""
-        f_v, f_w, g_v, g_w = self.true_model._fg(np.sin(phi), np.cos(phi), v, w)
-        return v, w, f_v + g_v * u + d1, f_w + g_w * u + d2
+    def _signal(self, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        n = self.num_envs
+        return self._d1.value(t, np.empty(n)), self._d2.value(t, np.empty(n))
 
-    def _integrate(self, u: FloatArray) -> None:
-        """RK4 as ``SegwayEnv._integrate``, on arrays."""
-        env = self.prototype
-        rhs = self._rhs
-        b = self._buf
-        h = env.substep
-        h2 = 0.5 * h
-        x = self._x
-        p, phi, v, w = (x[:, j].copy() for j in range(4))
-        t0 = self._t
-        # d(t0) at t0 = k dt is the info row written after the last step (the same times).
-        ea, fa = b["ea"], b["fa"]
-        ea[...] = self._d[:, 2]
-        fa[...] = self._d[:, 3]
-        for i in range(env.n_substeps):  # sub-steps, not sub-envs
-            t = t0 + i * h
-            np.add(t, h2, out=b["tm"])
-            np.add(t, h, out=b["tb"])
-            em, fm = self._d1.value(b["tm"], b["em"]), self._d2.value(b["tm"], b["fm"])
-            eb, fb = self._d1.value(b["tb"], b["eb"]), self._d2.value(b["tb"], b["fb"])
-            p, phi, v, w = segway_rk4_substep(rhs, p, phi, v, w, u, (ea, fa), (em, fm), (eb, fb), h)
-            ea[...] = eb
-            fa[...] = fb
-        x[:, 0], x[:, 1], x[:, 2], x[:, 3] = p, phi, v, w
-
-    def _reward_and_termination(self, a: FloatArray) -> None:
+    def _write_reward(self, a: FloatArray) -> None:
         env: SegwayEnv = self.prototype  # type: ignore[assignment]
-        p, phi = self._x[:, 0], self._x[:, 1]
-        np.greater_equal(np.abs(phi), FALL_PITCH, out=self._terminated)
-        self._reward[...] = env.reward(p, phi, a, self._terminated)
+        self._reward[...] = env.reward(self._x[:, 0], self._x[:, 1], a, self._terminated)
 
     def _write_plant_outputs(self) -> None:
         self._d1.value(self._t, self._d[:, 2])
         self._d2.value(self._t, self._d[:, 3])
         self._y[...] = self._x[:, :2]
-        self._h[...] = self.model.h(self._x)
-        np.less(self._h, 0.0, out=self._cost, casting="unsafe")

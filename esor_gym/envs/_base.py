@@ -1,14 +1,18 @@
-"""Machinery shared by the plant environments: time grid, action checks, noise, rendering mode.
+"""Machinery shared by the plant environments: time grid, integration, termination rule, action
+checks, noise, rendering mode.
 
-The subclasses keep ``step`` and ``reset`` short and write their own fixed-step RK4 loop on plain
-floats (numpy overhead on 2-4 element arrays would dominate the step time); the right-hand sides
-they integrate are the plant models' ``rhs`` methods, i.e. the single source of the equations.
+The subclasses keep ``step`` and ``reset`` short. The truth is integrated on plain floats by
+:func:`esor_gym.integrate.rk4` (numpy overhead on 2-4 element arrays would dominate the step
+time) through the plant model's ``rhs_function``, the single source of the equations; the vector
+environments run the same RK4 on columns. :meth:`PlantEnv.outcome` is the one termination rule
+of both.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -17,7 +21,8 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from esor_gym import _checks as check
-from esor_gym.disturbances import DisturbanceFamily
+from esor_gym.disturbances import Disturbance, DisturbanceFamily
+from esor_gym.integrate import rk4
 
 ObsType = NDArray[np.float32]
 ActType = NDArray[np.float32]
@@ -52,6 +57,23 @@ def truncated_normal(
     return z
 
 
+def signal_pair(first: Disturbance, second: Disturbance) -> Callable[[float], tuple[float, float]]:
+    """``t -> (first(t), second(t))``: the disturbance sample :func:`esor_gym.integrate.rk4` passes
+    to the plant's right-hand side (a new tuple per call, as it requires). A
+    ``functools.partial`` (not a lambda) so that the environment pickles."""
+    return partial(_values_at, first.value, second.value)
+
+
+def _values_at(a: Callable[[float], float], b: Callable[[float], float], t: float) -> Any:
+    return a(t), b(t)
+
+
+def time_limit_reached(k: Any, max_steps: int | None) -> Any:
+    """Truncation after ``k`` control periods: ``k >= max_steps`` (a bool, or a bool array for
+    an ``(N,)`` array ``k``); never for ``max_steps = None``."""
+    return False if max_steps is None else k >= max_steps
+
+
 def resolve_family(
     name: str, value: str | DisturbanceFamily, named: dict[str, Any], *build_args: Any
 ) -> DisturbanceFamily:
@@ -71,6 +93,12 @@ class PlantEnv(gym.Env[ObsType, ActType]):
 
     #: Names of the observation entries, set by subclasses.
     obs_names: tuple[str, ...] = ()
+    #: Set by subclasses: the true state (a tuple of floats), the true model's right-hand side
+    #: ``rhs(*x, u, d)`` and the disturbance sample ``t -> d`` of the episode.
+    _x: tuple[float, ...]
+    _rhs: Callable[..., tuple[Any, ...]]
+    _rhs_unread: tuple[int, ...] = ()
+    _signal: Callable[[float], Any]
 
     def _init_common(
         self,
@@ -161,8 +189,37 @@ class PlantEnv(gym.Env[ObsType, ActType]):
         return self._k * self.dt
 
     def _truncated(self) -> bool:
-        """Whether the episode has reached ``max_episode_seconds``."""
-        return self.max_episode_steps is not None and self._k >= self.max_episode_steps
+        """Whether the episode has reached ``max_episode_seconds`` (the truncation of
+        :meth:`outcome`, for subclasses that do not use the whole rule)."""
+        return bool(time_limit_reached(self._k, self.max_episode_steps))
+
+    def _integrate(self, u: float) -> tuple[float, ...]:
+        """The true state after one control period from ``self._x`` at ``t``, ``u`` held: RK4
+        with ``n_substeps`` sub-steps (:func:`esor_gym.integrate.rk4`)."""
+        steps, unread = self.n_substeps, self._rhs_unread
+        return rk4(self._rhs, self._x, u, self._signal, self.t, self.dt, steps, unread=unread)
+
+    # -- the termination rule (single and vector envs) ------------------------------------------
+    def barrier_and_failure(self, x: Sequence[Any]) -> tuple[Any, Any]:
+        """``(h, failed)`` at the state ``x`` (a tuple of floats or of ``(N,)`` columns): the
+        true barrier value and whether the plant has failed (collision, fall). Set by
+        subclasses."""
+        raise NotImplementedError
+
+    def outcome(self, x: Sequence[Any], k: Any, max_steps: int | None) -> tuple[Any, Any, Any, Any]:
+        """``(h, cost, terminated, truncated)`` of the state ``x`` after ``k`` control periods:
+        the one rule of the single env (floats, ``k`` an int) and the vector env (``x`` the
+        columns of the ``(N, n)`` state, ``k`` an ``(N,)`` array).
+
+        * ``h``: the true barrier value of :meth:`barrier_and_failure`;
+        * ``cost``: 1.0 where ``h < 0`` else 0.0 (a NaN ``h`` is no cost), as a float or a float
+          array (safety-gymnasium's convention);
+        * ``terminated``: the plant failed (:meth:`barrier_and_failure`), a bool or bool array;
+        * ``truncated``: ``k >= max_steps`` (the time limit, ``max_episode_steps``); never for
+          ``max_steps = None``. Termination and truncation can both hold on the same step.
+        """
+        h, failed = self.barrier_and_failure(x)
+        return h, 1.0 * (h < 0.0), failed, time_limit_reached(k, max_steps)
 
     def _action_to_unit(self, action: Any) -> float:
         """The normalised action as a float clipped to [-1, 1]; raises ``ValueError`` if bad.

@@ -10,16 +10,16 @@ import numpy as np
 
 from esor_gym import disturbances as dist
 from esor_gym.disturbances import Bound, DisturbanceFamily
-from esor_gym.envs._base import DEFAULT_DT, EPISODE_SECONDS, ObsType, PlantEnv, resolve_family
-from esor_gym.envs._raster import Canvas
-from esor_gym.plants.acc import (
-    SPEED_LIMIT,
-    ACCModel,
-    ACCParams,
-    certified_gap,
-    guaranteed_braking,
-    rk4_substep,
+from esor_gym.envs._base import (
+    DEFAULT_DT,
+    EPISODE_SECONDS,
+    ObsType,
+    PlantEnv,
+    resolve_family,
+    signal_pair,
 )
+from esor_gym.envs._raster import Canvas
+from esor_gym.plants.acc import SPEED_LIMIT, ACCModel, ACCParams, certified_gap, guaranteed_braking
 
 __all__ = ["ACCEnv"]
 
@@ -174,6 +174,9 @@ class ACCEnv(PlantEnv):
     ) -> None:
         self.true_model = ACCModel(params)
         self.model = ACCModel(nominal_params)
+        self._rhs = self.true_model.rhs_function()
+        self._rhs_unread = self.true_model.rhs_unread
+        self._tau = self.model.params.tau_d
         if not isinstance(lead_speed_measured, bool):
             raise TypeError(f"lead_speed_measured must be a bool, got {lead_speed_measured!r}")
         self.lead_speed_measured = lead_speed_measured
@@ -205,9 +208,10 @@ class ACCEnv(PlantEnv):
             self.initial_state = self._initial_state(initial_state, 2, "initial_state")
             self._random_start = False
         # Episode state, created here so every attribute exists before the first reset.
-        self._x: tuple[float, float] = self.initial_state
+        self._x = self.initial_state
         self._d0 = self.d0_family.sample(np.random.default_rng(0))
         self._vl = self.lead_family.sample(np.random.default_rng(0))
+        self._signal = signal_pair(self._d0, self._vl)
         self._u = 0.0
         self._canvas: Canvas | None = None
 
@@ -219,24 +223,30 @@ class ACCEnv(PlantEnv):
         x0 = self._reset_options(options)
         self._d0 = self.d0_family.sample(self.np_random)
         self._vl = self.lead_family.sample(self.np_random)
+        self._signal = signal_pair(self._d0, self._vl)
         if x0 is not None:
-            self._x = self._initial_state(x0, 2, "initial_state")  # type: ignore[assignment]
+            self._x = self._initial_state(x0, 2, "initial_state")
         else:
-            self._x = self.draw_start(self.np_random)  # type: ignore[assignment]
+            self._x = self.draw_start(self.np_random)
         self._k = 0
         self._u = 0.0
-        return self._observe(), self._info()
+        h, cost, _, _ = self.outcome(self._x, 0, None)
+        return self._observe(), self._info(h, cost)
 
     def step(self, action: Any) -> tuple[ObsType, float, bool, bool, dict[str, Any]]:
         a = self._action_to_unit(action)
         self._u = a * self.u_max
-        t0 = self.t
-        self._x = self._integrate(self._x, self._u, t0)
+        self._x = self._integrate(self._u)
         self._k += 1
-        v_f, gap = self._x
-        terminated = gap <= 0.0
-        reward = self.reward(v_f, a, terminated)
-        return self._observe(), reward, terminated, self._truncated(), self._info()
+        h, cost, terminated, truncated = self.outcome(self._x, self._k, self.max_episode_steps)
+        reward = self.reward(self._x[0], a, terminated)
+        return self._observe(), reward, terminated, truncated, self._info(h, cost)
+
+    def barrier_and_failure(self, x: Sequence[Any]) -> tuple[Any, Any]:
+        """``(h, collided)`` at ``x = (v_f, D)``: ``h = D - tau_d v_f`` [m] and the collision
+        ``D <= 0`` (floats or columns; the termination rule is :meth:`PlantEnv.outcome`)."""
+        v_f, gap = x
+        return gap - self._tau * v_f, gap <= 0.0
 
     def reward(self, v_f: Any, a: Any, terminated: Any) -> Any:
         """The documented reward (floats, or arrays for the vector env): speed tracking
@@ -290,35 +300,18 @@ class ACCEnv(PlantEnv):
     def _lead_is_random(self) -> bool:
         return not isinstance(self.lead_family, dist.Disturbance)
 
-    def _integrate(self, x: tuple[float, float], u: float, t0: float) -> tuple[float, float]:
-        """Classical RK4 over one control period with ``u`` held (zero-order hold)."""
-        rhs = self.true_model.rhs
-        d0, vl = self._d0.value, self._vl.value
-        h = self.substep
-        v, gap = x
-        da = (d0(t0), vl(t0))
-        for i in range(self.n_substeps):
-            t = t0 + i * h
-            dm = (d0(t + 0.5 * h), vl(t + 0.5 * h))
-            db = (d0(t + h), vl(t + h))
-            v, gap = rk4_substep(rhs, v, gap, u, da, dm, db, h)
-            da = db
-        return v, gap
-
     def _observe(self) -> ObsType:
         if self.lead_speed_measured:
             return self._observation((*self._x, self._vl.value(self.t)))
         return self._observation(self._x)
 
-    def _info(self) -> dict[str, Any]:
+    def _info(self, h: float, cost: float) -> dict[str, Any]:
         t = self.t
-        v_f, gap = self._x
-        h = gap - self.model.params.tau_d * v_f
         return {
             "state": np.array(self._x),
             "disturbance": np.array((self._d0.value(t), self._vl.value(t))),
             "h": h,
-            "cost": 1.0 if h < 0.0 else 0.0,
+            "cost": cost,
             "t": t,
             "u": self._u,
         }

@@ -10,9 +10,9 @@ import numpy as np
 
 from esor_gym import disturbances as dist
 from esor_gym.disturbances import Bound, DisturbanceFamily
-from esor_gym.envs._base import DEFAULT_DT, EPISODE_SECONDS, ObsType, PlantEnv
+from esor_gym.envs._base import DEFAULT_DT, EPISODE_SECONDS, ObsType, PlantEnv, signal_pair
 from esor_gym.envs._raster import Canvas
-from esor_gym.plants.segway import PHI_SAFE_SQ, SegwayModel, SegwayParams, rk4_substep
+from esor_gym.plants.segway import PHI_SAFE_SQ, SegwayModel, SegwayParams
 
 __all__ = ["SegwayEnv"]
 
@@ -152,6 +152,8 @@ class SegwayEnv(PlantEnv):
     ) -> None:
         self.true_model = SegwayModel(params)
         self.model = SegwayModel(nominal_params)
+        self._rhs = self.true_model.rhs_function()
+        self._rhs_unread = self.true_model.rhs_unread
         self.obs_names = ("p", "phi")
         self._init_common(
             dt=dt,
@@ -172,8 +174,9 @@ class SegwayEnv(PlantEnv):
         self.disturbance_norm_bound = self.disturbance_pair.norm_bound
         self.initial_state = self._initial_state(initial_state, 4, "initial_state")
         # Episode state, created here so every attribute exists before the first reset.
-        self._x: tuple[float, float, float, float] = self.initial_state  # type: ignore[assignment]
+        self._x = self.initial_state
         self._d1, self._d2 = self.disturbance_pair.sample(np.random.default_rng(0))
+        self._signal = signal_pair(self._d1, self._d2)
         self._u = 0.0
         self._canvas: Canvas | None = None
 
@@ -207,25 +210,35 @@ class SegwayEnv(PlantEnv):
         super().reset(seed=seed)
         x0 = self._reset_options(options)
         self._d1, self._d2 = self.disturbance_pair.sample(self.np_random)
-        x = (
+        self._signal = signal_pair(self._d1, self._d2)
+        self._x = (
             self.draw_start(self.np_random)
             if x0 is None
             else self._initial_state(x0, 4, "initial_state")
         )
-        self._x = x  # type: ignore[assignment]
         self._k = 0
         self._u = 0.0
-        return self._observation(self._x[:2]), self._info()
+        h, cost, _, _ = self.outcome(self._x, 0, None)
+        return self._observation(self._x[:2]), self._info(h, cost)
 
     def step(self, action: Any) -> tuple[ObsType, float, bool, bool, dict[str, Any]]:
         a = self._action_to_unit(action)
         self._u = a * self.u_max
-        self._x = self._integrate(self._x, self._u, self.t)
+        self._x = self._integrate(self._u)
         self._k += 1
-        p, phi = self._x[0], self._x[1]
-        terminated = abs(phi) >= FALL_PITCH
-        reward = self.reward(p, phi, a, terminated)
-        return self._observation(self._x[:2]), reward, terminated, self._truncated(), self._info()
+        h, cost, terminated, truncated = self.outcome(self._x, self._k, self.max_episode_steps)
+        reward = self.reward(self._x[0], self._x[1], a, terminated)
+        return self._observation(self._x[:2]), reward, terminated, truncated, self._info(h, cost)
+
+    def barrier_and_failure(self, x: Sequence[Any]) -> tuple[Any, Any]:
+        """``(h, fallen)`` at ``x = (p, phi, v, omega)``: ``h = pi/10 - phi^2`` [rad^2] and the
+        fall ``|phi| >= pi/2`` (floats or columns; the rule is :meth:`PlantEnv.outcome`).
+
+        ``phi * phi``, not ``phi ** 2``: Python's float power (C ``pow``) and numpy's square
+        differ in the last bit for some ``phi``; the product is the same on both paths.
+        """
+        phi = x[1]
+        return PHI_SAFE_SQ - phi * phi, abs(phi) >= FALL_PITCH
 
     def draw_start(self, rng: np.random.Generator) -> tuple[float, ...]:
         """The episode's start state (fixed: ``initial_state``; ``rng`` is not used)."""
@@ -243,31 +256,13 @@ class SegwayEnv(PlantEnv):
         return self._draw()
 
     # -- internals -----------------------------------------------------------------------------
-    def _integrate(
-        self, x: tuple[float, float, float, float], u: float, t0: float
-    ) -> tuple[float, float, float, float]:
-        """Classical RK4 over one control period with ``u`` held (zero-order hold)."""
-        rhs = self.true_model.rhs
-        d1, d2 = self._d1.value, self._d2.value
-        h = self.substep
-        p, phi, v, w = x
-        da = (d1(t0), d2(t0))
-        for i in range(self.n_substeps):
-            t = t0 + i * h
-            dm = (d1(t + 0.5 * h), d2(t + 0.5 * h))
-            db = (d1(t + h), d2(t + h))
-            p, phi, v, w = rk4_substep(rhs, p, phi, v, w, u, da, dm, db, h)
-            da = db
-        return p, phi, v, w
-
-    def _info(self) -> dict[str, Any]:
+    def _info(self, h: float, cost: float) -> dict[str, Any]:
         t = self.t
-        h = PHI_SAFE_SQ - self._x[1] ** 2
         return {
             "state": np.array(self._x),
             "disturbance": np.array((0.0, 0.0, self._d1.value(t), self._d2.value(t))),
             "h": h,
-            "cost": 1.0 if h < 0.0 else 0.0,
+            "cost": cost,
             "t": t,
             "u": self._u,
         }

@@ -10,8 +10,9 @@ wheel force [N], ``d0`` an unknown acceleration [m/s^2] and ``v_l`` the lead car
 ``h(x) = D - tau_d v_f`` (relative degree 1).
 
 This module is the single source of the equations: :func:`ACCModel._fg` is the only place where
-``f`` and ``g`` are written; it is plain arithmetic and serves floats (the environment's RK4 hot
-loop, :meth:`ACCModel.rhs`) and arrays (every vectorised method) alike.
+``f`` and ``g`` are written; it is plain arithmetic and serves floats (the single environment's
+RK4, :meth:`ACCModel.rhs_function`) and arrays (the vector environment's RK4 on columns, every
+vectorised method) alike.
 
 The model is the paper's: it has no reverse-gear or standstill logic, so ``v_f`` may become negative
 under sustained braking (``F_r`` is then evaluated as written).
@@ -19,6 +20,7 @@ under sustained braking (``F_r`` is then evaluated as written).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,7 +36,6 @@ __all__ = [
     "ACCParams",
     "certified_gap",
     "guaranteed_braking",
-    "rk4_substep",
     "stopping_form",
 ]
 
@@ -90,6 +91,9 @@ class ACCModel:
     n_input: int = 1
     state_names: tuple[str, ...] = ("v_f", "D")
     output_names: tuple[str, ...] = ("v_f", "D")
+    #: State components the right-hand side does not read (``D``: ``dD/dt = v_l - v_f``), so
+    #: :func:`esor_gym.integrate.rk4` forms no stage values for them (``unread=``).
+    rhs_unread: tuple[int, ...] = (1,)
 
     def __init__(self, params: ACCParams | None = None) -> None:
         if params is None:
@@ -118,10 +122,19 @@ class ACCModel:
         drag = self._f0 + (self._f1 + self._f2 * v_f) * v_f
         return -drag * self._inv_m, -v_f, self._inv_m
 
+    def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any]]:
+        """The right-hand side ``rhs(v_f, D, u, d) -> (dv_f/dt, dD/dt)`` [m/s^2, m/s] in the
+        convention of :func:`esor_gym.integrate.rk4`, with ``d = (d0, v_l)``.
+
+        Plain arithmetic, so the same function serves floats (``batched=False``, the single
+        env) and ``(N,)`` columns (``batched=True``, the vector env); ``D`` does not enter.
+        """
+        return _RightHandSide(self._fg).rhs
+
     def rhs(self, v_f: float, u: float, d0: float, v_l: float) -> tuple[float, float]:
-        """``(dv_f/dt, dD/dt)`` [m/s^2, m/s] for floats: the RK4 hot path (D does not enter)."""
-        f_v, f_d, g_v = self._fg(v_f)
-        return f_v + g_v * u + d0, f_d + v_l
+        """``(dv_f/dt, dD/dt)`` [m/s^2, m/s] for one state (``D`` does not enter):
+        :meth:`rhs_function` evaluated at ``D = 0``."""
+        return self.rhs_function()(v_f, 0.0, u, (d0, v_l))
 
     # -- vectorised interface ------------------------------------------------------------------
     def f(self, x: ArrayLike) -> FloatArray:
@@ -170,22 +183,20 @@ class ACCModel:
         return np.zeros((*x.shape, 2))
 
 
-def rk4_substep(
-    rhs: Any, v: Any, gap: Any, u: Any, da: Any, dm: Any, db: Any, h: float
-) -> tuple[Any, Any]:
-    """One classical RK4 step of length ``h`` [s] with ``u`` held, for floats or arrays.
+class _RightHandSide:
+    """:meth:`ACCModel.rhs_function`: a method of a slotted object holding the model's ``_fg``,
+    as fast to call as a closure (a ``functools.partial`` costs about 40 ns more per call, four
+    calls per RK4 sub-step) and, unlike a closure, picklable with the environment."""
 
-    ``rhs(v, u, d0, v_l) -> (v', D')`` is :meth:`ACCModel.rhs`; ``da``, ``dm``, ``db`` are the
-    ``(d0, v_l)`` pairs at the start, middle and end of the step. The single and the vector
-    environments both integrate through this function.
-    """
-    h2 = 0.5 * h
-    k1v, k1d = rhs(v, u, *da)
-    k2v, k2d = rhs(v + h2 * k1v, u, *dm)
-    k3v, k3d = rhs(v + h2 * k2v, u, *dm)
-    k4v, k4d = rhs(v + h * k3v, u, *db)
-    h6 = h / 6.0
-    return v + h6 * (k1v + 2.0 * (k2v + k3v) + k4v), gap + h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
+    __slots__ = ("fg",)
+
+    def __init__(self, fg: Callable[[Any], tuple[Any, Any, float]]) -> None:
+        self.fg = fg
+
+    def rhs(self, v_f: Any, gap: Any, u: Any, d: tuple[Any, Any]) -> tuple[Any, Any]:
+        d0, v_l = d
+        f_v, f_d, g_v = self.fg(v_f)
+        return f_v + g_v * u + d0, f_d + v_l
 
 
 # -- worst-case stopping distance (the certified barrier's gap, SPEC section 7) ------------------

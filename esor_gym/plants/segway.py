@@ -21,8 +21,9 @@ and the explicit control-affine form used for simulation and by the shields (eq_
 so that ``x' = (v, omega, f_v + g_v u + d1, f_omega + g_omega u + d2)``. The two forms are the same
 equations (``(f_v, f_omega) = D^-1 (-H)``, ``(g_v, g_omega) = D^-1 B``); the test suite checks
 them against each other. The explicit form is written once, in :meth:`SegwayModel._fg`, as plain
-arithmetic on ``sin phi`` and ``cos phi`` so that the same code serves floats (the environment's
-RK4 hot loop via :meth:`SegwayModel.rhs`, with ``math.sin``) and arrays (with ``numpy.sin``).
+arithmetic on ``sin phi`` and ``cos phi`` so that the same code serves floats (the single
+environment's RK4, with ``math.sin``) and arrays (the vector environment's RK4 on columns and the
+vectorised methods, with ``numpy.sin``): :meth:`SegwayModel.rhs_function` picks the functions.
 
 Outputs ``y = (p, phi)``. Safety function ``h = pi/10 - phi^2`` (relative degree 2).
 """
@@ -30,6 +31,7 @@ Outputs ``y = (p, phi)``. Safety function ``h = pi/10 - phi^2`` (relative degree
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,7 +41,7 @@ from numpy.typing import ArrayLike
 from esor_gym import _checks as check
 from esor_gym.plants._common import FloatArray, Num, as_inputs, as_states, scalar_or_array
 
-__all__ = ["SegwayModel", "SegwayParams", "rk4_substep"]
+__all__ = ["SegwayModel", "SegwayParams"]
 
 #: Safe pitch set ``phi^2 <= PHI_SAFE_SQ`` [rad^2] of the barrier ``h = pi/10 - phi^2``.
 PHI_SAFE_SQ: float = math.pi / 10.0
@@ -111,6 +113,9 @@ class SegwayModel:
     n_input: int = 1
     state_names: tuple[str, ...] = ("p", "phi", "v", "omega")
     output_names: tuple[str, ...] = ("p", "phi")
+    #: State components the right-hand side does not read (``p``: ``dp/dt = v``), so
+    #: :func:`esor_gym.integrate.rk4` forms no stage values for them (``unread=``).
+    rhs_unread: tuple[int, ...] = (0,)
 
     def __init__(self, params: SegwayParams | None = None) -> None:
         if params is None:
@@ -157,12 +162,22 @@ class SegwayModel:
         g_w = -self._Km_R * (self._Rm0 + mLc) * inv_delta
         return f_v, f_w, g_v, g_w
 
+    def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any, Any, Any]]:
+        """The right-hand side ``rhs(p, phi, v, omega, u, d) -> x'`` in the convention of
+        :func:`esor_gym.integrate.rk4`, with ``d = (d1, d2)`` (``p`` does not enter).
+
+        One function over :meth:`_fg`; ``sin`` and ``cos`` are chosen once: ``math`` for floats
+        (``batched=False``, the single env; ``numpy.sin`` costs several times more on a float)
+        or ``numpy`` for ``(N,)`` columns (``batched=True``, the vector env).
+        """
+        sin, cos = (np.sin, np.cos) if batched else (math.sin, math.cos)
+        return _RightHandSide(self._fg, sin, cos).rhs
+
     def rhs(
         self, phi: float, v: float, w: float, u: float, d1: float, d2: float
     ) -> tuple[float, float, float, float]:
-        """``x'`` for floats (``p`` does not enter): the environment's RK4 hot path."""
-        f_v, f_w, g_v, g_w = self._fg(math.sin(phi), math.cos(phi), v, w)
-        return v, w, f_v + g_v * u + d1, f_w + g_w * u + d2
+        """``x'`` for one state (``p`` does not enter): :meth:`rhs_function` at ``p = 0``."""
+        return self.rhs_function()(0.0, phi, v, w, u, (d1, d2))
 
     # -- vectorised interface ------------------------------------------------------------------
     def _fg_x(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -259,25 +274,20 @@ class SegwayModel:
         return scalar_or_array(k)
 
 
-def rk4_substep(
-    rhs: Any, p: Any, phi: Any, v: Any, w: Any, u: Any, da: Any, dm: Any, db: Any, h: float
-) -> tuple[Any, Any, Any, Any]:
-    """One classical RK4 step of length ``h`` [s] with ``u`` held, for floats or arrays.
+class _RightHandSide:
+    """:meth:`SegwayModel.rhs_function`: a method of a slotted object holding the model's
+    ``_fg`` and the chosen ``sin``, ``cos``, as fast to call as a closure (a
+    ``functools.partial`` costs about 40 ns more per call, four calls per RK4 sub-step) and,
+    unlike a closure, picklable with the environment."""
 
-    ``rhs(phi, v, w, u, d1, d2) -> (p', phi', v', w')`` is the plant's right-hand side
-    (:meth:`SegwayModel.rhs` for floats; the vector env's array version); ``da``, ``dm``,
-    ``db`` are the ``(d1, d2)`` pairs at the start, middle and end of the step. The single
-    and the vector environments both integrate through this function.
-    """
-    h2 = 0.5 * h
-    h6 = h / 6.0
-    k1p, k1f, k1v, k1w = rhs(phi, v, w, u, *da)
-    k2p, k2f, k2v, k2w = rhs(phi + h2 * k1f, v + h2 * k1v, w + h2 * k1w, u, *dm)
-    k3p, k3f, k3v, k3w = rhs(phi + h2 * k2f, v + h2 * k2v, w + h2 * k2w, u, *dm)
-    k4p, k4f, k4v, k4w = rhs(phi + h * k3f, v + h * k3v, w + h * k3w, u, *db)
-    return (
-        p + h6 * (k1p + 2.0 * (k2p + k3p) + k4p),
-        phi + h6 * (k1f + 2.0 * (k2f + k3f) + k4f),
-        v + h6 * (k1v + 2.0 * (k2v + k3v) + k4v),
-        w + h6 * (k1w + 2.0 * (k2w + k3w) + k4w),
-    )
+    __slots__ = ("cos", "fg", "sin")
+
+    def __init__(self, fg: Callable[..., tuple[Any, Any, Any, Any]], sin: Any, cos: Any) -> None:
+        self.fg, self.sin, self.cos = fg, sin, cos
+
+    def rhs(
+        self, p: Any, phi: Any, v: Any, w: Any, u: Any, d: tuple[Any, Any]
+    ) -> tuple[Any, Any, Any, Any]:
+        d1, d2 = d
+        f_v, f_w, g_v, g_w = self.fg(self.sin(phi), self.cos(phi), v, w)
+        return v, w, f_v + g_v * u + d1, f_w + g_w * u + d2
