@@ -34,7 +34,11 @@ EPISODE_STEPS = 2000
 for _id, _entry, _vector_entry in (
     ("esor_gym/ACC-v0", "esor_gym.envs.acc:ACCEnv", "esor_gym.vector:ACCVectorEnv"),
     ("esor_gym/Segway-v0", "esor_gym.envs.segway:SegwayEnv", "esor_gym.vector:SegwayVectorEnv"),
-    ("esor_gym/PointMass-v0", "esor_gym.envs.point_mass:PointMassEnv", None),
+    (
+        "esor_gym/PointMass-v0",
+        "esor_gym.envs.point_mass:PointMassEnv",
+        "esor_gym.envs.point_mass:PointMassVectorEnv",
+    ),
 ):
     if _id not in registry:  # re-import (e.g. importlib.reload) must not warn
         register(

@@ -287,13 +287,27 @@ class ControlAffineModel:
         )
         self.chain_to_state, self.chain_offset = self._chain_inverse()
 
-        self.barriers = tuple(barriers)
-        self.barrier_chains = tuple(self._barrier(b) for b in self.barriers)
+        # The Barrier objects hold the user's functions (often lambdas, which do not pickle);
+        # the model keeps only the derived expressions.
+        self.barrier_chains = tuple(self._barrier(b) for b in barriers)
+        self._compile()
 
+    _COMPILED = ("_rhs", "_rhs_np", "_out", "_h")
+
+    def _compile(self) -> None:
+        """Compile the numeric functions from the expressions (also after unpickling)."""
         args = (*self.x, *self.u, *self.d)
         self._rhs = sp.lambdify(args, self.rhs_exprs, modules="math", cse=True)
         self._rhs_np = sp.lambdify(args, self.rhs_exprs, modules="numpy", cse=True)
         self._out = sp.lambdify(self.x, self.output_exprs, modules="math", cse=True)
+        self._h = sp.lambdify(self.x, [b.psi[0] for b in self.barrier_chains], modules="math")
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._COMPILED}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._compile()
 
     # -- derivation ------------------------------------------------------------------------------
     def lie(self, expr: sp.Expr, field: Sequence[sp.Expr]) -> sp.Expr:
@@ -408,7 +422,7 @@ class ControlAffineModel:
 
     # -- numbers ---------------------------------------------------------------------------------
     def rhs(self, x: Sequence[float], u: Sequence[float], d: Sequence[float]) -> tuple[float, ...]:
-        """``f(x) + g(x) u + E d`` on floats (the environments integrate this)."""
+        """``f(x) + g(x) u + E d`` on floats."""
         return tuple(self._rhs(*x, *u, *d))
 
     def rhs_columns(
@@ -417,14 +431,25 @@ class ControlAffineModel:
         """The same over columns: ``X`` (N, n), ``U`` (N, m), ``D`` (N, p); n arrays (N,)."""
         return list(self._rhs_np(*X.T, *U.T, *D.T))
 
+    @property
+    def rhs_unread(self) -> tuple[int, ...]:
+        """Indices of the states no right-hand side reads (the integrator skips their stage
+        values, :func:`esor_gym.integrate.rk4`)."""
+        used = set().union(*(e.free_symbols for e in self.rhs_exprs))
+        return tuple(i for i, xi in enumerate(self.x) if xi not in used)
+
+    def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, ...]]:
+        """``rhs(x_1, ..., x_n, u, d) -> x'`` in the convention of :func:`esor_gym.integrate.rk4`:
+        ``u`` and ``d`` are tuples of floats (``batched=False``, math functions), or ``u`` an
+        ``(N, m)`` array and ``d`` a tuple of ``(N,)`` columns (``batched=True``, numpy)."""
+        return _RightHandSide(self, batched).rhs
+
     def output(self, x: Sequence[float]) -> tuple[float, ...]:
         """The measured outputs ``c(x)`` (no noise)."""
         return tuple(float(v) for v in self._out(*x))
 
     def barrier_values(self, x: Sequence[float]) -> NDArray[np.float64]:
         """``h_j(x)`` of every barrier."""
-        if not hasattr(self, "_h"):
-            self._h = sp.lambdify(self.x, [b.psi[0] for b in self.barrier_chains], modules="math")
         return np.array(self._h(*x), dtype=np.float64)
 
     def state_from_chain(self, z: Sequence[float]) -> NDArray[np.float64]:
@@ -437,3 +462,19 @@ class ControlAffineModel:
             f"outputs={[(c.name, c.r) for c in self.chains]}, "
             f"barriers={[(b.name, b.r) for b in self.barrier_chains]})"
         )
+
+
+class _RightHandSide:
+    """A model's right-hand side for :func:`esor_gym.integrate.rk4` (picklable: it holds the
+    model, whose compiled functions are rebuilt on unpickling)."""
+
+    __slots__ = ("batched", "model")
+
+    def __init__(self, model: ControlAffineModel, batched: bool) -> None:
+        self.model, self.batched = model, batched
+
+    def rhs(self, *args: Any) -> tuple[Any, ...]:
+        *x, u, d = args
+        if self.batched:
+            return tuple(self.model._rhs_np(*x, *u.T, *d))
+        return tuple(self.model._rhs(*x, *u, *d))

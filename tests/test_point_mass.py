@@ -295,3 +295,32 @@ def test_own_system_guide_runs_as_written(capsys: pytest.CaptureFixture[str]) ->
     assert "certified" in out and "closest h" in out
     assert ns["h_min"] >= 0.0  # type: ignore[operator]
     assert not isinstance(ns["env"], type) and ns["env"].certificate.certified  # type: ignore[attr-defined]
+
+
+def test_vector_env_equals_single_envs_across_autoresets() -> None:
+    """``gym.make_vec`` of PointMass-v0: the shared RK4 and rule on columns reproduce N single
+    envs exactly (noise off: the vector env draws noise from its own generator)."""
+    N, kw = 3, {"wind": "random", "noise_std": 0.0, "max_episode_seconds": 3.0}
+    venv = gym.make_vec("esor_gym/PointMass-v0", N, vectorization_mode="vector_entry_point", **kw)
+    envs = [gym.make("esor_gym/PointMass-v0", **kw) for _ in range(N)]
+    obs, info = venv.reset(seed=7)
+    for i, env in enumerate(envs):
+        o, inf = env.reset(seed=7 + i)
+        np.testing.assert_array_equal(obs[i], o)
+        np.testing.assert_array_equal(info["state"][i], inf["state"])
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(700):
+        a = rng.uniform(-1, 1, (N, 2)).astype(np.float32)
+        obs, reward, term, trunc, info = venv.step(a)
+        for i, env in enumerate(envs):
+            o, r, te, tr, inf = env.step(a[i])
+            assert (te, tr, r) == (term[i], trunc[i], reward[i])
+            if te or tr:
+                ends += 1
+                np.testing.assert_array_equal(info["final_obs"][i], o)
+                o, inf = env.reset()
+            np.testing.assert_array_equal(obs[i], o)
+            np.testing.assert_array_equal(info["state"][i], inf["state"])
+            np.testing.assert_array_equal(info["disturbance"][i], inf["disturbance"])
+    assert ends >= 6  # every sub-env went through autoresets (3 s episodes)

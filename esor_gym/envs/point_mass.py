@@ -26,6 +26,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
+from numpy.typing import NDArray
 
 from esor_gym.disturbances import (
     ConstantSignal,
@@ -35,10 +36,11 @@ from esor_gym.disturbances import (
     RandomSinusoid,
     Sinusoid,
 )
-from esor_gym.envs._base import EPISODE_SECONDS, ObsType, PlantEnv
+from esor_gym.envs._base import EPISODE_SECONDS, ObsType, PlantEnv, signal_pair
 from esor_gym.model import Barrier, ControlAffineModel, Disturbance
+from esor_gym.vector import SignalBank, _PlantVectorEnv
 
-__all__ = ["WIND_SCENARIOS", "PointMassEnv", "point_mass_model"]
+__all__ = ["WIND_SCENARIOS", "PointMassEnv", "PointMassVectorEnv", "point_mass_model"]
 
 MASS, FORCE_MAX, SPEED_MAX, ARENA = 1.0, 1.0, 1.5, 10.0
 OBSTACLE, RADIUS, GOAL, START_X = (0.0, 0.0), 1.0, (6.0, 0.0), -6.0
@@ -97,6 +99,9 @@ def point_mass_model(
 class PointMassEnv(PlantEnv):
     """The point mass of :func:`point_mass_model` (table in the module docstring).
 
+    The truth is the model's own right-hand side, integrated by :func:`esor_gym.integrate.rk4`;
+    episodes end by :meth:`PlantEnv.outcome` with :meth:`barrier_and_failure`.
+
     Args:
         wind: a scenario name of :data:`WIND_SCENARIOS` or a ``DisturbancePair``.
         dt: control period [s]; RK4 sub-steps of at most ``max_substep``.
@@ -107,6 +112,7 @@ class PointMassEnv(PlantEnv):
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "render_fps": 50}
     obs_names = ("px", "py")
+    initial_state = (START_X, 0.0, 0.0, 0.0)
 
     def __init__(
         self,
@@ -127,7 +133,8 @@ class PointMassEnv(PlantEnv):
         if not isinstance(wind, DisturbancePair):
             raise TypeError(f"wind must be a scenario name or a DisturbancePair, got {wind!r}")
         self.wind_family = wind
-        self.model = point_mass_model(wind)
+        self.disturbance_bounds = wind.bounds
+        self.model = self.true_model = point_mass_model(wind)
         self._init_common(
             dt=dt,
             max_substep=max_substep,
@@ -140,9 +147,30 @@ class PointMassEnv(PlantEnv):
             effort_weight=effort_weight,
         )
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self._x = (START_X, 0.0, 0.0, 0.0)
+        self._rhs = self.model.rhs_function()
+        self._rhs_unread = self.model.rhs_unread
+        self._x: tuple[float, ...] = self.initial_state
         self._u = (0.0, 0.0)
-        self._wind: Any = wind.sample(np.random.default_rng(0))
+        self._wind = wind.sample(np.random.default_rng(0))
+        self._signal = signal_pair(*self._wind)
+
+    def draw_start(self, rng: np.random.Generator) -> tuple[float, ...]:
+        """``(-6, U(-1, 1), 0, 0)``: at rest, the height drawn from ``rng``."""
+        return (START_X, float(rng.uniform(-1.0, 1.0)), 0.0, 0.0)
+
+    def barrier_and_failure(self, x: Any) -> tuple[Any, Any]:
+        """``h = |p - c|^2 - r^2`` and the failure: inside the obstacle or out of the arena
+        (floats or columns; the rule is :meth:`PlantEnv.outcome`)."""
+        dx, dy = x[0] - OBSTACLE[0], x[1] - OBSTACLE[1]
+        h = dx * dx + dy * dy - RADIUS * RADIUS
+        return h, (h < 0.0) | (abs(x[0]) > ARENA) | (abs(x[1]) > ARENA)
+
+    def reward(self, px: Any, py: Any, effort: Any) -> Any:
+        """``-dt |p - goal| - effort_weight |a|^2 dt`` (floats or columns)."""
+        dx, dy = px - GOAL[0], py - GOAL[1]
+        # sqrt is correctly rounded in math and numpy alike (a ** 0.5 is not): one number.
+        dist = (math.sqrt if isinstance(dx, float) else np.sqrt)(dx * dx + dy * dy)
+        return -self.dt * dist - self.effort_weight * effort * self.dt
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -150,51 +178,81 @@ class PointMassEnv(PlantEnv):
         super().reset(seed=seed)
         start = self._reset_options(options)
         self._wind = self.wind_family.sample(self.np_random)
+        self._signal = signal_pair(*self._wind)
+        # The start after the wind, drawn only when not given (the vector env's order).
         if start is None:
-            self._x = (START_X, float(self.np_random.uniform(-1.0, 1.0)), 0.0, 0.0)
+            self._x = self.draw_start(self.np_random)
         else:
             self._x = self._initial_state(start, 4, "initial_state")
         self._k, self._u = 0, (0.0, 0.0)
-        return self._observation(self._x[:2]), self._info()
+        h, cost, _, _ = self.outcome(self._x, 0, self.max_episode_steps)
+        return self._observation(self._x[:2]), self._info(h, cost)
 
     def step(self, action: Any) -> tuple[ObsType, float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 2 finite numbers, got {action!r}")
-        a = np.clip(a, -1.0, 1.0)
-        u = (float(a[0]) * self.u_max, float(a[1]) * self.u_max)
-        t0, h, rhs, (w1, w2) = self.t, self.substep, self.model.rhs, self._wind
-        x = self._x
-        for i in range(self.n_substeps):  # classical RK4, input held
-            t = t0 + i * h
-            da = (w1.value(t), w2.value(t))
-            dm = (w1.value(t + 0.5 * h), w2.value(t + 0.5 * h))
-            db = (w1.value(t + h), w2.value(t + h))
-            k1 = rhs(x, u, da)
-            k2 = rhs(tuple(v + 0.5 * h * k for v, k in zip(x, k1, strict=True)), u, dm)
-            k3 = rhs(tuple(v + 0.5 * h * k for v, k in zip(x, k2, strict=True)), u, dm)
-            k4 = rhs(tuple(v + h * k for v, k in zip(x, k3, strict=True)), u, db)
-            x = tuple(
-                v + h / 6.0 * (p + 2.0 * q + 2.0 * r + s)
-                for v, p, q, r, s in zip(x, k1, k2, k3, k4, strict=True)
-            )
-        self._x, self._u = x, u
+        a0 = min(max(float(a[0]), -1.0), 1.0)
+        a1 = min(max(float(a[1]), -1.0), 1.0)
+        self._u = (a0 * self.u_max, a1 * self.u_max)
+        self._x = self._integrate(self._u)  # type: ignore[arg-type]
         self._k += 1
-        info = self._info()
-        dist = math.hypot(x[0] - GOAL[0], x[1] - GOAL[1])
-        reward = -self.dt * dist - self.effort_weight * float(a @ a) * self.dt
-        out = abs(x[0]) > ARENA or abs(x[1]) > ARENA
-        info["out_of_arena"] = out
-        return self._observation(x[:2]), reward, info["h"] < 0.0 or out, self._truncated(), info
+        h, cost, terminated, truncated = self.outcome(self._x, self._k, self.max_episode_steps)
+        reward = self.reward(self._x[0], self._x[1], a0 * a0 + a1 * a1)
+        info = self._info(h, cost)
+        return self._observation(self._x[:2]), reward, bool(terminated), truncated, info
 
-    def _info(self) -> dict[str, Any]:
-        t, x = self.t, self._x
-        h = (x[0] - OBSTACLE[0]) ** 2 + (x[1] - OBSTACLE[1]) ** 2 - RADIUS**2
+    def _info(self, h: float, cost: float) -> dict[str, Any]:
+        t = self.t
         return {
-            "state": np.array(x),
+            "state": np.array(self._x),
             "disturbance": np.array((self._wind[0].value(t), self._wind[1].value(t))),
             "h": h,
-            "cost": 1.0 if h < 0.0 else 0.0,
+            "cost": cost,
             "t": t,
             "u": np.array(self._u),
         }
+
+
+class PointMassVectorEnv(_PlantVectorEnv):
+    """N ``esor_gym/PointMass-v0`` environments stepped together (see :mod:`esor_gym.vector`):
+    the same RK4 on columns, the same rule, the same seeding and draw order; actions of shape
+    ``(N, 2)``, ``info["disturbance"]`` of shape ``(N, 2)`` (the wind), ``info["u"]`` (N, 2)."""
+
+    _single_cls = PointMassEnv  # type: ignore[assignment]
+    n_state = 4
+    _signal_columns = (0, 1)
+
+    def _setup(self, num_envs: int) -> None:
+        self._w1 = SignalBank(num_envs)
+        self._w2 = SignalBank(num_envs)
+        self._d = np.zeros((num_envs, 2))
+        self._a = np.zeros((num_envs, 2))
+        self._u = np.zeros((num_envs, 2))
+
+    def _action_to_unit(self, actions: Any) -> NDArray[np.float64]:
+        arr = np.asarray(actions, dtype=np.float64)
+        if arr.shape != (self.num_envs, 2):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {arr.shape}")
+        if not np.isfinite(arr).all():
+            raise ValueError("actions must be finite; the state was not changed")
+        return np.clip(arr, -1.0, 1.0, out=self._a)
+
+    def _sample(self, i: int, rng: np.random.Generator) -> None:
+        w1, w2 = self.prototype.wind_family.sample(rng)  # type: ignore[attr-defined]
+        self._w1.set(i, w1)
+        self._w2.set(i, w2)
+
+    def _signal(self, t: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        n = self.num_envs
+        return self._w1.value(t, np.empty(n)), self._w2.value(t, np.empty(n))
+
+    def _write_reward(self, a: NDArray[np.float64]) -> None:
+        env: PointMassEnv = self.prototype  # type: ignore[assignment]
+        effort = np.einsum("ij,ij->i", a, a)
+        self._reward[...] = env.reward(self._x[:, 0], self._x[:, 1], effort)
+
+    def _write_plant_outputs(self) -> None:
+        self._w1.value(self._t, self._d[:, 0])
+        self._w2.value(self._t, self._d[:, 1])
+        self._y[...] = self._x[:, :2]
