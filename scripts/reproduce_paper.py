@@ -6,7 +6,8 @@ Usage::
 
 Writes ``DIR/fig1_acc_speed_input.png``, ``fig2_acc_h.png``, ``fig4_segway_p_phi.png``,
 ``fig5_segway_h.png``, ``summary.json`` and ``report.md``, each atomically. The experiments,
-metrics and claim checks are in :mod:`experiments.paper` (`scripts/experiments/`), the figures in :mod:`experiments.plots`.
+metrics and claim checks are in :mod:`experiments.paper` (``scripts/experiments/``), the figures
+in :mod:`experiments.plots`.
 """
 
 from __future__ import annotations

@@ -35,13 +35,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from experiments.campaign import format_table, iterate, run_campaign, totals
 
 import esor_gym  # noqa: F401  (registers the environments)
 from agents.envs import resolve_env_kwargs
 from agents.evaluation import ACC_FOLLOWABLE_LEAD
 from esor_gym.disturbances import RandomStopAndGo
 from shields import make_shield
-from experiments.campaign import format_table, iterate, run_campaign, totals
 from shields.certificate import UncertifiedWarning
 from shields.evaluation import rollout
 

@@ -6,7 +6,6 @@ import csv
 import math
 
 import pytest
-
 from experiments.campaign import (
     POLICIES,
     campaign_configs,

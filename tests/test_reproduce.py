@@ -9,7 +9,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from experiments import paper
 from experiments.plots import FIGURE_FILES
 

@@ -20,8 +20,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from shields._io import write_atomic
 from experiments.paper import PHI_LIMIT, RunResult
+from shields._io import write_atomic
 
 __all__ = ["FIGURE_FILES", "fig1_acc", "fig2_acc_h", "fig4_segway", "fig5_segway_h", "save_figure"]
 
