@@ -140,13 +140,40 @@ def shield_case(env_id: str, method: str = "esor", **settings: Any) -> Case:
     return Case(f"{env_id} + {method} shield", make)
 
 
+def model_shield_cases() -> tuple[Case, Case]:
+    """``esor_gym/PointMass-v0`` plain and behind ``SafetyShield.from_model`` (2-D actions)."""
+    from shields import SafetyShield
+
+    env_id = "esor_gym/PointMass-v0"
+    actions = list(np.random.default_rng(0).uniform(-1, 1, (1024, 2)).astype(np.float32))
+
+    def plain() -> tuple[gym.Env, Sequence[Any]]:
+        return gym.make(env_id), actions
+
+    def shielded() -> tuple[gym.Env, Sequence[Any]]:
+        env = gym.make(env_id)
+        return SafetyShield.from_model(env, env.unwrapped.model, start_at_rest=True), actions
+
+    return Case(env_id, plain), Case(env_id + " + model shield", shielded)
+
+
 def shield_ratios(n_steps: int, repeats: int) -> list[tuple[str, Result, Result]]:
-    """Shielded vs unshielded step of both environments, timed in the same run."""
+    """Shielded vs unshielded step of the environments, timed in the same run (the point mass
+    through the model API, with fewer repeats: each build certifies the shield, ~4 s)."""
     out = []
     for env_id in ("esor_gym/ACC-v0", "esor_gym/Segway-v0"):
         plain = run_case(env_case(env_id), n_steps, repeats)
         shielded = run_case(shield_case(env_id), n_steps, repeats)
         out.append((env_id, plain, shielded))
+    plain_case, shielded_case = model_shield_cases()
+    reps = max(1, min(repeats, 2))
+    out.append(
+        (
+            plain_case.name,
+            run_case(plain_case, n_steps, reps),
+            run_case(shielded_case, n_steps, reps),
+        )
+    )
     return out
 
 
@@ -425,7 +452,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     results = [run_case(case, args.steps, args.repeats) for case in default_cases()]
     print(format_table(results))
     print("\nShielded step (ESOR, gym.make + SafetyShield) vs unshielded step, same run")
-    print(f"{'env':<22} {'plain [us]':>11} {'shielded [us]':>14} {'ratio':>7}  goal <= 2")
+    print(
+        f"{'env':<22} {'plain [us]':>11} {'shielded [us]':>14} {'ratio':>7}  "
+        "goal <= 1.5 (ACC), <= 2 (Segway)"
+    )
     for env_id, plain, shielded in shield_ratios(args.steps // 4, args.repeats):
         ratio = shielded.median / plain.median
         print(f"{env_id:<22} {plain.median * 1e6:11.2f} {shielded.median * 1e6:14.2f} {ratio:7.2f}")
