@@ -324,3 +324,62 @@ def test_vector_env_equals_single_envs_across_autoresets() -> None:
             np.testing.assert_array_equal(info["state"][i], inf["state"])
             np.testing.assert_array_equal(info["disturbance"][i], inf["disturbance"])
     assert ends >= 6  # every sub-env went through autoresets (3 s episodes)
+
+
+def _cart(alphas: tuple[float, float]) -> ControlAffineModel:
+    """A one-input system the library has never seen: a cart (gain 0.5 m/s^2 per unit force)
+    before a wall at 4 m, speed limited to 1 m/s, pushed by a drift of at most 0.1 m/s^2."""
+    return ControlAffineModel(
+        name="cart",
+        states=("p", "v"),
+        inputs=("F",),
+        f=lambda x: [x[1], 0],
+        g=lambda x: [[0], [0.5]],
+        outputs=lambda x: [x[0]],
+        disturbances=(Disturbance("w", 1, 0.1, 0.2),),
+        input_low=(-1.0,),
+        input_high=(1.0,),
+        state_low=(-5.0, -1.0),
+        state_high=(5.0, 1.0),
+        barriers=(
+            Barrier("wall", lambda x: 4.0 - x[0], alphas),
+            Barrier("v_max", lambda x: 1.0 - x[1], (2.0,)),
+            Barrier("v_min", lambda x: 1.0 + x[1], (2.0,)),
+        ),
+    )
+
+
+def test_one_input_system_certificate_refuses_a_too_fast_rate() -> None:
+    """alpha_1 = 0.5 asks for 0.5 m/s^2 of braking at 1 m/s, more than the 0.4 available: the
+    certificate names the corner (p, v) = (2, 1); alpha_1 = 0.3 is certified."""
+    with pytest.raises(UncertifiedError, match=r"near x = \(2, 1\)"):
+        ModelShield(_cart((0.5, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    ModelShield(_cart((0.3, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+
+
+def test_one_input_system_stays_safe_from_its_output() -> None:
+    from esor_gym.integrate import rk4
+
+    model = _cart((0.3, 1.0))
+    sh = ModelShield(model, dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    rhs = model.rhs_function()
+    rng = np.random.default_rng(4)
+    p_max, infeasible = -math.inf, 0
+    for _ in range(5):
+        amp, per = rng.uniform(0, 0.1), rng.uniform(4, 10)  # |w'| <= 0.1 2 pi / 4 < 0.2
+
+        def wind(t: float, amp: float = amp, per: float = per) -> tuple[float]:
+            return (amp * math.sin(2 * math.pi * t / per),)
+
+        x, t = (float(rng.uniform(-4, 0)), 0.0), 0.0
+        sh.reset([x[0] + rng.uniform(-5e-4, 5e-4)])
+        for k in range(1500):
+            y = [x[0] + rng.uniform(-5e-4, 5e-4)]
+            u_ref = [1.0 if (k // 200) % 2 == 0 else rng.uniform(-1, 1)]  # push at the wall
+            u, info = sh.filter(y, u_ref)
+            infeasible += not info["feasible"]
+            x = rk4(rhs, x, (float(u[0]),), wind, t, 0.01, 1)
+            t += 0.01
+            p_max = max(p_max, x[0])
+    assert infeasible == 0
+    assert 3.0 < p_max <= 4.0  # it comes close to the wall, never through it
