@@ -9,12 +9,14 @@ replacing a sampled maximum by a certificate.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+import sympy as sp
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Interval"]
+__all__ = ["Interval", "interval_function"]
 
 
 class Interval:
@@ -106,3 +108,47 @@ class Interval:
     def _check_half_period(self) -> None:
         if np.any(self.lo < -np.pi / 2) or np.any(self.hi > np.pi / 2):
             raise ValueError("sin/cos enclosures are implemented on [-pi/2, pi/2]")
+
+
+def _isqrt(z: Interval) -> Interval:
+    if np.any(z.lo < 0.0):
+        raise ValueError("sqrt of an interval reaching below 0")
+    return Interval(np.sqrt(z.lo), np.sqrt(z.hi))
+
+
+def _iexp(z: Interval) -> Interval:
+    return Interval(np.exp(z.lo), np.exp(z.hi))
+
+
+_INTERVAL_FUNCS = {
+    "sin": lambda z: z.sin() if isinstance(z, Interval) else np.sin(z),
+    "cos": lambda z: z.cos() if isinstance(z, Interval) else np.cos(z),
+    "sqrt": lambda z: _isqrt(z) if isinstance(z, Interval) else np.sqrt(z),
+    "exp": lambda z: _iexp(z) if isinstance(z, Interval) else np.exp(z),
+}
+
+
+def interval_function(
+    args: Sequence[sp.Symbol], exprs: Sequence[sp.Expr]
+) -> Callable[..., list[Interval]]:
+    """Compile ``exprs`` to a function of :class:`Interval` arguments returning enclosures.
+
+    The arguments may hold arrays (one entry per cell): every expression is evaluated for all
+    cells at once. Supported: ``+ - *``, division by intervals away from 0, integer powers,
+    ``sin``/``cos`` on ``[-pi/2, pi/2]``, ``sqrt``, ``exp``.
+    """
+    fn = sp.lambdify(tuple(args), list(exprs), modules=[_INTERVAL_FUNCS, "numpy"])
+
+    def evaluate(*vals: Interval) -> list[Interval]:
+        shape = np.broadcast(*(v.lo for v in vals)).shape if vals else ()
+        out = fn(*vals)
+        res = []
+        for v in out:
+            if isinstance(v, Interval):
+                res.append(Interval(np.broadcast_to(v.lo, shape), np.broadcast_to(v.hi, shape)))
+            else:
+                c = np.broadcast_to(np.asarray(v, dtype=np.float64), shape)
+                res.append(Interval(c, c))
+        return res
+
+    return evaluate

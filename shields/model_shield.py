@@ -35,9 +35,10 @@ Everything is derived from the model (SPEC section 8):
   proxsuite :class:`~shields.qp.DenseQP` built once (any number of inputs). When it is infeasible
   the least-violating input is applied (exact for ``m <= 2``) and flagged.
 
-Methods: ``esor`` (outputs only), ``oracle`` (privileged: the true state and disturbance from an
-explicit function, no estimation margins) and ``nominal`` (privileged true state, ``d = 0``,
-certified only without disturbances).
+Methods are objects in a registry (:mod:`shields.model_methods`; a new one is one class there or
+in a file of its own, added with ``register``): ``esor`` (outputs only), ``oracle`` (privileged:
+the true state and disturbance from an explicit function, no estimation margins) and ``nominal``
+(privileged true state, ``d = 0``, certified only without disturbances).
 """
 
 from __future__ import annotations
@@ -55,67 +56,14 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from esor_gym.model import ControlAffineModel
-from shields.bounds import best_bandwidth, eso_error_schedule, eso_gains
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
-from shields.intervals import Interval
-from shields.observers.eso import DiscreteESO
+from shields.intervals import Interval, interval_function
+from shields.model_methods import MODEL_METHODS, ModelMethod, ModelShieldError
 from shields.qp import DenseQP
 
 __all__ = ["MODEL_METHODS", "ModelShield", "ModelShieldError", "interval_function"]
 
-#: Methods a model shield offers; ``oracle`` and ``nominal`` read the true state (privileged).
-MODEL_METHODS: tuple[str, ...] = ("esor", "oracle", "nominal")
-_PRIVILEGED = ("oracle", "nominal")
-
 FloatArray = NDArray[np.float64]
-
-
-class ModelShieldError(ValueError):
-    """A model shield was given bad settings or bad data."""
-
-
-def _isqrt(z: Interval) -> Interval:
-    if np.any(z.lo < 0.0):
-        raise ValueError("sqrt of an interval reaching below 0")
-    return Interval(np.sqrt(z.lo), np.sqrt(z.hi))
-
-
-def _iexp(z: Interval) -> Interval:
-    return Interval(np.exp(z.lo), np.exp(z.hi))
-
-
-_INTERVAL_FUNCS = {
-    "sin": lambda z: z.sin() if isinstance(z, Interval) else np.sin(z),
-    "cos": lambda z: z.cos() if isinstance(z, Interval) else np.cos(z),
-    "sqrt": lambda z: _isqrt(z) if isinstance(z, Interval) else np.sqrt(z),
-    "exp": lambda z: _iexp(z) if isinstance(z, Interval) else np.exp(z),
-}
-
-
-def interval_function(
-    args: Sequence[sp.Symbol], exprs: Sequence[sp.Expr]
-) -> Callable[..., list[Interval]]:
-    """Compile ``exprs`` to a function of :class:`Interval` arguments returning enclosures.
-
-    The arguments may hold arrays (one entry per cell): every expression is evaluated for all
-    cells at once. Supported: ``+ - *``, division by intervals away from 0, integer powers,
-    ``sin``/``cos`` on ``[-pi/2, pi/2]``, ``sqrt``, ``exp``.
-    """
-    fn = sp.lambdify(tuple(args), list(exprs), modules=[_INTERVAL_FUNCS, "numpy"])
-
-    def evaluate(*vals: Interval) -> list[Interval]:
-        shape = np.broadcast(*(v.lo for v in vals)).shape if vals else ()
-        out = fn(*vals)
-        res = []
-        for v in out:
-            if isinstance(v, Interval):
-                res.append(Interval(np.broadcast_to(v.lo, shape), np.broadcast_to(v.hi, shape)))
-            else:
-                c = np.broadcast_to(np.asarray(v, dtype=np.float64), shape)
-                res.append(Interval(c, c))
-        return res
-
-    return evaluate
 
 
 def _grid(
@@ -188,7 +136,10 @@ class ModelShield:
                 f"model must be a ControlAffineModel, got {type(model).__name__}"
             )
         if method not in MODEL_METHODS:
-            raise ModelShieldError(f"unknown method {method!r}; valid: {', '.join(MODEL_METHODS)}")
+            raise ModelShieldError(
+                f"unknown method {method!r}; valid: {', '.join(MODEL_METHODS)} (add one with "
+                "shields.model_methods.register)"
+            )
         if not model.barrier_chains:
             raise ModelShieldError(f"model {model.name!r} declares no barrier to keep")
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0.0):
@@ -196,7 +147,7 @@ class ModelShield:
         self.model = model
         self.dt = float(dt)
         self.method = method
-        self.privileged = method in _PRIVILEGED
+        self.privileged = MODEL_METHODS[method].privileged
         self.timing = bool(timing)
         m, p = model.m, model.p
         self.n_outputs = len(model.chains)
@@ -213,7 +164,13 @@ class ModelShield:
         self.d_abs = np.maximum(np.abs(self.d_low), np.abs(self.d_high))
         self.d_rate = np.array([dist.rate for dist in model.disturbances], dtype=np.float64)
 
-        self._build_observers(omega_c, start_at_rest)
+        self._method: ModelMethod = MODEL_METHODS[method](
+            self, omega_c=omega_c, start_at_rest=start_at_rest
+        )
+        self.state_error = self._method.state_error
+        self.disturbance_error = self._method.disturbance_error
+        self.max_state_error = self.state_error.max(axis=0)
+        self.max_disturbance_error = self.disturbance_error.max(axis=0) if model.p else np.zeros(0)
         self._psi_fn = interval_function(
             model.x, [level for bc in model.barrier_chains for level in bc.psi]
         )
@@ -247,100 +204,6 @@ class ModelShield:
         self._warned_start = False
 
     # -- construction ----------------------------------------------------------------------------
-    def _build_observers(self, omega_c: Any, start_at_rest: bool) -> None:
-        model = self.model
-        chains = model.chains
-        R = np.array([ch.R for ch in chains], dtype=np.float64).reshape(len(chains), model.p)
-        if self.method == "esor" and model.p:
-            if R.shape[0] != R.shape[1] or abs(np.linalg.det(R)) < 1e-12:
-                raise ModelShieldError(
-                    f"model {model.name!r}: the ESOs estimate one total disturbance per output "
-                    f"({R.shape[0]}), which must determine the {model.p} disturbance channels "
-                    "(a square invertible disturbance row matrix R); declare one disturbance "
-                    "per output, entering its last chain level"
-                )
-        self._Rinv = (
-            np.linalg.inv(R) if model.p and R.shape[0] == R.shape[1] else np.zeros((model.p, 0))
-        )
-        self._a_rows = [np.array(ch.a) for ch in chains]
-        self._b_const = []
-        for ch in chains:
-            b = sp.simplify(ch.b)
-            if b.free_symbols:
-                raise ModelShieldError(
-                    f"model {model.name!r}: the drift L_f^r y of output {ch.name!r} is {b}, which "
-                    "depends on the state; this version needs it constant (declare the "
-                    "state-dependent part as a disturbance with its bounds)"
-                )
-            self._b_const.append(float(b))
-        self.esos: list[DiscreteESO] = []
-        self.eso_omegas: list[float] = []
-        tables = []
-        box_lo, box_hi = model.state_low, model.state_high
-        if omega_c is None:
-            omegas: list[float | None] = [None] * len(chains)
-        else:
-            arr = np.broadcast_to(np.asarray(omega_c, dtype=np.float64), (len(chains),))
-            if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
-                raise ModelShieldError(f"omega_c must be > 0 per output, got {omega_c!r}")
-            omegas = [float(v) for v in arr]
-        self._f0 = []
-        for i, ch in enumerate(chains):
-            rate = float(np.abs(R[i]) @ self.d_rate) if model.p else 0.0
-            f_lo = (
-                float(np.minimum(R[i] * self.d_low, R[i] * self.d_high).sum()) if model.p else 0.0
-            )
-            f_hi = (
-                float(np.maximum(R[i] * self.d_low, R[i] * self.d_high).sum()) if model.p else 0.0
-            )
-            self._f0.append(0.5 * (f_lo + f_hi))
-            known = 0.5 * rate * self.dt
-            nu = float(self.noise_bound[i])
-            w = omegas[i]
-            if w is None:
-                w = best_bandwidth(ch.r, rate, nu, self.dt, known=known)
-            self.eso_omegas.append(float(w))
-            self.esos.append(DiscreteESO(ch.r, w, self.dt, discretization="zoh"))
-            if start_at_rest:
-                rates = [0.0] * (ch.r - 1)
-            else:
-                fz = interval_function(model.x, ch.coords[1:])
-                vals = fz(*(Interval(a, b) for a, b in zip(box_lo, box_hi, strict=True)))
-                rates = [float(v.abs_max()) for v in vals]
-            initial = [nu, *rates, 0.5 * (f_hi - f_lo)]
-            sched = eso_error_schedule(
-                eso_gains(ch.r, w, self.dt, "zoh"),
-                rate=rate,
-                noise=nu,
-                known=known,
-                initial=initial,
-            )
-            tables.append(
-                np.vstack([sched.steady[None, :] + sched.transient, sched.steady[None, :]])
-            )
-        # Error bounds per step k (rows; the last row holds from then on): chain states, f.
-        K = max(len(t) for t in tables)
-        ez = np.zeros((K, model.n))
-        ef = np.zeros((K, len(chains)))
-        col = 0
-        for i, (ch, t) in enumerate(zip(chains, tables, strict=True)):
-            rows = np.vstack([t, np.repeat(t[-1:], K - len(t), axis=0)])
-            ez[:, col : col + ch.r] = rows[:, : ch.r]
-            ef[:, i] = rows[:, ch.r]
-            col += ch.r
-        self._Tabs = np.abs(model.chain_to_state)
-        if self.method == "esor":
-            self.state_error = ez @ self._Tabs.T  # (K, n)
-            self.disturbance_error = ef @ np.abs(self._Rinv).T if model.p else np.zeros((K, 0))
-        else:
-            self.state_error = np.zeros((1, model.n))
-            self.disturbance_error = np.zeros((1, model.p))
-        if self.method == "nominal":
-            # d = 0 is assumed: the whole declared range is the error.
-            self.disturbance_error = self.d_abs[None, :].copy()
-        self.max_state_error = self.state_error.max(axis=0)
-        self.max_disturbance_error = self.disturbance_error.max(axis=0) if model.p else np.zeros(0)
-
     def _build_rows(self, cells: int) -> _Rows:
         model = self.model
         x, u, d = model.x, model.u, model.d
@@ -425,24 +288,12 @@ class ModelShield:
         numbers: dict[str, float] = {"dt": dt}
         for j, bc in enumerate(model.barrier_chains):
             numbers[f"sd_bound_max[{bc.name}]"] = float(self._rows.sd_table[j].max())
-        for i, ch in enumerate(model.chains):
-            if self.method == "esor":
-                numbers[f"omega_c[{ch.name}]"] = self.eso_omegas[i]
+        numbers.update(self._method.numbers())
         for k, name in enumerate(model.state_names):
             numbers[f"max_state_error[{name}]"] = float(self.max_state_error[k])
         for k, dist in enumerate(model.disturbances):
             numbers[f"max_disturbance_error[{dist.name}]"] = float(self.max_disturbance_error[k])
-        if self.method == "nominal" and p and np.any(self.d_abs > 0.0):
-            checks.append(
-                Check(
-                    "disturbance_free",
-                    False,
-                    float(np.max(self.d_abs)),
-                    0.0,
-                    "the nominal CBF-QP assumes d = 0; the model declares disturbances",
-                    "use method='esor' (or declare zero disturbance bounds)",
-                )
-            )
+        checks += self._method.checks()
         # Invariance on cells of the box.
         e_x = self.max_state_error
         Q = self._quadratic(e_x)
@@ -597,8 +448,7 @@ class ModelShield:
     ) -> None:
         """Start an episode from its first measurement (and, privileged, the true state)."""
         y = self._outputs(y0)
-        for eso, f0, yi in zip(self.esos, self._f0, y, strict=True):
-            eso.reset(yi, f0=f0)
+        self._method.reset(y)
         self._k = 0
         self._first = True
         xhat, _, e_x, _ = self._estimate(state, disturbance)
@@ -629,31 +479,10 @@ class ModelShield:
     def _estimate(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        model = self.model
+        """The method's estimates and the error bounds of this step."""
         k = min(self._k, len(self.state_error) - 1)
-        if self.method == "esor":
-            z = [v for eso in self.esos for v in eso.values()[: eso.r]]
-            xhat = model.state_from_chain(z)
-            f = np.array([eso.values()[eso.r] for eso in self.esos])
-            dhat = np.clip(self._Rinv @ f, self.d_low, self.d_high) if model.p else np.zeros(0)
-            return xhat, dhat, self.state_error[k], self.disturbance_error[k]
-        if state is None:
-            raise ModelShieldError(
-                f"method {self.method!r} is privileged: pass the true state (state=...)"
-            )
-        xhat = np.asarray(state, dtype=np.float64).reshape(-1)
-        if xhat.shape != (model.n,) or not np.all(np.isfinite(xhat)):
-            raise ModelShieldError(f"state must be {model.n} finite numbers, got {state!r}")
-        if self.method == "nominal" or not model.p:
-            return xhat, np.zeros(model.p), self.state_error[0], self.disturbance_error[0]
-        if disturbance is None:
-            raise ModelShieldError("the oracle needs the true disturbance (disturbance=...)")
-        dhat = np.asarray(disturbance, dtype=np.float64).reshape(-1)
-        if dhat.shape != (model.p,) or not np.all(np.isfinite(dhat)):
-            raise ModelShieldError(
-                f"disturbance must be {model.p} finite numbers, got {disturbance!r}"
-            )
-        return xhat, dhat, self.state_error[0], self.disturbance_error[0]
+        xhat, dhat = self._method.estimate(state, disturbance)
+        return xhat, dhat, self.state_error[k], self.disturbance_error[k]
 
     def filter(
         self,
@@ -677,7 +506,7 @@ class ModelShield:
         if nonfinite:
             ur = np.clip(np.zeros(m), self.u_low, self.u_high)
         xhat, dhat, _, e_d = self._estimate(state, disturbance)
-        k = min(self._k, len(self._first_order) - 1) if self.method == "esor" else 0
+        k = min(self._k, len(self._first_order) - 1)
         rows = self._rows
         nr = rows.n_rows
         npart = 1 + m + p
@@ -721,9 +550,7 @@ class ModelShield:
         self.n_interventions += intervened
         self.n_infeasible += not res.found
         self.n_nonfinite += nonfinite
-        if self.method == "esor":
-            for i, eso in enumerate(self.esos):
-                eso.update(yv[i], known=float(self._a_rows[i] @ u) + self._b_const[i])
+        self._method.absorb(yv, u)
         self._k += 1
         slack = float(np.max(l - C @ u, initial=0.0))
         info = {

@@ -383,3 +383,40 @@ def test_one_input_system_stays_safe_from_its_output() -> None:
             p_max = max(p_max, x[0])
     assert infeasible == 0
     assert 3.0 < p_max <= 4.0  # it comes close to the wall, never through it
+
+
+def test_a_new_method_is_one_registered_class() -> None:
+    """A method added from outside (true state, worst-case disturbance) runs through the same
+    pipeline: registered, certified, privileged, safe; unknown names list the registry."""
+    from shields.model_methods import MODEL_METHODS, NominalMethod, register
+
+    @register
+    class WorstCaseDisturbance(NominalMethod):
+        name = "worst_case_d"
+
+        def __init__(self, shield: ModelShield, **settings: object) -> None:
+            super().__init__(shield)
+            self.disturbance_error = shield.d_abs[None, :].copy()  # dhat = 0 +- the whole range
+
+        def checks(self) -> list:
+            return []  # robust to every declared disturbance: nothing to refuse
+
+    try:
+        env = gym.make("esor_gym/PointMass-v0", wind="gust")
+        sh = SafetyShield.from_model(
+            env, env.unwrapped.model, method="worst_case_d", true_state=lambda e, i: i["state"]
+        )
+        assert sh.shield.privileged and sh.certificate.certified
+        obs, info = sh.reset(seed=1)
+        h_min = math.inf
+        for _ in range(1500):
+            obs, _, term, trunc, info = sh.step(_greedy(obs))
+            h_min = min(h_min, info["h"])
+            assert info["shield"]["feasible"]
+            if term or trunc:
+                break
+        assert h_min >= 0.0
+        with pytest.raises(ModelShieldError, match="worst_case_d"):
+            ModelShield(point_mass_model(), dt=0.01, method="nope")
+    finally:
+        MODEL_METHODS.pop("worst_case_d", None)

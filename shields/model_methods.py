@@ -1,0 +1,286 @@
+"""The estimation methods of :class:`shields.model_shield.ModelShield`, as objects in a registry.
+
+A method supplies what the shield's single filter pipeline needs and nothing else:
+
+* ``privileged``: whether it reads the true state (it then says so everywhere it appears);
+* ``state_error``, ``disturbance_error``: bounds of ``|x - xhat|`` and ``|d - dhat|`` at every
+  step ``k`` of an episode (rows; the last row holds from then on);
+* ``checks()`` and ``numbers()``: its own conditions and constants for the certificate;
+* ``reset(y0)``, ``estimate(state, disturbance) -> (xhat, dhat)``, ``absorb(y, u)``: the
+  episode's start, the estimate used at this step, and the update after the input is chosen.
+
+Adding a method is one class, here or in a file of its own::
+
+    @register
+    class MyMethod(ModelMethod):
+        name = "mine"
+        ...
+
+after which ``ModelShield(model, method="mine", ...)`` and ``SafetyShield.from_model(env, model,
+method="mine")`` use it. Nothing in the shield branches on a method's name.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+import sympy as sp
+from numpy.typing import ArrayLike, NDArray
+
+from shields.bounds import best_bandwidth, eso_error_schedule, eso_gains
+from shields.certificate import Check
+from shields.intervals import Interval, interval_function
+from shields.observers.eso import DiscreteESO
+
+if TYPE_CHECKING:
+    from shields.model_shield import ModelShield
+
+__all__ = ["MODEL_METHODS", "ESOMethod", "ModelMethod", "ModelShieldError", "register"]
+
+FloatArray = NDArray[np.float64]
+
+
+class ModelShieldError(ValueError):
+    """A model shield was given bad settings or bad data."""
+
+
+class ModelMethod(ABC):
+    """One estimation method of the model shield (module docstring).
+
+    Args:
+        shield: the shield being built (its model, bounds, ``dt`` and noise are set).
+        omega_c, start_at_rest: the shield's observer settings (methods that do not estimate
+            ignore them).
+    """
+
+    name: ClassVar[str]
+    privileged: ClassVar[bool] = False
+    state_error: FloatArray
+    disturbance_error: FloatArray
+
+    def __init__(self, shield: ModelShield, *, omega_c: Any = None, start_at_rest: bool = False):
+        self.shield = shield
+        self.model = shield.model
+
+    def checks(self) -> list[Check]:
+        """The method's own certificate conditions (none by default)."""
+        return []
+
+    def numbers(self) -> dict[str, float]:
+        """Constants to report in the certificate."""
+        return {}
+
+    def reset(self, y0: FloatArray) -> None:  # noqa: B027 - optional hook
+        """Start an episode at its first measurement."""
+
+    @abstractmethod
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        """``(xhat, dhat)`` for the current step."""
+
+    def absorb(self, y: FloatArray, u: FloatArray) -> None:  # noqa: B027 - optional hook
+        """Take in the step's measurement with the applied input."""
+
+
+#: The registry: method name -> class.
+MODEL_METHODS: dict[str, type[ModelMethod]] = {}
+
+
+def register(cls: type[ModelMethod]) -> type[ModelMethod]:
+    """Add a method class to :data:`MODEL_METHODS` under its ``name`` (a decorator)."""
+    if not (isinstance(cls, type) and issubclass(cls, ModelMethod)):
+        raise TypeError(f"register takes a ModelMethod subclass, got {cls!r}")
+    name = getattr(cls, "name", None)
+    if not isinstance(name, str) or not name:
+        raise TypeError(f"{cls.__name__} needs a class attribute name = '...'")
+    MODEL_METHODS[name] = cls
+    return cls
+
+
+@register
+class ESOMethod(ModelMethod):
+    """ESOR: one discrete ESO per output, from the outputs alone (see
+    :mod:`shields.model_shield` for the bounds)."""
+
+    name = "esor"
+
+    def __init__(self, shield: ModelShield, *, omega_c: Any = None, start_at_rest: bool = False):
+        super().__init__(shield)
+        model, sh = self.model, shield
+        chains = model.chains
+        p = model.p
+        R = np.array([ch.R for ch in chains], dtype=np.float64).reshape(len(chains), p)
+        if p and (R.shape[0] != R.shape[1] or abs(np.linalg.det(R)) < 1e-12):
+            raise ModelShieldError(
+                f"model {model.name!r}: the ESOs estimate one total disturbance per output "
+                f"({R.shape[0]}), which must determine the {p} disturbance channels "
+                "(a square invertible disturbance row matrix R); declare one disturbance "
+                "per output, entering its last chain level"
+            )
+        self._Rinv = np.linalg.inv(R) if p else np.zeros((0, len(chains)))
+        self._a_rows = [np.array(ch.a) for ch in chains]
+        self._b_const = []
+        for ch in chains:
+            b = sp.simplify(ch.b)
+            if b.free_symbols:
+                raise ModelShieldError(
+                    f"model {model.name!r}: the drift L_f^r y of output {ch.name!r} is {b}, which "
+                    "depends on the state; this version needs it constant (declare the "
+                    "state-dependent part as a disturbance with its bounds)"
+                )
+            self._b_const.append(float(b))
+        if omega_c is None:
+            omegas: list[float | None] = [None] * len(chains)
+        else:
+            arr = np.broadcast_to(np.asarray(omega_c, dtype=np.float64), (len(chains),))
+            if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
+                raise ModelShieldError(f"omega_c must be > 0 per output, got {omega_c!r}")
+            omegas = [float(v) for v in arr]
+        self.esos: list[DiscreteESO] = []
+        self.omegas: list[float] = []
+        self._f0: list[float] = []
+        tables = []
+        box = [Interval(a, b) for a, b in zip(model.state_low, model.state_high, strict=True)]
+        for i, ch in enumerate(chains):
+            Ri = R[i]
+            rate = float(np.abs(Ri) @ sh.d_rate) if p else 0.0
+            f_lo = float(np.minimum(Ri * sh.d_low, Ri * sh.d_high).sum()) if p else 0.0
+            f_hi = float(np.maximum(Ri * sh.d_low, Ri * sh.d_high).sum()) if p else 0.0
+            self._f0.append(0.5 * (f_lo + f_hi))
+            known = 0.5 * rate * sh.dt  # the total disturbance's drift within a period
+            nu = float(sh.noise_bound[i])
+            w = omegas[i]
+            if w is None:
+                w = best_bandwidth(ch.r, rate, nu, sh.dt, known=known)
+            self.omegas.append(float(w))
+            self.esos.append(DiscreteESO(ch.r, w, sh.dt, discretization="zoh"))
+            if start_at_rest:
+                rates = [0.0] * (ch.r - 1)
+            else:
+                vals = interval_function(model.x, ch.coords[1:])(*box)
+                rates = [float(v.abs_max()) for v in vals]
+            sched = eso_error_schedule(
+                eso_gains(ch.r, w, sh.dt, "zoh"),
+                rate=rate,
+                noise=nu,
+                known=known,
+                initial=[nu, *rates, 0.5 * (f_hi - f_lo)],
+            )
+            tables.append(np.vstack([sched.steady + sched.transient, sched.steady[None, :]]))
+        # Per step k: the chain states' and the total disturbances' bounds, mapped to x and d.
+        K = max(len(t) for t in tables)
+        ez = np.zeros((K, model.n))
+        ef = np.zeros((K, len(chains)))
+        col = 0
+        for i, (ch, t) in enumerate(zip(chains, tables, strict=True)):
+            rows = np.vstack([t, np.repeat(t[-1:], K - len(t), axis=0)])
+            ez[:, col : col + ch.r] = rows[:, : ch.r]
+            ef[:, i] = rows[:, ch.r]
+            col += ch.r
+        self.state_error = ez @ np.abs(model.chain_to_state).T
+        self.disturbance_error = ef @ np.abs(self._Rinv).T if p else np.zeros((K, 0))
+
+    def numbers(self) -> dict[str, float]:
+        return {
+            f"omega_c[{ch.name}]": w for ch, w in zip(self.model.chains, self.omegas, strict=True)
+        }
+
+    def reset(self, y0: FloatArray) -> None:
+        for eso, f0, yi in zip(self.esos, self._f0, y0, strict=True):
+            eso.reset(yi, f0=f0)
+
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        sh = self.shield
+        z = [v for eso in self.esos for v in eso.values()[: eso.r]]
+        xhat = self.model.state_from_chain(z)
+        if not self.model.p:
+            return xhat, np.zeros(0)
+        f = np.array([eso.values()[eso.r] for eso in self.esos])
+        return xhat, np.minimum(np.maximum(self._Rinv @ f, sh.d_low), sh.d_high)
+
+    def absorb(self, y: FloatArray, u: FloatArray) -> None:
+        for i, eso in enumerate(self.esos):
+            eso.update(y[i], known=float(self._a_rows[i] @ u) + self._b_const[i])
+
+
+class _Privileged(ModelMethod):
+    """Reads the true state (no state error); subclasses say what it assumes about ``d``."""
+
+    privileged = True
+
+    def __init__(self, shield: ModelShield, **settings: Any) -> None:
+        super().__init__(shield)
+        self.state_error = np.zeros((1, self.model.n))
+
+    def _state(self, state: ArrayLike | None) -> FloatArray:
+        if state is None:
+            raise ModelShieldError(
+                f"method {self.name!r} is privileged: pass the true state (state=...)"
+            )
+        x = np.asarray(state, dtype=np.float64).reshape(-1)
+        if x.shape != (self.model.n,) or not np.all(np.isfinite(x)):
+            raise ModelShieldError(f"state must be {self.model.n} finite numbers, got {state!r}")
+        return x
+
+
+@register
+class OracleMethod(_Privileged):
+    """The true state and the true disturbance (privileged): no estimation margin."""
+
+    name = "oracle"
+
+    def __init__(self, shield: ModelShield, **settings: Any) -> None:
+        super().__init__(shield)
+        self.disturbance_error = np.zeros((1, self.model.p))
+
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        x = self._state(state)
+        p = self.model.p
+        if not p:
+            return x, np.zeros(0)
+        if disturbance is None:
+            raise ModelShieldError("the oracle needs the true disturbance (disturbance=...)")
+        d = np.asarray(disturbance, dtype=np.float64).reshape(-1)
+        if d.shape != (p,) or not np.all(np.isfinite(d)):
+            raise ModelShieldError(f"disturbance must be {p} finite numbers, got {disturbance!r}")
+        return x, d
+
+
+@register
+class NominalMethod(_Privileged):
+    """The nominal CBF-QP of the paper: true state (privileged), ``d = 0`` and no margin for
+    it. The certificate refuses it wherever the model declares a disturbance (run it with
+    ``certify="warn"`` as the uncertified baseline)."""
+
+    name = "nominal"
+
+    def __init__(self, shield: ModelShield, **settings: Any) -> None:
+        super().__init__(shield)
+        self.disturbance_error = np.zeros((1, self.model.p))
+
+    def checks(self) -> list[Check]:
+        d = self.shield.d_abs
+        if not (self.model.p and np.any(d > 0.0)):
+            return []
+        return [
+            Check(
+                "disturbance_free",
+                False,
+                float(np.max(d)),
+                0.0,
+                "the nominal CBF-QP assumes d = 0; the model declares disturbances",
+                "use method='esor' (or declare zero disturbance bounds)",
+            )
+        ]
+
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        return self._state(state), np.zeros(self.model.p)
