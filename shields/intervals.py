@@ -9,6 +9,8 @@ replacing a sampled maximum by a certificate.
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -16,7 +18,7 @@ import numpy as np
 import sympy as sp
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Interval", "interval_function"]
+__all__ = ["Interval", "cells_per_dim", "grid_cells", "interval_function"]
 
 
 class Interval:
@@ -88,26 +90,28 @@ class Interval:
         return Interval(lo, np.maximum(a, b))
 
     def sin(self) -> Interval:
-        """``sin x`` for ``x`` within ``[-pi/2, pi/2]`` (where it is increasing)."""
-        self._check_half_period()
-        return Interval(np.sin(self.lo), np.sin(self.hi))
+        """``sin x``: the values at the ends, widened to 1 (or -1) where the interval holds a
+        maximum ``pi/2 + 2 k pi`` (or a minimum ``-pi/2 + 2 k pi``)."""
+        a, b = np.sin(self.lo), np.sin(self.hi)
+        return self._periodic(np.minimum(a, b), np.maximum(a, b), 0.5 * np.pi, -0.5 * np.pi)
 
     def cos(self) -> Interval:
-        """``cos x`` for ``x`` within ``[-pi/2, pi/2]`` (largest at 0, smallest at an end)."""
-        self._check_half_period()
-        ends = np.minimum(np.cos(self.lo), np.cos(self.hi))
-        top = np.where(
-            (self.lo <= 0.0) & (self.hi >= 0.0), 1.0, np.maximum(np.cos(self.lo), np.cos(self.hi))
-        )
-        return Interval(ends, top)
+        """``cos x``: as :meth:`sin`, with the maxima at ``2 k pi`` and the minima at ``pi + 2 k
+        pi``."""
+        a, b = np.cos(self.lo), np.cos(self.hi)
+        return self._periodic(np.minimum(a, b), np.maximum(a, b), 0.0, np.pi)
+
+    def _periodic(
+        self, lower: NDArray[np.float64], upper: NDArray[np.float64], top: float, bottom: float
+    ) -> Interval:
+        two_pi = 2.0 * np.pi
+        has_top = top + two_pi * np.ceil((self.lo - top) / two_pi) <= self.hi
+        has_bottom = bottom + two_pi * np.ceil((self.lo - bottom) / two_pi) <= self.hi
+        return Interval(np.where(has_bottom, -1.0, lower), np.where(has_top, 1.0, upper))
 
     def abs_max(self) -> NDArray[np.float64]:
         """``max |x|`` over the interval."""
         return np.maximum(np.abs(self.lo), np.abs(self.hi))
-
-    def _check_half_period(self) -> None:
-        if np.any(self.lo < -np.pi / 2) or np.any(self.hi > np.pi / 2):
-            raise ValueError("sin/cos enclosures are implemented on [-pi/2, pi/2]")
 
 
 def _isqrt(z: Interval) -> Interval:
@@ -135,7 +139,7 @@ def interval_function(
 
     The arguments may hold arrays (one entry per cell): every expression is evaluated for all
     cells at once. Supported: ``+ - *``, division by intervals away from 0, integer powers,
-    ``sin``/``cos`` on ``[-pi/2, pi/2]``, ``sqrt``, ``exp``.
+    ``sin``, ``cos``, ``sqrt`` (of intervals >= 0), ``exp``.
     """
     fn = sp.lambdify(tuple(args), list(exprs), modules=[_INTERVAL_FUNCS, "numpy"])
 
@@ -152,3 +156,21 @@ def interval_function(
         return res
 
     return evaluate
+
+
+def grid_cells(
+    lo: NDArray[np.float64], hi: NDArray[np.float64], per_dim: int | Sequence[int]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Cells of a regular grid over the box (C order of the cell indices): lower and upper
+    corners, shape (cells, n)."""
+    counts = [per_dim] * len(lo) if isinstance(per_dim, int) else list(per_dim)
+    edges = [np.linspace(a, b, c + 1) for a, b, c in zip(lo, hi, counts, strict=True)]
+    idx = np.array(list(itertools.product(*(range(c) for c in counts))))
+    clo = np.column_stack([e[idx[:, j]] for j, e in enumerate(edges)])
+    chi = np.column_stack([e[idx[:, j] + 1] for j, e in enumerate(edges)])
+    return clo, chi
+
+
+def cells_per_dim(n: int, cells: int) -> int:
+    """Cells per side of a grid of about ``cells`` cells in ``n`` dimensions (at least 2)."""
+    return max(2, math.floor(cells ** (1.0 / n) + 1e-9))

@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from shields.bounds import best_bandwidth, eso_error_schedule, eso_gains
 from shields.certificate import Check
-from shields.intervals import Interval, interval_function
+from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
 from shields.observers.eso import DiscreteESO
 
 if TYPE_CHECKING:
@@ -103,7 +103,9 @@ def register(cls: type[ModelMethod]) -> type[ModelMethod]:
 @register
 class ESOMethod(ModelMethod):
     """ESOR: one discrete ESO per output, from the outputs alone (see
-    :mod:`shields.model_shield` for the bounds)."""
+    :mod:`shields.model_shield` for the bounds). Each ESO's total disturbance is the output's
+    drift plus its disturbance row, ``f_i = L_f^r y_i(x) + R_i d``; the disturbance estimate is
+    ``dhat = R^-1 (fhat - b(xhat))``."""
 
     name = "esor"
 
@@ -122,16 +124,6 @@ class ESOMethod(ModelMethod):
             )
         self._Rinv = np.linalg.inv(R) if p else np.zeros((0, len(chains)))
         self._a_rows = [np.array(ch.a) for ch in chains]
-        self._b_const = []
-        for ch in chains:
-            b = sp.simplify(ch.b)
-            if b.free_symbols:
-                raise ModelShieldError(
-                    f"model {model.name!r}: the drift L_f^r y of output {ch.name!r} is {b}, which "
-                    "depends on the state; this version needs it constant (declare the "
-                    "state-dependent part as a disturbance with its bounds)"
-                )
-            self._b_const.append(float(b))
         if omega_c is None:
             omegas: list[float | None] = [None] * len(chains)
         else:
@@ -139,6 +131,26 @@ class ESOMethod(ModelMethod):
             if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
                 raise ModelShieldError(f"omega_c must be > 0 per output, got {omega_c!r}")
             omegas = [float(v) for v in arr]
+        # The drift b_i = L_f^r y_i joins the total disturbance: f_i = b_i(x) + R_i d, with
+        # |f_i'| <= sup |grad b_i . x'| + sum_k |R_ik| rate_k over the box, the inputs and the
+        # ranges (interval arithmetic on cells); the known part is a_i u only.
+        drifts = [sp.expand(ch.b) for ch in chains]
+        self._drift_free = all(not b.free_symbols for b in drifts)
+        self._drift = sp.lambdify(model.x, drifts, modules="math")
+        constant = np.array([float(b) for b in drifts]) if self._drift_free else None
+        self._drift_offset = constant if constant is not None and np.any(constant != 0.0) else None
+        cells = grid_cells(model.state_low, model.state_high, cells_per_dim(model.n, 4096))
+        X = [Interval(cells[0][:, j], cells[1][:, j]) for j in range(model.n)]
+        U = [Interval(a, b) for a, b in zip(sh.u_low, sh.u_high, strict=True)]
+        D = [Interval(a, b) for a, b in zip(sh.d_low, sh.d_high, strict=True)]
+        rates_b = [sp.expand(model.lie(b, model.rhs_exprs)) for b in drifts]
+        b_rate = [
+            float(v.abs_max().max())
+            for v in interval_function((*model.x, *model.u, *model.d), rates_b)(*X, *U, *D)
+        ]
+        b_range = [
+            (float(v.lo.min()), float(v.hi.max())) for v in interval_function(model.x, drifts)(*X)
+        ]
         self.esos: list[DiscreteESO] = []
         self.omegas: list[float] = []
         self._f0: list[float] = []
@@ -146,9 +158,13 @@ class ESOMethod(ModelMethod):
         box = [Interval(a, b) for a, b in zip(model.state_low, model.state_high, strict=True)]
         for i, ch in enumerate(chains):
             Ri = R[i]
-            rate = float(np.abs(Ri) @ sh.d_rate) if p else 0.0
-            f_lo = float(np.minimum(Ri * sh.d_low, Ri * sh.d_high).sum()) if p else 0.0
-            f_hi = float(np.maximum(Ri * sh.d_low, Ri * sh.d_high).sum()) if p else 0.0
+            rate = b_rate[i] + (float(np.abs(Ri) @ sh.d_rate) if p else 0.0)
+            f_lo = b_range[i][0] + (
+                float(np.minimum(Ri * sh.d_low, Ri * sh.d_high).sum()) if p else 0.0
+            )
+            f_hi = b_range[i][1] + (
+                float(np.maximum(Ri * sh.d_low, Ri * sh.d_high).sum()) if p else 0.0
+            )
             self._f0.append(0.5 * (f_lo + f_hi))
             known = 0.5 * rate * sh.dt  # the total disturbance's drift within a period
             nu = float(sh.noise_bound[i])
@@ -181,7 +197,20 @@ class ESOMethod(ModelMethod):
             ef[:, i] = rows[:, ch.r]
             col += ch.r
         self.state_error = ez @ np.abs(model.chain_to_state).T
-        self.disturbance_error = ef @ np.abs(self._Rinv).T if p else np.zeros((K, 0))
+        # dhat = R^-1 (fhat - b(xhat)): |d - dhat| <= |R^-1| (e_f + |grad b|_max e_x), with the
+        # gradient bounded over the box widened by the largest state error.
+        if p:
+            e_max = self.state_error.max(axis=0)
+            wide = [
+                Interval(a - e, b + e)
+                for a, b, e in zip(model.state_low, model.state_high, e_max, strict=True)
+            ]
+            grads = [sp.diff(b, xi) for b in drifts for xi in model.x]
+            L = np.array([v.abs_max().max() for v in interval_function(model.x, grads)(*wide)])
+            L = L.reshape(len(chains), model.n)
+            self.disturbance_error = (ef + self.state_error @ L.T) @ np.abs(self._Rinv).T
+        else:
+            self.disturbance_error = np.zeros((K, 0))
 
     def numbers(self) -> dict[str, float]:
         return {
@@ -201,11 +230,15 @@ class ESOMethod(ModelMethod):
         if not self.model.p:
             return xhat, np.zeros(0)
         f = np.array([eso.values()[eso.r] for eso in self.esos])
+        if not self._drift_free:
+            f -= self._drift(*xhat)
+        elif self._drift_offset is not None:
+            f -= self._drift_offset
         return xhat, np.minimum(np.maximum(self._Rinv @ f, sh.d_low), sh.d_high)
 
     def absorb(self, y: FloatArray, u: FloatArray) -> None:
         for i, eso in enumerate(self.esos):
-            eso.update(y[i], known=float(self._a_rows[i] @ u) + self._b_const[i])
+            eso.update(y[i], known=float(self._a_rows[i] @ u))
 
 
 class _Privileged(ModelMethod):

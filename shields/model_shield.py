@@ -3,15 +3,17 @@
 Everything is derived from the model (SPEC section 8):
 
 * **ESOs.** One discrete ESO (zero-order-hold chain, :class:`~shields.observers.DiscreteESO`) per
-  output of relative degree ``r``, with the known part ``b + a u`` of its chain. Its total
-  disturbance is ``f_i = R_i d``; ``l_f = sum_k |R_ik| rate_k``. The bandwidth minimises the
-  steady bound with the declared noise (:func:`~shields.bounds.best_bandwidth`) unless given. The
-  per-step error bounds (:func:`~shields.bounds.eso_error_schedule`) hold the rate, the noise,
+  output of relative degree ``r``, with the known part ``a u`` of its chain. Its total
+  disturbance is ``f_i = b_i(x) + R_i d`` (the drift ``b_i = L_f^r y_i`` and the disturbance
+  row), ``l_f = sup |grad b_i . x'| + sum_k |R_ik| rate_k`` over the box. The bandwidth
+  minimises the steady bound with the declared noise (:func:`~shields.bounds.best_bandwidth`)
+  unless given. The per-step error bounds (:func:`~shields.bounds.eso_error_schedule`) hold the
+  rate, the noise,
   the in-period drift ``l_f dt / 2`` and the start-up transient from the declared start (the
   first measurement, the chain at rest or anywhere in the box, ``f`` at the middle of its range).
   The state estimate is ``xhat = T (zhat - t0)`` (the model's chain inverse), so
-  ``|x - xhat| <= |T| e_z``; the disturbance estimate is ``dhat = R^-1 fhat``, clipped to the
-  declared ranges, with ``|d - dhat| <= |R^-1| e_f``.
+  ``|x - xhat| <= |T| e_z``; the disturbance estimate is ``dhat = R^-1 (fhat - b(xhat))``,
+  clipped to the declared ranges, with ``|d - dhat| <= |R^-1| (e_f + |grad b|_max e_x)``.
 * **Rows.** For every barrier the HOCBF row ``Psi = a(x) + b(x) u + e(x) d >= 0``
   (:class:`esor_gym.model.BarrierChain`) is enforced at the estimate with a margin that bounds
   ``Psi(x, u, d) - Psi(xhat, u, dhat)`` for every ``|u_i| <= u_max,i``: first-order terms from
@@ -57,30 +59,13 @@ from scipy import ndimage
 
 from esor_gym.model import ControlAffineModel
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
-from shields.intervals import Interval, interval_function
+from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
 from shields.model_methods import MODEL_METHODS, ModelMethod, ModelShieldError
 from shields.qp import DenseQP
 
 __all__ = ["MODEL_METHODS", "ModelShield", "ModelShieldError", "interval_function"]
 
 FloatArray = NDArray[np.float64]
-
-
-def _grid(
-    lo: FloatArray, hi: FloatArray, per_dim: int | Sequence[int]
-) -> tuple[FloatArray, FloatArray]:
-    """Cells of a regular grid over the box (C order of the cell indices): lower and upper
-    corners, shape (cells, n)."""
-    counts = [per_dim] * len(lo) if isinstance(per_dim, int) else list(per_dim)
-    edges = [np.linspace(a, b, c + 1) for a, b, c in zip(lo, hi, counts, strict=True)]
-    idx = np.array(list(itertools.product(*(range(c) for c in counts))))
-    clo = np.column_stack([e[idx[:, j]] for j, e in enumerate(edges)])
-    chi = np.column_stack([e[idx[:, j] + 1] for j, e in enumerate(edges)])
-    return clo, chi
-
-
-def _per_dim(n: int, cells: int) -> int:
-    return max(2, math.floor(cells ** (1.0 / n) + 1e-9))
 
 
 @dataclass(frozen=True)
@@ -219,7 +204,7 @@ class ModelShield:
         # Hessian bounds over the box widened by the largest state error.
         lo = model.state_low - self.max_state_error
         hi = model.state_high + self.max_state_error
-        clo, chi = _grid(lo, hi, _per_dim(n, cells))
+        clo, chi = grid_cells(lo, hi, cells_per_dim(n, cells))
         X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
         hess_exprs = [sp.diff(e, xi, xj) for e in flat_vals for xi in x for xj in x]
         H = np.array([v.abs_max().max() for v in interval_function(x, hess_exprs)(*X)])
@@ -236,12 +221,12 @@ class ModelShield:
         speed = interval_function((*x, *u, *d), model.rhs_exprs)(*box, *U, *D)
         rho = self.max_state_error + self.dt * np.array([v.abs_max().max() for v in speed])
         width = model.state_high - model.state_low
-        base = _per_dim(n, cells)
+        base = cells_per_dim(n, cells)
         counts = [
             int(max(1, min(base, np.floor(w / r)))) if r > 0 else base
             for w, r in zip(width, rho, strict=True)
         ]
-        clo, chi = _grid(model.state_low, model.state_high, counts)
+        clo, chi = grid_cells(model.state_low, model.state_high, counts)
         X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
         rates = []
         for parts in parts_all:
@@ -328,7 +313,7 @@ class ModelShield:
         box_lo, box_hi = model.state_low, model.state_high
         # The first grid is the sampled-data table's; bisection keeps every cell inside one of
         # its cells, whose two-neighbour maximum then bounds the QP's sampled-data term.
-        clo, chi = _grid(box_lo, box_hi, [int(c) for c in self._rows.counts])
+        clo, chi = grid_cells(box_lo, box_hi, [int(c) for c in self._rows.counts])
         width = box_hi - box_lo
         total_volume = float(np.prod(width))
         failed_volume = 0.0

@@ -420,3 +420,57 @@ def test_a_new_method_is_one_registered_class() -> None:
             ModelShield(point_mass_model(), dt=0.01, method="nope")
     finally:
         MODEL_METHODS.pop("worst_case_d", None)
+
+
+def test_state_dependent_drift_joins_the_total_disturbance() -> None:
+    """A cart on a slope with drag, ``v' = -0.2 v - 0.1 sin(p) + 0.5 F + w``: the drift enters
+    the ESO's total disturbance with an interval-bounded rate; the estimates stay within their
+    bounds on simulated runs and the wall is never crossed."""
+    from esor_gym.integrate import rk4
+
+    model = ControlAffineModel(
+        name="slope cart",
+        states=("p", "v"),
+        inputs=("F",),
+        f=lambda x: [x[1], -0.2 * x[1] - 0.1 * sp.sin(x[0])],
+        g=lambda x: [[0], [0.5]],
+        outputs=lambda x: [x[0]],
+        disturbances=(Disturbance("w", 1, 0.1, 0.2),),
+        input_low=(-1.0,),
+        input_high=(1.0,),
+        state_low=(-5.0, -1.0),
+        state_high=(5.0, 1.0),
+        barriers=(
+            Barrier("wall", lambda x: 4.0 - x[0], (0.3, 1.0)),
+            Barrier("v_max", lambda x: 1.0 - x[1], (2.0,)),
+            Barrier("v_min", lambda x: 1.0 + x[1], (2.0,)),
+        ),
+    )
+    sh = ModelShield(model, dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    rhs = model.rhs_function()
+    rng = np.random.default_rng(5)
+    worst_x = worst_d = 0.0
+    p_max, infeasible = -math.inf, 0
+    for _ in range(4):
+        amp, per = rng.uniform(0, 0.1), rng.uniform(4, 10)
+
+        def wind(t: float, amp: float = amp, per: float = per) -> tuple[float]:
+            return (amp * math.sin(2 * math.pi * t / per),)
+
+        x, t = (float(rng.uniform(-4, 0)), 0.0), 0.0
+        sh.reset([x[0] + rng.uniform(-5e-4, 5e-4)])
+        for k in range(1500):
+            y = [x[0] + rng.uniform(-5e-4, 5e-4)]
+            ex = sh.state_error[min(k, len(sh.state_error) - 1)]
+            ed = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
+            u, info = sh.filter(y, [1.0 if k < 1200 else -0.3])  # push at the wall, then back
+            worst_x = max(worst_x, float(np.max(np.abs(info["state_estimate"] - x) / ex)))
+            d_true = wind(t)[0]
+            if sh.d_low[0] < info["disturbance_estimate"][0] < sh.d_high[0]:  # not clipped
+                worst_d = max(worst_d, abs(info["disturbance_estimate"][0] - d_true) / ed[0])
+            infeasible += not info["feasible"]
+            x = rk4(rhs, x, (float(u[0]),), wind, t, 0.01, 1)
+            t += 0.01
+            p_max = max(p_max, x[0])
+    assert infeasible == 0 and 3.0 < p_max <= 4.0
+    assert worst_x <= 1.0 and worst_d <= 1.0 and worst_x > 0.01
