@@ -21,10 +21,10 @@ object.
 
 Structure the first version refuses, with a :class:`ModelError` that names the condition:
 outputs whose chain coordinates are not linear in the state (the ESO estimate is mapped back to
-``x`` by a constant matrix), a sum of relative degrees other than the number of states, an input
-gain ``L_g L_f^(r-1) y`` or a disturbance row that depends on the state, a disturbance that
-enters below an output's last chain level, and a barrier level that sees the input or the
-disturbance before its last one.
+``x`` by a constant matrix), a sum of relative degrees other than the number of states, a
+disturbance row that depends on the state, a disturbance that enters below an output's last
+chain level, and a barrier level that sees the input or the disturbance before its last one.
+State-dependent drifts ``L_f^r y`` and input gains ``L_g L_f^(r-1) y`` are accepted.
 """
 
 from __future__ import annotations
@@ -100,9 +100,10 @@ class Barrier:
 class OutputChain:
     """One measured output in chain form ``z_1 = y, ..., z_r = L_f^(r-1) y``.
 
-    ``z_r' = b(x) + a u + R d``: ``coords`` are the expressions of ``z_1 .. z_r``; ``b`` the
-    drift ``L_f^r y``; ``a`` the input gain row (constants, length m); ``R`` the disturbance row
-    (constants, length p).
+    ``z_r' = b(x) + a(x) u + R d``: ``coords`` are the expressions of ``z_1 .. z_r``; ``b`` the
+    drift ``L_f^r y``; ``a`` the input gain row ``L_g L_f^(r-1) y`` (expressions, length m; the
+    relative degree makes it not identically zero); ``R`` the disturbance row (constants,
+    length p).
     """
 
     name: str
@@ -110,7 +111,7 @@ class OutputChain:
     r: int
     coords: tuple[sp.Expr, ...]
     b: sp.Expr
-    a: tuple[float, ...]
+    a: tuple[sp.Expr, ...]
     R: tuple[float, ...]
 
 
@@ -344,7 +345,9 @@ class ControlAffineModel:
                 f"output {name!r} has relative degree {r}, not the declared {expected}"
             )
         top = coords[-1]
-        a = tuple(_constant(f"the input gain of output {name!r}", v, self.x) for v in lg)
+        a = tuple(sp.simplify(v) for v in lg)
+        if any(v.free_symbols - set(self.x) for v in a):
+            raise ModelError(f"the input gain of output {name!r} uses symbols that are not states")
         R = tuple(
             _constant(f"the disturbance row of output {name!r}", v, self.x) for v in self._le(top)
         )

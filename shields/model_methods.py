@@ -123,7 +123,17 @@ class ESOMethod(ModelMethod):
                 "per output, entering its last chain level"
             )
         self._Rinv = np.linalg.inv(R) if p else np.zeros((0, len(chains)))
-        self._a_rows = [np.array(ch.a) for ch in chains]
+        # The known part a_i(xhat) u. A state-dependent gain is evaluated at the estimate; its
+        # error over a period, |a_i(x(t)) - a_i(xhat)| |u| <= sum_j |u_j|max |grad a_ij|max
+        # (e_x + dt |x'|max), enters the ESO bound as the known-part error delta_i. The bound
+        # on e_x depends on delta in turn: the two are solved by a fixed-point iteration.
+        gains = [sp.simplify(v) for ch in chains for v in ch.a]
+        self._gain_constant = all(not v.free_symbols for v in gains)
+        self._a_rows = [
+            np.array([float(v) if not v.free_symbols else np.nan for v in ch.a]) for ch in chains
+        ]
+        self._gain = sp.lambdify(model.x, gains, modules="math")
+        m = model.m
         if omega_c is None:
             omegas: list[float | None] = [None] * len(chains)
         else:
@@ -143,18 +153,19 @@ class ESOMethod(ModelMethod):
         X = [Interval(cells[0][:, j], cells[1][:, j]) for j in range(model.n)]
         U = [Interval(a, b) for a, b in zip(sh.u_low, sh.u_high, strict=True)]
         D = [Interval(a, b) for a, b in zip(sh.d_low, sh.d_high, strict=True)]
+        args = (*model.x, *model.u, *model.d)
         rates_b = [sp.expand(model.lie(b, model.rhs_exprs)) for b in drifts]
-        b_rate = [
-            float(v.abs_max().max())
-            for v in interval_function((*model.x, *model.u, *model.d), rates_b)(*X, *U, *D)
-        ]
+        b_rate = [float(v.abs_max().max()) for v in interval_function(args, rates_b)(*X, *U, *D)]
         b_range = [
             (float(v.lo.min()), float(v.hi.max())) for v in interval_function(model.x, drifts)(*X)
         ]
+        x_speed = np.array(
+            [float(v.abs_max().max()) for v in interval_function(args, model.rhs_exprs)(*X, *U, *D)]
+        )
         self.esos: list[DiscreteESO] = []
         self.omegas: list[float] = []
         self._f0: list[float] = []
-        tables = []
+        setup = []
         box = [Interval(a, b) for a, b in zip(model.state_low, model.state_high, strict=True)]
         for i, ch in enumerate(chains):
             Ri = R[i]
@@ -166,11 +177,11 @@ class ESOMethod(ModelMethod):
                 float(np.maximum(Ri * sh.d_low, Ri * sh.d_high).sum()) if p else 0.0
             )
             self._f0.append(0.5 * (f_lo + f_hi))
-            known = 0.5 * rate * sh.dt  # the total disturbance's drift within a period
+            drift = 0.5 * rate * sh.dt  # the total disturbance's drift within a period
             nu = float(sh.noise_bound[i])
             w = omegas[i]
             if w is None:
-                w = best_bandwidth(ch.r, rate, nu, sh.dt, known=known)
+                w = best_bandwidth(ch.r, rate, nu, sh.dt, known=drift)
             self.omegas.append(float(w))
             self.esos.append(DiscreteESO(ch.r, w, sh.dt, discretization="zoh"))
             if start_at_rest:
@@ -178,25 +189,68 @@ class ESOMethod(ModelMethod):
             else:
                 vals = interval_function(model.x, ch.coords[1:])(*box)
                 rates = [float(v.abs_max()) for v in vals]
-            sched = eso_error_schedule(
-                eso_gains(ch.r, w, sh.dt, "zoh"),
-                rate=rate,
-                noise=nu,
-                known=known,
-                initial=[nu, *rates, 0.5 * (f_hi - f_lo)],
+            setup.append(
+                (
+                    eso_gains(ch.r, w, sh.dt, "zoh"),
+                    rate,
+                    nu,
+                    drift,
+                    [nu, *rates, 0.5 * (f_hi - f_lo)],
+                )
             )
-            tables.append(np.vstack([sched.steady + sched.transient, sched.steady[None, :]]))
-        # Per step k: the chain states' and the total disturbances' bounds, mapped to x and d.
-        K = max(len(t) for t in tables)
-        ez = np.zeros((K, model.n))
-        ef = np.zeros((K, len(chains)))
-        col = 0
-        for i, (ch, t) in enumerate(zip(chains, tables, strict=True)):
-            rows = np.vstack([t, np.repeat(t[-1:], K - len(t), axis=0)])
-            ez[:, col : col + ch.r] = rows[:, : ch.r]
-            ef[:, i] = rows[:, ch.r]
-            col += ch.r
-        self.state_error = ez @ np.abs(model.chain_to_state).T
+
+        def bounds(delta: FloatArray) -> tuple[FloatArray, FloatArray]:
+            tables = []
+            for (g, rate, nu, drift, initial), dl in zip(setup, delta, strict=True):
+                sched = eso_error_schedule(
+                    g, rate=rate, noise=nu, known=drift + float(dl), initial=initial
+                )
+                tables.append(np.vstack([sched.steady + sched.transient, sched.steady[None, :]]))
+            K = max(len(t) for t in tables)
+            ez = np.zeros((K, model.n))
+            ef = np.zeros((K, len(chains)))
+            col = 0
+            for i, (ch, t) in enumerate(zip(chains, tables, strict=True)):
+                rows = np.vstack([t, np.repeat(t[-1:], K - len(t), axis=0)])
+                ez[:, col : col + ch.r] = rows[:, : ch.r]
+                ef[:, i] = rows[:, ch.r]
+                col += ch.r
+            return ez @ np.abs(model.chain_to_state).T, ef
+
+        delta = np.zeros(len(chains))
+        self.state_error, ef = bounds(delta)
+        if not self._gain_constant:
+            grad_fn = interval_function(model.x, [sp.diff(v, xi) for v in gains for xi in model.x])
+
+            def gain_error(e_max: FloatArray) -> FloatArray:
+                """The known-part error delta allowed by the state error bound ``e_max``."""
+                wide = [
+                    Interval(a - e, b + e)
+                    for a, b, e in zip(model.state_low, model.state_high, e_max, strict=True)
+                ]
+                La = np.array([v.abs_max().max() for v in grad_fn(*wide)])
+                La = La.reshape(len(chains), m, model.n)
+                return np.einsum("imn,m,n->i", La, sh.u_abs, e_max + sh.dt * x_speed)
+
+            closed = False
+            for _ in range(200):
+                new = gain_error(self.state_error.max(axis=0))
+                if not np.all(np.isfinite(new)) or np.any(new > 1e12):
+                    break
+                if np.all(new <= delta * (1.0 + 1e-9) + 1e-300):
+                    closed = True
+                    break
+                delta = np.maximum(new, delta) * (1.0 + 1e-6)  # monotone, slightly ahead
+                self.state_error, ef = bounds(delta)
+            # A certificate of the fixed point: delta bounds the error its own bounds allow.
+            if not closed or np.any(gain_error(self.state_error.max(axis=0)) > delta):
+                raise ModelShieldError(
+                    f"model {model.name!r}: the ESO bounds do not close with this "
+                    "state-dependent input gain (the known-part error and the state error feed "
+                    "each other without converging); reduce the gain's variation over the box "
+                    "or the input bounds"
+                )
+        self.gain_error = delta
         # dhat = R^-1 (fhat - b(xhat)): |d - dhat| <= |R^-1| (e_f + |grad b|_max e_x), with the
         # gradient bounded over the box widened by the largest state error.
         if p:
@@ -210,12 +264,14 @@ class ESOMethod(ModelMethod):
             L = L.reshape(len(chains), model.n)
             self.disturbance_error = (ef + self.state_error @ L.T) @ np.abs(self._Rinv).T
         else:
-            self.disturbance_error = np.zeros((K, 0))
+            self.disturbance_error = np.zeros((len(self.state_error), 0))
 
     def numbers(self) -> dict[str, float]:
-        return {
-            f"omega_c[{ch.name}]": w for ch, w in zip(self.model.chains, self.omegas, strict=True)
-        }
+        out = {}
+        for ch, w, dl in zip(self.model.chains, self.omegas, self.gain_error, strict=True):
+            out[f"omega_c[{ch.name}]"] = w
+            out[f"gain_error[{ch.name}]"] = float(dl)
+        return out
 
     def reset(self, y0: FloatArray) -> None:
         for eso, f0, yi in zip(self.esos, self._f0, y0, strict=True):
@@ -237,8 +293,15 @@ class ESOMethod(ModelMethod):
         return xhat, np.minimum(np.maximum(self._Rinv @ f, sh.d_low), sh.d_high)
 
     def absorb(self, y: FloatArray, u: FloatArray) -> None:
+        if self._gain_constant:
+            for i, eso in enumerate(self.esos):
+                eso.update(y[i], known=float(self._a_rows[i] @ u))
+            return
+        z = [v for eso in self.esos for v in eso.values()[: eso.r]]
+        a = self._gain(*self.model.state_from_chain(z))  # at the estimate used for u
+        m = self.model.m
         for i, eso in enumerate(self.esos):
-            eso.update(y[i], known=float(self._a_rows[i] @ u))
+            eso.update(y[i], known=float(sum(a[i * m + j] * u[j] for j in range(m))))
 
 
 class _Privileged(ModelMethod):

@@ -33,7 +33,7 @@ def _greedy(obs: np.ndarray) -> np.ndarray:
 def test_derived_chains_and_hocbf_match_hand_derivation() -> None:
     model = point_mass_model(alphas=(0.5, 1.0))
     assert [c.r for c in model.chains] == [2, 2]
-    assert [c.a for c in model.chains] == [(1.0, 0.0), (0.0, 1.0)]
+    assert [tuple(float(v) for v in c.a) for c in model.chains] == [(1.0, 0.0), (0.0, 1.0)]
     assert [c.R for c in model.chains] == [(1.0, 0.0), (0.0, 1.0)]
     # chain coordinates z = (px, vx, py, vy): x = T z is a permutation
     z = np.array([1.0, 2.0, 3.0, 4.0])
@@ -94,7 +94,6 @@ def _model(**overrides: object) -> ControlAffineModel:
         ({"disturbances": (Disturbance("w", 0, 0.1, 0.1),)}, "below the input"),
         ({"f": lambda x: [x[1] + x[0] ** 2, 0]}, "not linear"),
         ({"outputs": lambda x: [x[1]]}, "sum to 1, not to the 2 states"),
-        ({"g": lambda x: [[0], [1 + x[0] ** 2]]}, "depends on the state"),
         ({"input_low": (1.0,)}, "input_low < input_high"),
         ({"barriers": (Barrier("wall", lambda x: 4.0 - x[0], (1.0,)),)}, "give 2 rates"),
         ({"state_low": (-5.0, math.nan)}, "finite"),
@@ -474,3 +473,59 @@ def test_state_dependent_drift_joins_the_total_disturbance() -> None:
             p_max = max(p_max, x[0])
     assert infeasible == 0 and 3.0 < p_max <= 4.0
     assert worst_x <= 1.0 and worst_d <= 1.0 and worst_x > 0.01
+
+
+def test_state_dependent_input_gain_closes_by_a_fixed_point() -> None:
+    """``v' = (0.5 + 0.05 cos p) F + w``: the gain is evaluated at the estimate and its error
+    enters the ESO bound through a fixed point; the bounds hold on simulated runs, the wall is
+    never crossed, and a gain that varies too fast is refused."""
+    from esor_gym.integrate import rk4
+
+    def cart(gain: object, alpha: float = 0.25) -> ControlAffineModel:
+        return ControlAffineModel(
+            name="gain cart",
+            states=("p", "v"),
+            inputs=("F",),
+            f=lambda x: [x[1], 0],
+            g=lambda x: [[0], [gain(x)]],  # type: ignore[operator]
+            outputs=lambda x: [x[0]],
+            disturbances=(Disturbance("w", 1, 0.1, 0.2),),
+            input_low=(-1.0,),
+            input_high=(1.0,),
+            state_low=(-5.0, -1.0),
+            state_high=(5.0, 1.0),
+            barriers=(
+                Barrier("wall", lambda x: 4.0 - x[0], (alpha, 1.0)),
+                Barrier("v_max", lambda x: 1.0 - x[1], (2.0,)),
+                Barrier("v_min", lambda x: 1.0 + x[1], (2.0,)),
+            ),
+        )
+
+    model = cart(lambda x: 0.5 + 0.05 * sp.cos(x[0]))
+    sh = ModelShield(model, dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    delta = sh.certificate.numbers["gain_error[y0]"]
+    assert 0.0 < delta < 0.05  # |grad a| <= 0.05 times (e_p + dt |p'|) times |F| <= 1
+    rhs = model.rhs_function()
+    rng = np.random.default_rng(6)
+    worst_x, p_max, infeasible = 0.0, -math.inf, 0
+    for _ in range(4):
+        amp, per = rng.uniform(0, 0.1), rng.uniform(4, 10)
+
+        def wind(t: float, amp: float = amp, per: float = per) -> tuple[float]:
+            return (amp * math.sin(2 * math.pi * t / per),)
+
+        x, t = (float(rng.uniform(-4, 0)), 0.0), 0.0
+        sh.reset([x[0] + rng.uniform(-5e-4, 5e-4)])
+        for k in range(1500):
+            y = [x[0] + rng.uniform(-5e-4, 5e-4)]
+            ex = sh.state_error[min(k, len(sh.state_error) - 1)]
+            u, info = sh.filter(y, [1.0 if k < 1200 else -rng.uniform(0, 1)])
+            worst_x = max(worst_x, float(np.max(np.abs(info["state_estimate"] - x) / ex)))
+            infeasible += not info["feasible"]
+            x = rk4(rhs, x, (float(u[0]),), wind, t, 0.01, 1)
+            t += 0.01
+            p_max = max(p_max, x[0])
+    assert infeasible == 0 and 3.0 < p_max <= 4.0
+    assert 0.01 < worst_x <= 1.0
+    with pytest.raises(ModelShieldError, match="do not close"):
+        ModelShield(cart(lambda x: 0.5 + 400.0 * x[0] ** 2), dt=0.01, noise_bound=0.0005)
