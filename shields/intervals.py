@@ -68,11 +68,17 @@ class Interval:
             raise ZeroDivisionError("Interval division by an interval containing 0")
         return self * Interval(1.0 / o.hi, 1.0 / o.lo)
 
+    def __rtruediv__(self, other: Any) -> Interval:
+        return self._wrap(other) / self
+
     def __pow__(self, k: Any) -> Interval:
-        """``x^k`` for an integer ``k >= 0`` (even powers are >= 0 and tight at 0)."""
-        if float(k) != int(k) or int(k) < 0:
-            raise ValueError(f"Interval powers are implemented for integers >= 0, got {k!r}")
+        """``x^k`` for an integer ``k`` (even powers are >= 0 and tight at 0; negative powers
+        are ``1 / x^-k``, for intervals away from 0)."""
+        if float(k) != int(k):
+            raise ValueError(f"Interval powers are implemented for integers, got {k!r}")
         k = int(k)
+        if k < 0:
+            return 1.0 / (self**-k)
         if k == 0:
             return Interval(np.ones_like(self.lo), np.ones_like(self.hi))
         if k == 1:

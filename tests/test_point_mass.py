@@ -529,3 +529,24 @@ def test_state_dependent_input_gain_closes_by_a_fixed_point() -> None:
     assert 0.01 < worst_x <= 1.0
     with pytest.raises(ModelShieldError, match="do not close"):
         ModelShield(cart(lambda x: 0.5 + 400.0 * x[0] ** 2), dt=0.01, noise_bound=0.0005)
+
+
+def test_segway_through_the_model_api_is_refused_like_the_builtin() -> None:
+    """The Segway re-expressed through the public API (same f and g): chains of relative degree
+    2 with a state-dependent gain and drift, accepted by the model; the generic certificate
+    refuses it, as the built-in one does (the pitch HOCBF set is not control invariant)."""
+    from esor_gym.disturbances import paper_segway_disturbances
+    from esor_gym.plants.segway import SegwayModel
+
+    seg = SegwayModel()
+    model = seg.as_control_affine(disturbance=paper_segway_disturbances().bounds)
+    assert [c.r for c in model.chains] == [2, 2]
+    rng = np.random.default_rng(7)
+    for _ in range(5):  # the same right-hand side as the built-in model
+        x = (0.0, *rng.uniform(-0.5, 0.5, 3))
+        u, d = float(rng.uniform(-24, 24)), tuple(rng.uniform(-2, 2, 2))
+        np.testing.assert_allclose(
+            model.rhs(x, (u,), d), seg.rhs_function()(*x, u, d), rtol=1e-12, atol=1e-12
+        )
+    with pytest.raises(UncertifiedError, match="not proven"):
+        ModelShield(model, dt=0.01, start_at_rest=True, max_refinements=2)

@@ -162,6 +162,52 @@ class SegwayModel:
         g_w = -self._Km_R * (self._Rm0 + mLc) * inv_delta
         return f_v, f_w, g_v, g_w
 
+    def as_control_affine(
+        self,
+        *,
+        disturbance: tuple[Any, Any],
+        v_max: float = 2.0,
+        omega_max: float = 3.0,
+        p_max: float = 10.0,
+        alphas: tuple[float, float] = (1.0, 1.0),
+    ) -> Any:
+        """This model through the public API (:class:`esor_gym.model.ControlAffineModel`):
+        the same ``f`` and ``g`` (:meth:`_fg` on SymPy symbols), outputs ``(p, phi)``, the
+        disturbances ``(d1, d2)`` on ``(v', omega')`` with the given :class:`Bound` pair, the
+        voltage bound, the pitch HOCBF ``pi/10 - phi^2`` and a box with ``|phi|`` up to 0.6 rad.
+
+        The generic model shield refuses it, as the built-in shield does: the HOCBF set is not
+        control invariant under 24 V (``tests/test_point_mass.py``).
+        """
+        import sympy as sp
+
+        from esor_gym.model import Barrier, ControlAffineModel, Disturbance
+
+        def fg(x: Any) -> tuple[Any, Any, Any, Any]:
+            return self._fg(sp.sin(x[1]), sp.cos(x[1]), x[2], x[3])
+
+        b1, b2 = disturbance
+        u = self.params.u_max
+        return ControlAffineModel(
+            name="Segway",
+            states=("p", "phi", "v", "omega"),
+            inputs=("u",),
+            f=lambda x: [x[2], x[3], *fg(x)[:2]],
+            g=lambda x: [[0], [0], [fg(x)[2]], [fg(x)[3]]],
+            outputs=lambda x: [x[0], x[1]],
+            output_names=("p", "phi"),
+            relative_degrees=(2, 2),
+            disturbances=(
+                Disturbance("d1", 2, b1.magnitude, b1.rate, b1.low, b1.high),
+                Disturbance("d2", 3, b2.magnitude, b2.rate, b2.low, b2.high),
+            ),
+            input_low=(-u,),
+            input_high=(u,),
+            state_low=(-p_max, -0.6, -v_max, -omega_max),
+            state_high=(p_max, 0.6, v_max, omega_max),
+            barriers=(Barrier("pitch", lambda x: PHI_SAFE_SQ - x[1] * x[1], alphas),),
+        )
+
     def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any, Any, Any]]:
         """The right-hand side ``rhs(p, phi, v, omega, u, d) -> x'`` in the convention of
         :func:`esor_gym.integrate.rk4`, with ``d = (d1, d2)`` (``p`` does not enter).
