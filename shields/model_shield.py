@@ -61,11 +61,59 @@ from esor_gym.model import ControlAffineModel
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
 from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
 from shields.model_methods import MODEL_METHODS, ModelMethod, ModelShieldError
-from shields.qp import DenseQP
+from shields.observers.eso import DiscreteESO
+from shields.qp import DenseQP, solve_small_qp_batch
 
-__all__ = ["MODEL_METHODS", "ModelShield", "ModelShieldError", "interval_function"]
+__all__ = [
+    "MODEL_METHODS",
+    "BatchModelShield",
+    "ModelShield",
+    "ModelShieldError",
+    "interval_function",
+    "robust_rows",
+]
 
 FloatArray = NDArray[np.float64]
+
+
+def robust_rows(
+    V: FloatArray,
+    G: FloatArray,
+    first: FloatArray,
+    second: FloatArray,
+    sd: FloatArray,
+    dt: float,
+    dhat: FloatArray,
+    e_d: FloatArray,
+    d_low: FloatArray,
+    d_high: FloatArray,
+    m: int,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The robust rows ``C u >= l`` at the estimates: the one assembly of the single and the
+    batched model shield (leading dimensions broadcast: ``()`` for one shield, ``(N,)`` for N).
+
+    Args:
+        V: values at the estimate of each row's parts ``(a, b_1..b_m, e_1..e_p)``,
+            shape ``(..., rows, 1 + m + p)``.
+        G: absolute gradients of those parts, ``(..., rows, (1 + m + p) n)``.
+        first: the first-order weights ``kron(w, e_x)`` of the step, ``(..., (1 + m + p) n)``.
+        second: the second-order terms of the step, ``(..., rows)``.
+        sd: the sampled-data bound ``|dPsi/dt|`` at the estimate's cell, ``(..., rows)``.
+        dhat, e_d: disturbance estimate and its error bound, ``(..., p)``.
+
+    Returns:
+        ``(C, l, margin)`` with ``C`` of shape ``(..., rows, m)``.
+    """
+    margin = np.matmul(G, first[..., :, None])[..., 0] + second + sd * dt
+    C = V[..., 1 : 1 + m]
+    l = margin - V[..., 0]
+    if V.shape[-1] > 1 + m:
+        # The worst disturbance the estimate allows: d in [dhat -+ e_d], within the range.
+        E = V[..., 1 + m :]
+        lo = np.maximum(dhat - e_d, d_low)[..., None, :]
+        hi = np.minimum(dhat + e_d, d_high)[..., None, :]
+        l -= np.minimum(E * lo, E * hi).sum(axis=-1)
+    return C, l, margin
 
 
 @dataclass(frozen=True)
@@ -509,17 +557,22 @@ class ModelShield:
         ):
             j = math.floor((xi - lo) * sc)
             cell += (0 if j < 0 else (top if j > top else j)) * st
-        margin = G @ self._first_order[k] + self._second_order[k] + rows.sd_near[:, cell] * self.dt
-        C = self._C
-        C[:] = V[:, 1 : 1 + m]
-        l = self._l
-        np.subtract(margin, V[:, 0], out=l)
-        if p:
-            # The worst disturbance the estimate allows: d in [dhat -+ e_d], within the range.
-            E = V[:, 1 + m :]
-            lo = np.maximum(dhat - e_d, self.d_low)
-            hi = np.minimum(dhat + e_d, self.d_high)
-            l -= np.minimum(E * lo, E * hi).sum(axis=1)
+        C, l, margin = robust_rows(
+            V,
+            G,
+            self._first_order[k],
+            self._second_order[k],
+            rows.sd_near[:, cell],
+            self.dt,
+            dhat,
+            e_d,
+            self.d_low,
+            self.d_high,
+            m,
+        )
+        self._C[...] = C
+        self._l[...] = l
+        C, l = self._C, self._l
         self._q[:] = -ur
         if self._first:
             res = self._qp.solve(
@@ -553,3 +606,174 @@ class ModelShield:
         if self.timing:
             info["solve_time"] = res.solve_time
         return u, info
+
+
+class BatchModelShield:
+    """N model shields on columns, for vector envs: the construction and the certificate of one
+    :class:`ModelShield` (built once), N ESOs per output in one batched observer, the rows at all
+    N estimates in one numpy call, the same assembly (:func:`robust_rows`), and N exact QPs at
+    once (:func:`shields.qp.solve_small_qp_batch`, so ``m <= 2``; it gives the same solutions
+    as the single shield's proxsuite QP, to the solver's tolerance).
+
+    Only the ``esor`` method is batched (outputs only). Each sub-env has its own step count, so
+    the error schedule restarts with each sub-env's episode.
+    """
+
+    def __init__(self, shield: ModelShield, num_envs: int) -> None:
+        if not isinstance(shield, ModelShield):
+            raise ModelShieldError(f"need a ModelShield to batch, got {type(shield).__name__}")
+        if shield.method != "esor":
+            raise ModelShieldError(f"only method 'esor' is batched, got {shield.method!r}")
+        if shield.model.m > 2:
+            raise ModelShieldError(
+                f"the batched QP is exact for m <= 2 inputs; this model has {shield.model.m}"
+            )
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ModelShieldError(f"num_envs must be a positive int, got {num_envs!r}")
+        self.single = shield
+        self.model = model = shield.model
+        self.num_envs = N = num_envs
+        self.certificate = shield.certificate
+        self.method, self.privileged = shield.method, False
+        method = shield._method
+        self._eso = [
+            DiscreteESO(e.r, e.omega_c, e.T, discretization="zoh", batch_size=N)
+            for e in method.esos  # type: ignore[attr-defined]
+        ]
+        self._method = method
+        x, m, p = model.x, model.m, model.p
+        rows = shield._rows
+        parts = [e for bc in model.barrier_chains for e in (bc.a, *bc.b, *bc.e)]
+        grads = [sp.diff(e, xi) for e in parts for xi in x]
+        self._values = sp.lambdify(x, parts + grads, modules="numpy", cse=True)
+        self._n_parts = len(parts)
+        self._nr, self._npart = rows.n_rows, 1 + m + p
+        self._T = model.chain_to_state
+        self._t0 = model.chain_offset
+        self._k = np.zeros(N, dtype=np.int64)
+        self._eye = np.broadcast_to(np.eye(m), (N, m, m))
+        self._lb = np.broadcast_to(shield.u_low, (N, m))
+        self._ub = np.broadcast_to(shield.u_high, (N, m))
+        self._inf = np.full((N, rows.n_rows), np.inf)
+        self.n_steps = np.zeros(N, dtype=np.int64)
+        self.n_interventions = np.zeros(N, dtype=np.int64)
+        self.n_infeasible = np.zeros(N, dtype=np.int64)
+        self.n_nonfinite = np.zeros(N, dtype=np.int64)
+        self.start_certified = np.ones(N, dtype=bool)
+
+    def reset(self, Y0: ArrayLike, mask: ArrayLike | None = None) -> None:
+        """Restart the observers of the sub-envs in ``mask`` (all if None) at ``Y0`` rows."""
+        Y = self._outputs(Y0)
+        idx = np.arange(self.num_envs) if mask is None else np.flatnonzero(np.asarray(mask))
+        if idx.size == 0:
+            return
+        for j, eso in enumerate(self._eso):
+            state = eso._x  # (N, r + 1): the batched observer's estimates
+            state[idx] = 0.0
+            state[idx, 0] = Y[idx, j]
+            state[idx, eso.r] = self._method._f0[j]  # type: ignore[attr-defined]
+        self._k[idx] = 0
+        for a in (self.n_steps, self.n_interventions, self.n_infeasible, self.n_nonfinite):
+            a[idx] = 0
+        sh = self.single
+        xhat, _ = self._estimates()
+        e_x = sh.state_error[0]
+        vals = sh._psi_fn(
+            *(Interval(xhat[:, j] - e_x[j], xhat[:, j] + e_x[j]) for j in range(self.model.n))
+        )
+        ok = np.ones(self.num_envs, dtype=bool)
+        for v in vals:
+            ok &= v.lo >= 0.0
+        self.start_certified[idx] = ok[idx]
+
+    def _outputs(self, Y: ArrayLike) -> FloatArray:
+        arr = np.asarray(Y, dtype=np.float64)
+        shape = (self.num_envs, self.single.n_outputs)
+        if arr.shape != shape:
+            raise ModelShieldError(f"outputs must have shape {shape}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ModelShieldError("outputs must be finite")
+        return arr
+
+    def _estimates(self) -> tuple[FloatArray, FloatArray]:
+        Z = np.concatenate([eso._x[:, : eso.r] for eso in self._eso], axis=1)
+        xhat = (Z - self._t0) @ self._T.T
+        if not self.model.p:
+            return xhat, np.zeros((self.num_envs, 0))
+        F = np.column_stack([eso._x[:, eso.r] for eso in self._eso])
+        meth = self._method
+        if not meth._drift_free:  # type: ignore[attr-defined]
+            F = F - np.column_stack(
+                [np.broadcast_to(v, (self.num_envs,)) for v in meth._drift(*xhat.T)]  # type: ignore[attr-defined]
+            )
+        elif meth._drift_offset is not None:  # type: ignore[attr-defined]
+            F = F - meth._drift_offset  # type: ignore[attr-defined]
+        sh = self.single
+        return xhat, np.minimum(np.maximum(F @ meth._Rinv.T, sh.d_low), sh.d_high)  # type: ignore[attr-defined]
+
+    def filter(self, Y: ArrayLike, U_ref: ArrayLike) -> tuple[FloatArray, dict[str, Any]]:
+        """The safe inputs ``(N, m)`` for the measurements ``(N, outputs)`` and references."""
+        sh, model = self.single, self.model
+        N, n, m = self.num_envs, model.n, model.m
+        Yv = self._outputs(Y)
+        ur = np.asarray(U_ref, dtype=np.float64)
+        if ur.shape != (N, m):
+            raise ModelShieldError(f"U_ref must have shape ({N}, {m}), got {ur.shape}")
+        bad = ~np.all(np.isfinite(ur), axis=1)
+        if bad.any():
+            ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
+        xhat, dhat = self._estimates()
+        k = np.minimum(self._k, len(sh.state_error) - 1)
+        out = np.stack([np.broadcast_to(v, (N,)) for v in self._values(*xhat.T)], axis=1)
+        nr, npart = self._nr, self._npart
+        V = out[:, : self._n_parts].reshape(N, nr, npart)
+        G = np.abs(out[:, self._n_parts :]).reshape(N, nr, npart * n)
+        r = sh._rows
+        idx = np.floor((xhat - r.grid_low) / r.cell_width).astype(np.int64)
+        np.clip(idx, 0, r.counts - 1, out=idx)
+        cell = idx @ r.strides
+        C, l, margin = robust_rows(
+            V,
+            G,
+            sh._first_order[k],
+            sh._second_order[k],
+            r.sd_near[:, cell].T,
+            sh.dt,
+            dhat,
+            sh.disturbance_error[np.minimum(k, len(sh.disturbance_error) - 1)],
+            sh.d_low,
+            sh.d_high,
+            m,
+        )
+        U, found = solve_small_qp_batch(
+            self._eye, -ur, np.ascontiguousarray(C), l, self._inf, self._lb, self._ub, check=False
+        )
+        U = np.minimum(np.maximum(U, sh.u_low), sh.u_high)
+        intervened = (
+            np.max(np.abs(U - np.minimum(np.maximum(ur, sh.u_low), sh.u_high)), axis=1) > 1e-9
+        )
+        self.n_steps += 1
+        self.n_interventions += intervened
+        self.n_infeasible += ~found
+        self.n_nonfinite += bad
+        meth = self._method
+        if meth._gain_constant:  # type: ignore[attr-defined]
+            known = [U @ a for a in meth._a_rows]  # type: ignore[attr-defined]
+        else:
+            gains = [np.broadcast_to(v, (N,)) for v in meth._gain(*xhat.T)]  # type: ignore[attr-defined]
+            known = [
+                sum(gains[i * m + j] * U[:, j] for j in range(m)) for i in range(len(self._eso))
+            ]
+        for j, eso in enumerate(self._eso):
+            eso.update(Yv[:, j], known=known[j])
+        self._k += 1
+        return U, {
+            "u_ref": ur,
+            "u_safe": U,
+            "intervened": intervened,
+            "feasible": found,
+            "margin": margin,
+            "state_estimate": xhat,
+            "disturbance_estimate": dhat,
+            "nonfinite_ref": bad,
+        }

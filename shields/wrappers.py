@@ -20,6 +20,7 @@ from shields.factory import make_shield
 __all__ = [
     "TRANSPARENT_WRAPPERS",
     "ModelSafetyShield",
+    "ModelShieldedVectorEnv",
     "SafetyShield",
     "ShieldedPolicy",
     "check_inner_wrappers",
@@ -315,7 +316,8 @@ def _affine_maps(
     dtype = space.dtype
 
     def to_input(action: Any) -> np.ndarray:
-        return low + (np.asarray(action, dtype=np.float64).reshape(low.shape) - a_lo) * scale
+        a = np.asarray(action, dtype=np.float64)
+        return low + (a.reshape(a.shape if a.ndim > 1 else low.shape) - a_lo) * scale
 
     def to_action(u: np.ndarray) -> np.ndarray:
         return (a_lo + (u - low) / scale).astype(dtype)
@@ -434,4 +436,72 @@ class ModelSafetyShield(gym.Wrapper):
         sinfo["u_safe"] = a_safe
         info["shield"] = _add_counters(sinfo, sh)
         self._obs, self._info = obs, info
+        return obs, reward, terminated, truncated, info
+
+
+class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
+    """Filter every action of a vector env through a :class:`shields.model_shield.BatchModelShield`
+    of its plant's ``ControlAffineModel`` (the vector counterpart of :class:`ModelSafetyShield`).
+
+    ``ModelShieldedVectorEnv(venv, model, **settings)``: the env's single action space is a Box
+    mapped affinely onto the model's input bounds; the observations are the outputs; ``dt`` and
+    ``noise_bound`` come from the env. Needs ``AutoresetMode.SAME_STEP``: a sub-env that ends
+    restarts its observers on the next episode's first observation in the same step.
+    ``info["shield"]`` holds per-env arrays (``u_ref``, ``u_safe`` in action units).
+    """
+
+    def __init__(self, env: gym.vector.VectorEnv, model: Any, **settings: Any) -> None:
+        from shields.model_shield import BatchModelShield, ModelShield
+
+        super().__init__(env)
+        if env.metadata.get("autoreset_mode") != gym.vector.AutoresetMode.SAME_STEP:
+            raise ShieldError(
+                "ModelShieldedVectorEnv needs a vector env with AutoresetMode.SAME_STEP"
+            )
+        base = env.unwrapped
+        dt, nb = getattr(base, "dt", None), getattr(base, "prototype", base)
+        noise = settings.pop("noise_bound", getattr(nb, "noise_bound", None))
+        if dt is None or noise is None:
+            raise ShieldError(
+                "the vector env must expose dt and noise_bound (or pass noise_bound=)"
+            )
+        single = ModelShield(model, dt=float(dt), noise_bound=noise, **settings)
+        self.shield = BatchModelShield(single, env.num_envs)
+        self.certificate = single.certificate
+        self._to_input, self._to_action = _affine_maps(
+            env.single_action_space, model.input_low, model.input_high
+        )
+        self._obs: Any = None
+
+    def reset(
+        self, *, seed: Any = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        mask = None if options is None else options.get("reset_mask")
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.shield.reset(obs, mask)
+        info["shield"] = {
+            "certified": self.certificate.certified,
+            "start_certified": self.shield.start_certified.copy(),
+        }
+        self._obs = obs
+        return obs, info
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        if self._obs is None:
+            raise ShieldError("ModelShieldedVectorEnv.step called before reset()")
+        a = np.asarray(actions, dtype=np.float64)
+        u, sinfo = self.shield.filter(self._obs, self._to_input(a))
+        a_safe = self._to_action(u)
+        obs, reward, terminated, truncated, info = self.env.step(a_safe)
+        sh = self.shield
+        sinfo["u_ref"], sinfo["u_safe"] = a, a_safe
+        sinfo["interventions"] = sh.n_interventions.copy()
+        sinfo["infeasible"] = sh.n_infeasible.copy()
+        sinfo["steps"] = sh.n_steps.copy()
+        sinfo["certified"] = self.certificate.certified
+        info["shield"] = sinfo
+        done = terminated | truncated
+        if done.any():
+            sh.reset(obs, done)
+        self._obs = obs
         return obs, reward, terminated, truncated, info

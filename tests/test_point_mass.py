@@ -550,3 +550,44 @@ def test_segway_through_the_model_api_is_refused_like_the_builtin() -> None:
         )
     with pytest.raises(UncertifiedError, match="not proven"):
         ModelShield(model, dt=0.01, start_at_rest=True, max_refinements=2)
+
+
+def test_batched_model_shield_makes_the_single_shields_decisions() -> None:
+    """ModelShieldedVectorEnv on PointMassVectorEnv against N SafetyShield.from_model envs: the
+    same safe actions (to the QP tolerance and float32) and states, across autoresets."""
+    from shields.model_shield import BatchModelShield
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    N, kw = 3, {"wind": "random", "noise_std": 0.0, "max_episode_seconds": 3.0}
+    venv = gym.make_vec("esor_gym/PointMass-v0", N, vectorization_mode="vector_entry_point", **kw)
+    sv = ModelShieldedVectorEnv(venv, venv.unwrapped.model, start_at_rest=True)
+    assert sv.certificate.certified
+    singles = []
+    for _ in range(N):
+        e = gym.make("esor_gym/PointMass-v0", **kw)
+        singles.append(SafetyShield.from_model(e, e.unwrapped.model, start_at_rest=True))
+    obs, _ = sv.reset(seed=3)
+    for i, s in enumerate(singles):
+        np.testing.assert_array_equal(s.reset(seed=3 + i)[0], obs[i])
+    rng = np.random.default_rng(0)
+    ends, interventions = 0, 0
+    for _ in range(700):
+        a = rng.uniform(-1, 1, (N, 2)).astype(np.float32)
+        a[:, 0] = 1.0  # towards the obstacle
+        obs, _, term, trunc, info = sv.step(a)
+        interventions += int(info["shield"]["intervened"].sum())
+        for i, s in enumerate(singles):
+            _, _, te, tr, inf = s.step(a[i])
+            np.testing.assert_allclose(
+                inf["shield"]["u_safe"], info["shield"]["u_safe"][i], atol=1e-5
+            )
+            assert (te, tr) == (term[i], trunc[i])
+            if te or tr:
+                ends += 1
+                s.reset()
+            else:
+                np.testing.assert_allclose(inf["state"], info["state"][i], atol=1e-6)
+    assert ends >= 6 and interventions > 100
+    single = singles[0].shield
+    with pytest.raises(ModelShieldError, match="only method 'esor'"):
+        BatchModelShield(ModelShield(single.model, dt=0.01, method="oracle", start_at_rest=True), 2)
