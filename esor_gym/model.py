@@ -73,6 +73,11 @@ class Disturbance:
     low: float | None = None
     high: float | None = None
 
+    @classmethod
+    def from_bound(cls, name: str, state: int, bound: Any) -> Disturbance:
+        """The channel of a declared :class:`esor_gym.Bound` (magnitude, rate, range)."""
+        return cls(name, state, bound.magnitude, bound.rate, bound.low, bound.high)
+
     @property
     def range(self) -> tuple[float, float]:
         lo = -self.magnitude if self.low is None else float(self.low)

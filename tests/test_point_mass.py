@@ -325,15 +325,20 @@ def test_vector_env_equals_single_envs_across_autoresets() -> None:
     assert ends >= 6  # every sub-env went through autoresets (3 s episodes)
 
 
-def _cart(alphas: tuple[float, float]) -> ControlAffineModel:
-    """A one-input system the library has never seen: a cart (gain 0.5 m/s^2 per unit force)
-    before a wall at 4 m, speed limited to 1 m/s, pushed by a drift of at most 0.1 m/s^2."""
+def _cart(
+    alphas: tuple[float, float] = (0.3, 1.0),
+    f: object = lambda x: [x[1], 0],
+    gain: object = lambda x: 0.5,
+) -> ControlAffineModel:
+    """One-input systems the library has never seen: a cart before a wall at 4 m, speed limited
+    to 1 m/s, pushed by a drift of at most 0.1 m/s^2 (rate 0.2), with drift ``f`` and input
+    gain ``gain(x)``."""
     return ControlAffineModel(
         name="cart",
         states=("p", "v"),
         inputs=("F",),
-        f=lambda x: [x[1], 0],
-        g=lambda x: [[0], [0.5]],
+        f=f,  # type: ignore[arg-type]
+        g=lambda x: [[0], [gain(x)]],  # type: ignore[operator]
         outputs=lambda x: [x[0]],
         disturbances=(Disturbance("w", 1, 0.1, 0.2),),
         input_low=(-1.0,),
@@ -348,23 +353,17 @@ def _cart(alphas: tuple[float, float]) -> ControlAffineModel:
     )
 
 
-def test_one_input_system_certificate_refuses_a_too_fast_rate() -> None:
-    """alpha_1 = 0.5 asks for 0.5 m/s^2 of braking at 1 m/s, more than the 0.4 available: the
-    certificate names the corner (p, v) = (2, 1); alpha_1 = 0.3 is certified."""
-    with pytest.raises(UncertifiedError, match=r"near x = \(2, 1\)"):
-        ModelShield(_cart((0.5, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
-    ModelShield(_cart((0.3, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
-
-
-def test_one_input_system_stays_safe_from_its_output() -> None:
+def _run_cart(model: ControlAffineModel, seed: int) -> tuple[float, int, float, float]:
+    """Four noisy runs of 15 s behind the model shield, pushing at the wall for 12 s: the
+    largest position, the infeasible steps, and the worst ratios of the state and (unclipped)
+    disturbance estimation errors to their bounds."""
     from esor_gym.integrate import rk4
 
-    model = _cart((0.3, 1.0))
     sh = ModelShield(model, dt=0.01, noise_bound=0.0005, start_at_rest=True)
     rhs = model.rhs_function()
-    rng = np.random.default_rng(4)
-    p_max, infeasible = -math.inf, 0
-    for _ in range(5):
+    rng = np.random.default_rng(seed)
+    p_max, infeasible, worst_x, worst_d = -math.inf, 0, 0.0, 0.0
+    for _ in range(4):
         amp, per = rng.uniform(0, 0.1), rng.uniform(4, 10)  # |w'| <= 0.1 2 pi / 4 < 0.2
 
         def wind(t: float, amp: float = amp, per: float = per) -> tuple[float]:
@@ -374,14 +373,60 @@ def test_one_input_system_stays_safe_from_its_output() -> None:
         sh.reset([x[0] + rng.uniform(-5e-4, 5e-4)])
         for k in range(1500):
             y = [x[0] + rng.uniform(-5e-4, 5e-4)]
-            u_ref = [1.0 if (k // 200) % 2 == 0 else rng.uniform(-1, 1)]  # push at the wall
-            u, info = sh.filter(y, u_ref)
+            ex = sh.state_error[min(k, len(sh.state_error) - 1)]
+            ed = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
+            u, info = sh.filter(y, [1.0 if k < 1200 else -rng.uniform(0, 1)])
+            worst_x = max(worst_x, float(np.max(np.abs(info["state_estimate"] - x) / ex)))
+            d_hat = info["disturbance_estimate"][0]
+            if sh.d_low[0] < d_hat < sh.d_high[0]:  # not clipped to the range
+                worst_d = max(worst_d, abs(d_hat - wind(t)[0]) / ed[0])
             infeasible += not info["feasible"]
             x = rk4(rhs, x, (float(u[0]),), wind, t, 0.01, 1)
             t += 0.01
             p_max = max(p_max, x[0])
-    assert infeasible == 0
-    assert 3.0 < p_max <= 4.0  # it comes close to the wall, never through it
+    return p_max, infeasible, worst_x, worst_d
+
+
+def test_one_input_system_certificate_refuses_a_too_fast_rate() -> None:
+    """alpha_1 = 0.5 asks for 0.5 m/s^2 of braking at 1 m/s, more than the 0.4 available: the
+    certificate names the corner (p, v) = (2, 1); alpha_1 = 0.3 is certified."""
+    with pytest.raises(UncertifiedError, match=r"near x = \(2, 1\)"):
+        ModelShield(_cart((0.5, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    ModelShield(_cart((0.3, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+
+
+@pytest.mark.parametrize(
+    "variant",
+    ["plain", "slope_and_drag", "position_dependent_gain"],
+)
+def test_one_input_systems_stay_safe_from_their_output(variant: str) -> None:
+    """The cart as is; on a slope with drag (``v' = -0.2 v - 0.1 sin p + 0.5 F + w``: the drift
+    joins the ESO's total disturbance with an interval-bounded rate); and with a gain
+    ``0.5 + 0.05 cos p`` (evaluated at the estimate, its error closed by a fixed point). Each is
+    certified, never crosses the wall, and keeps its estimates within their bounds."""
+    model = {
+        "plain": lambda: _cart(),
+        "slope_and_drag": lambda: _cart(f=lambda x: [x[1], -0.2 * x[1] - 0.1 * sp.sin(x[0])]),
+        "position_dependent_gain": lambda: _cart(
+            (0.25, 1.0), gain=lambda x: 0.5 + 0.05 * sp.cos(x[0])
+        ),
+    }[variant]()
+    p_max, infeasible, worst_x, worst_d = _run_cart(model, seed=4)
+    assert infeasible == 0 and 3.0 < p_max <= 4.0  # close to the wall, never through it
+    assert 0.01 < worst_x <= 1.0 and worst_d <= 1.0
+
+
+def test_state_dependent_gain_error_is_bounded_and_a_fast_gain_is_refused() -> None:
+    sh = ModelShield(
+        _cart((0.25, 1.0), gain=lambda x: 0.5 + 0.05 * sp.cos(x[0])),
+        dt=0.01,
+        noise_bound=0.0005,
+        start_at_rest=True,
+    )
+    delta = sh.certificate.numbers["gain_error[y0]"]
+    assert 0.0 < delta < 0.05  # |grad a| <= 0.05 times (e_p + dt |p'|) times |F| <= 1
+    with pytest.raises(ModelShieldError, match="do not close"):
+        ModelShield(_cart(gain=lambda x: 0.5 + 400.0 * x[0] ** 2), dt=0.01, noise_bound=0.0005)
 
 
 def test_a_new_method_is_one_registered_class() -> None:
@@ -419,116 +464,6 @@ def test_a_new_method_is_one_registered_class() -> None:
             ModelShield(point_mass_model(), dt=0.01, method="nope")
     finally:
         MODEL_METHODS.pop("worst_case_d", None)
-
-
-def test_state_dependent_drift_joins_the_total_disturbance() -> None:
-    """A cart on a slope with drag, ``v' = -0.2 v - 0.1 sin(p) + 0.5 F + w``: the drift enters
-    the ESO's total disturbance with an interval-bounded rate; the estimates stay within their
-    bounds on simulated runs and the wall is never crossed."""
-    from esor_gym.integrate import rk4
-
-    model = ControlAffineModel(
-        name="slope cart",
-        states=("p", "v"),
-        inputs=("F",),
-        f=lambda x: [x[1], -0.2 * x[1] - 0.1 * sp.sin(x[0])],
-        g=lambda x: [[0], [0.5]],
-        outputs=lambda x: [x[0]],
-        disturbances=(Disturbance("w", 1, 0.1, 0.2),),
-        input_low=(-1.0,),
-        input_high=(1.0,),
-        state_low=(-5.0, -1.0),
-        state_high=(5.0, 1.0),
-        barriers=(
-            Barrier("wall", lambda x: 4.0 - x[0], (0.3, 1.0)),
-            Barrier("v_max", lambda x: 1.0 - x[1], (2.0,)),
-            Barrier("v_min", lambda x: 1.0 + x[1], (2.0,)),
-        ),
-    )
-    sh = ModelShield(model, dt=0.01, noise_bound=0.0005, start_at_rest=True)
-    rhs = model.rhs_function()
-    rng = np.random.default_rng(5)
-    worst_x = worst_d = 0.0
-    p_max, infeasible = -math.inf, 0
-    for _ in range(4):
-        amp, per = rng.uniform(0, 0.1), rng.uniform(4, 10)
-
-        def wind(t: float, amp: float = amp, per: float = per) -> tuple[float]:
-            return (amp * math.sin(2 * math.pi * t / per),)
-
-        x, t = (float(rng.uniform(-4, 0)), 0.0), 0.0
-        sh.reset([x[0] + rng.uniform(-5e-4, 5e-4)])
-        for k in range(1500):
-            y = [x[0] + rng.uniform(-5e-4, 5e-4)]
-            ex = sh.state_error[min(k, len(sh.state_error) - 1)]
-            ed = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
-            u, info = sh.filter(y, [1.0 if k < 1200 else -0.3])  # push at the wall, then back
-            worst_x = max(worst_x, float(np.max(np.abs(info["state_estimate"] - x) / ex)))
-            d_true = wind(t)[0]
-            if sh.d_low[0] < info["disturbance_estimate"][0] < sh.d_high[0]:  # not clipped
-                worst_d = max(worst_d, abs(info["disturbance_estimate"][0] - d_true) / ed[0])
-            infeasible += not info["feasible"]
-            x = rk4(rhs, x, (float(u[0]),), wind, t, 0.01, 1)
-            t += 0.01
-            p_max = max(p_max, x[0])
-    assert infeasible == 0 and 3.0 < p_max <= 4.0
-    assert worst_x <= 1.0 and worst_d <= 1.0 and worst_x > 0.01
-
-
-def test_state_dependent_input_gain_closes_by_a_fixed_point() -> None:
-    """``v' = (0.5 + 0.05 cos p) F + w``: the gain is evaluated at the estimate and its error
-    enters the ESO bound through a fixed point; the bounds hold on simulated runs, the wall is
-    never crossed, and a gain that varies too fast is refused."""
-    from esor_gym.integrate import rk4
-
-    def cart(gain: object, alpha: float = 0.25) -> ControlAffineModel:
-        return ControlAffineModel(
-            name="gain cart",
-            states=("p", "v"),
-            inputs=("F",),
-            f=lambda x: [x[1], 0],
-            g=lambda x: [[0], [gain(x)]],  # type: ignore[operator]
-            outputs=lambda x: [x[0]],
-            disturbances=(Disturbance("w", 1, 0.1, 0.2),),
-            input_low=(-1.0,),
-            input_high=(1.0,),
-            state_low=(-5.0, -1.0),
-            state_high=(5.0, 1.0),
-            barriers=(
-                Barrier("wall", lambda x: 4.0 - x[0], (alpha, 1.0)),
-                Barrier("v_max", lambda x: 1.0 - x[1], (2.0,)),
-                Barrier("v_min", lambda x: 1.0 + x[1], (2.0,)),
-            ),
-        )
-
-    model = cart(lambda x: 0.5 + 0.05 * sp.cos(x[0]))
-    sh = ModelShield(model, dt=0.01, noise_bound=0.0005, start_at_rest=True)
-    delta = sh.certificate.numbers["gain_error[y0]"]
-    assert 0.0 < delta < 0.05  # |grad a| <= 0.05 times (e_p + dt |p'|) times |F| <= 1
-    rhs = model.rhs_function()
-    rng = np.random.default_rng(6)
-    worst_x, p_max, infeasible = 0.0, -math.inf, 0
-    for _ in range(4):
-        amp, per = rng.uniform(0, 0.1), rng.uniform(4, 10)
-
-        def wind(t: float, amp: float = amp, per: float = per) -> tuple[float]:
-            return (amp * math.sin(2 * math.pi * t / per),)
-
-        x, t = (float(rng.uniform(-4, 0)), 0.0), 0.0
-        sh.reset([x[0] + rng.uniform(-5e-4, 5e-4)])
-        for k in range(1500):
-            y = [x[0] + rng.uniform(-5e-4, 5e-4)]
-            ex = sh.state_error[min(k, len(sh.state_error) - 1)]
-            u, info = sh.filter(y, [1.0 if k < 1200 else -rng.uniform(0, 1)])
-            worst_x = max(worst_x, float(np.max(np.abs(info["state_estimate"] - x) / ex)))
-            infeasible += not info["feasible"]
-            x = rk4(rhs, x, (float(u[0]),), wind, t, 0.01, 1)
-            t += 0.01
-            p_max = max(p_max, x[0])
-    assert infeasible == 0 and 3.0 < p_max <= 4.0
-    assert 0.01 < worst_x <= 1.0
-    with pytest.raises(ModelShieldError, match="do not close"):
-        ModelShield(cart(lambda x: 0.5 + 400.0 * x[0] ** 2), dt=0.01, noise_bound=0.0005)
 
 
 def test_segway_through_the_model_api_is_refused_like_the_builtin() -> None:

@@ -78,10 +78,7 @@ def point_mass_model(
         outputs=lambda x: [x[0], x[1]],
         output_names=("px", "py"),
         relative_degrees=(2, 2),
-        disturbances=(
-            Disturbance("wx", 2, bx.magnitude, bx.rate, bx.low, bx.high),
-            Disturbance("wy", 3, by.magnitude, by.rate, by.low, by.high),
-        ),
+        disturbances=(Disturbance.from_bound("wx", 2, bx), Disturbance.from_bound("wy", 3, by)),
         input_low=(-force_max, -force_max),
         input_high=(force_max, force_max),
         barriers=(

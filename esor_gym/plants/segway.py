@@ -197,10 +197,7 @@ class SegwayModel:
             outputs=lambda x: [x[0], x[1]],
             output_names=("p", "phi"),
             relative_degrees=(2, 2),
-            disturbances=(
-                Disturbance("d1", 2, b1.magnitude, b1.rate, b1.low, b1.high),
-                Disturbance("d2", 3, b2.magnitude, b2.rate, b2.low, b2.high),
-            ),
+            disturbances=(Disturbance.from_bound("d1", 2, b1), Disturbance.from_bound("d2", 3, b2)),
             input_low=(-u,),
             input_high=(u,),
             state_low=(-p_max, -0.6, -v_max, -omega_max),
