@@ -39,26 +39,43 @@ class Interval:
     def _wrap(x: Any) -> Interval:
         return x if isinstance(x, Interval) else Interval(x, x)
 
+    @staticmethod
+    def _of(lo: Any, hi: Any) -> Interval:
+        """An interval from bounds already known to be ordered (the arithmetic's results): no
+        conversion, no check."""
+        obj = object.__new__(Interval)
+        obj.lo, obj.hi = lo, hi
+        return obj
+
+    # Numbers and plain arrays are degenerate intervals; they take the short paths below.
     def __add__(self, other: Any) -> Interval:
-        o = self._wrap(other)
-        return Interval(self.lo + o.lo, self.hi + o.hi)
+        if isinstance(other, Interval):
+            return Interval._of(self.lo + other.lo, self.hi + other.hi)
+        return Interval._of(self.lo + other, self.hi + other)
 
     __radd__ = __add__
 
     def __neg__(self) -> Interval:
-        return Interval(-self.hi, -self.lo)
+        return Interval._of(-self.hi, -self.lo)
 
     def __sub__(self, other: Any) -> Interval:
-        o = self._wrap(other)
-        return Interval(self.lo - o.hi, self.hi - o.lo)
+        if isinstance(other, Interval):
+            return Interval._of(self.lo - other.hi, self.hi - other.lo)
+        return Interval._of(self.lo - other, self.hi - other)
 
     def __rsub__(self, other: Any) -> Interval:
-        return self._wrap(other) - self
+        return Interval._of(other - self.hi, other - self.lo)
 
     def __mul__(self, other: Any) -> Interval:
-        o = self._wrap(other)
-        c = np.stack([self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi])
-        return Interval(c.min(axis=0), c.max(axis=0))
+        if isinstance(other, Interval):
+            a, b = self.lo * other.lo, self.lo * other.hi
+            c, d = self.hi * other.lo, self.hi * other.hi
+            return Interval._of(
+                np.minimum(np.minimum(a, b), np.minimum(c, d)),
+                np.maximum(np.maximum(a, b), np.maximum(c, d)),
+            )
+        a, b = self.lo * other, self.hi * other
+        return Interval._of(np.minimum(a, b), np.maximum(a, b))
 
     __rmul__ = __mul__
 
