@@ -45,6 +45,7 @@ the true state and disturbance from an explicit function, no estimation margins)
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 import warnings
@@ -74,6 +75,25 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+
+
+#: Built shields' derivations and certificates, by configuration (see ``ModelShield``).
+_BUILT: dict[Any, Any] = {}
+
+
+def _fingerprint(model: ControlAffineModel) -> tuple[Any, ...]:
+    """Everything of a model that the shield derives from (expressions, bounds, box)."""
+    return (
+        model.name,
+        sp.srepr(tuple(model.rhs_exprs)),
+        sp.srepr(tuple(model.output_exprs)),
+        tuple((sp.srepr(bc.psi[0]), bc.alphas) for bc in model.barrier_chains),
+        tuple((d.state, d.magnitude, d.rate, d.range) for d in model.disturbances),
+        tuple(model.input_low.tolist()),
+        tuple(model.input_high.tolist()),
+        tuple(model.state_low.tolist()),
+        tuple(model.state_high.tolist()),
+    )
 
 
 def robust_rows(
@@ -197,18 +217,40 @@ class ModelShield:
         self.d_abs = np.maximum(np.abs(self.d_low), np.abs(self.d_high))
         self.d_rate = np.array([dist.rate for dist in model.disturbances], dtype=np.float64)
 
-        self._method: ModelMethod = MODEL_METHODS[method](
-            self, omega_c=omega_c, start_at_rest=start_at_rest
+        # The derivation and the certificate depend only on the model and these settings: a
+        # second shield of the same configuration (N envs of one kind) reuses them, with a fresh
+        # copy of the method's observers.
+        key = (
+            _fingerprint(model),
+            self.dt,
+            method,
+            tuple(nu.tolist()),
+            None if omega_c is None else tuple(np.ravel(omega_c).tolist()),
+            bool(start_at_rest),
+            int(cells),
+            int(max_refinements),
+            MODEL_METHODS[method],
         )
-        self.state_error = self._method.state_error
-        self.disturbance_error = self._method.disturbance_error
-        self.max_state_error = self.state_error.max(axis=0)
-        self.max_disturbance_error = self.disturbance_error.max(axis=0) if model.p else np.zeros(0)
-        self._psi_fn = interval_function(
-            model.x, [level for bc in model.barrier_chains for level in bc.psi]
-        )
-        self._rows = self._build_rows(cells)
-        self.certificate = self._certify(cells, max_refinements)
+        cached = _BUILT.get(key)
+        if cached is None:
+            self._method: ModelMethod = MODEL_METHODS[method](
+                self, omega_c=omega_c, start_at_rest=start_at_rest
+            )
+            self._set_errors()
+            self._psi_fn = interval_function(
+                model.x, [level for bc in model.barrier_chains for level in bc.psi]
+            )
+            self._rows = self._build_rows(cells)
+            self.certificate = self._certify(cells, max_refinements)
+            if len(_BUILT) >= 32:
+                _BUILT.clear()
+            pristine = copy.deepcopy(self._method, {id(self): self, id(model): model})
+            _BUILT[key] = (pristine, self._psi_fn, self._rows, self.certificate)
+        else:
+            proto, self._psi_fn, self._rows, self.certificate = cached
+            memo = {id(proto.shield): self, id(proto.model): model}
+            self._method = copy.deepcopy(proto, memo)
+            self._set_errors()
         enforce(self.certificate, certify)
 
         n_rows = self._rows.n_rows
@@ -237,6 +279,13 @@ class ModelShield:
         self._warned_start = False
 
     # -- construction ----------------------------------------------------------------------------
+    def _set_errors(self) -> None:
+        self.state_error = self._method.state_error
+        self.disturbance_error = self._method.disturbance_error
+        self.max_state_error = self.state_error.max(axis=0)
+        p = self.model.p
+        self.max_disturbance_error = self.disturbance_error.max(axis=0) if p else np.zeros(0)
+
     def _build_rows(self, cells: int) -> _Rows:
         model = self.model
         x, u, d = model.x, model.u, model.d

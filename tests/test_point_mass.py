@@ -526,3 +526,23 @@ def test_batched_model_shield_makes_the_single_shields_decisions() -> None:
     single = singles[0].shield
     with pytest.raises(ModelShieldError, match="only method 'esor'"):
         BatchModelShield(ModelShield(single.model, dt=0.01, method="oracle", start_at_rest=True), 2)
+
+
+def test_a_second_shield_of_the_same_configuration_reuses_the_derivation() -> None:
+    """Two envs of one kind: the second shield reuses the certificate and the tables, with
+    observers of its own (filtering with one leaves the other's estimates unchanged)."""
+    envs = [PointMassEnv(wind="gust", noise_std=0.0011) for _ in range(2)]
+    a = ModelShield(envs[0].model, dt=0.01, noise_bound=envs[0].noise_bound, start_at_rest=True)
+    b = ModelShield(envs[1].model, dt=0.01, noise_bound=envs[1].noise_bound, start_at_rest=True)
+    assert b.certificate is a.certificate and b._rows is a._rows
+    assert b._method is not a._method and b._method.shield is b
+    a.reset([-6.0, 0.5])
+    b.reset([-6.0, -0.5])
+    before = b._method.estimate(None, None)[0].copy()
+    for _ in range(50):
+        a.filter([-6.0, 0.5], [1.0, 1.0])
+    np.testing.assert_array_equal(b._method.estimate(None, None)[0], before)
+    c = ModelShield(
+        envs[1].model, dt=0.02, noise_bound=envs[1].noise_bound, start_at_rest=True, certify="off"
+    )
+    assert c.certificate is not a.certificate  # another dt: derived anew
