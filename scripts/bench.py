@@ -159,7 +159,7 @@ def model_shield_cases() -> tuple[Case, Case]:
 
 def shield_ratios(n_steps: int, repeats: int) -> list[tuple[str, Result, Result]]:
     """Shielded vs unshielded step of the environments, timed in the same run (the point mass
-    through the model API, with fewer repeats: each build certifies the shield, ~4 s)."""
+    through the model API, with fewer repeats: its first build certifies the shield, 2.4 s)."""
     out = []
     for env_id in ("esor_gym/ACC-v0", "esor_gym/Segway-v0"):
         plain = run_case(env_case(env_id), n_steps, repeats)
