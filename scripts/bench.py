@@ -445,7 +445,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000, help="steps per repeat")
     parser.add_argument("--repeats", type=int, default=7, help="repeats per case (median)")
-    parser.add_argument("--quick", action="store_true", help="short runs: finishes in < 1 min")
+    parser.add_argument("--quick", action="store_true", help="short runs: about 3 min on 2 cores")
     args = parser.parse_args(argv)
     if args.quick:
         args.steps, args.repeats = min(args.steps, 3000), min(args.repeats, 3)
