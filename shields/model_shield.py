@@ -595,7 +595,7 @@ class ModelShield:
         out = np.array(rows.values(*xhat))
         V = out[: nr * npart].reshape(nr, npart)
         G = np.abs(out[nr * npart :].reshape(nr, npart * n))
-        cell = 0
+        cell = 0  # _cell_index on floats: numpy costs more than the arithmetic for one point
         for xi, lo, sc, top, st in zip(
             xhat.tolist(),
             self._cell_low,
@@ -717,7 +717,7 @@ class BatchModelShield:
         if idx.size == 0:
             return
         for j, eso in enumerate(self._eso):
-            state = eso._x  # (N, r + 1): the batched observer's estimates
+            state = eso.xhat  # (N, r + 1): a live view of the batched observer's estimates
             state[idx] = 0.0
             state[idx, 0] = Y[idx, j]
             state[idx, eso.r] = self._method._f0[j]  # type: ignore[attr-defined]
@@ -745,11 +745,11 @@ class BatchModelShield:
         return arr
 
     def _estimates(self) -> tuple[FloatArray, FloatArray]:
-        Z = np.concatenate([eso._x[:, : eso.r] for eso in self._eso], axis=1)
+        Z = np.concatenate([eso.zhat for eso in self._eso], axis=1)
         xhat = (Z - self._t0) @ self._T.T
         if not self.model.p:
             return xhat, np.zeros((self.num_envs, 0))
-        F = np.column_stack([eso._x[:, eso.r] for eso in self._eso])
+        F = np.column_stack([eso.fhat for eso in self._eso])
         meth = self._method
         if not meth._drift_free:  # type: ignore[attr-defined]
             F = F - np.column_stack(
@@ -778,9 +778,7 @@ class BatchModelShield:
         V = out[:, : self._n_parts].reshape(N, nr, npart)
         G = np.abs(out[:, self._n_parts :]).reshape(N, nr, npart * n)
         r = sh._rows
-        idx = np.floor((xhat - r.grid_low) / r.cell_width).astype(np.int64)
-        np.clip(idx, 0, r.counts - 1, out=idx)
-        cell = idx @ r.strides
+        cell = sh._cell_index(xhat)
         C, l, margin = robust_rows(
             V,
             G,
