@@ -64,7 +64,7 @@ def cell_name(config: TrainConfig) -> str:
     return f"{_SHORT[config.env]}-{arm_name(config)}-s{config.seed}"
 
 
-_ARM_KEYS = frozenset({"algo", "shield", "overrides"})
+_ARM_KEYS = frozenset({"algo", "shield", "overrides", "env_overrides"})
 
 
 def make_arms(
@@ -73,7 +73,8 @@ def make_arms(
     methods: Sequence[str] = (),
     algos: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
-    """Explicit ``arms`` (mappings with ``algo``, ``shield``, optional ``overrides``), or the
+    """Explicit ``arms`` (mappings with ``algo``, ``shield``, optional ``overrides`` and
+    ``env_overrides``, an env id or alias to overrides of this arm on that env only), or the
     product ``algos x methods``; not both."""
     if arms:
         if methods or algos:
@@ -91,9 +92,24 @@ def make_arms(
             extra = arm.get("overrides") or {}
             if not isinstance(extra, Mapping):
                 raise ConfigError(f"an arm's overrides must be a mapping, got {extra!r}")
-            out.append({"algo": arm["algo"], "shield": arm["shield"], "overrides": dict(extra)})
+            per_env = arm.get("env_overrides") or {}
+            if not isinstance(per_env, Mapping) or not all(
+                isinstance(v, Mapping) for v in per_env.values()
+            ):
+                raise ConfigError(
+                    "an arm's env_overrides must map env ids or aliases to overrides, got "
+                    f"{per_env!r}"
+                )
+            out.append({
+                "algo": arm["algo"], "shield": arm["shield"], "overrides": dict(extra),
+                "env_overrides": {resolve_env_id(k): dict(v) for k, v in per_env.items()},
+            })  # fmt: skip
         return out
-    return [{"algo": a, "shield": m, "overrides": {}} for a in algos for m in methods]
+    return [
+        {"algo": a, "shield": m, "overrides": {}, "env_overrides": {}}
+        for a in algos
+        for m in methods
+    ]
 
 
 def make_grid(
@@ -111,7 +127,8 @@ def make_grid(
 
     The arms are ``arms`` or the product ``algos x methods`` (:func:`make_arms`).
     ``overrides`` apply to every cell, then ``env_overrides`` (an env id or alias to overrides
-    for its cells only, e.g. a per-env step budget), then the arm's own ``overrides``.
+    for its cells only, e.g. a per-env step budget), then the arm's own ``overrides``, then
+    the arm's ``env_overrides`` for that env (e.g. a per-env penalty weight).
     """
     arm_list = make_arms(arms, methods=methods, algos=algos)
     if not (envs and arm_list and seeds):
@@ -122,6 +139,7 @@ def make_grid(
         env_id = resolve_env_id(env)
         base = deep_merge(dict(overrides or {}), per_env.get(env_id, {}))
         base = deep_merge(base, arm["overrides"])
+        base = deep_merge(base, arm["env_overrides"].get(env_id, {}))
         cfg = load_config(
             overrides={**base, "env": env_id, "algo": arm["algo"], "shield": arm["shield"]}
         )

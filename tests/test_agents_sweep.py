@@ -115,6 +115,27 @@ def test_grid_bad_input(tmp_path: Path) -> None:
         )
 
 
+def test_arm_env_overrides_apply_last_and_on_their_env_only(tmp_path: Path) -> None:
+    from agents.sweep import arm_name
+
+    arm = {"algo": "ppo", "shield": "esor", "overrides": {"intervention_penalty": 1.0},
+           "env_overrides": {"acc": {"intervention_penalty": 0.1}}}  # fmt: skip
+    cells = make_grid(envs=["acc", "segway"], arms=[arm], seeds=[0], out=tmp_path,
+                      env_overrides={"acc": {"intervention_penalty": 5.0}})  # fmt: skip
+    assert [(c.env, c.intervention_penalty) for c in cells] == [
+        ("esor_gym/ACC-v0", 0.1),
+        ("esor_gym/Segway-v0", 1.0),
+    ]
+    assert [arm_name(c) for c in cells] == ["ppo-esor-ip0.1", "ppo-esor-ip1"]
+    for bad in ({"acc": 3}, [1]):
+        with pytest.raises(ConfigError, match="env_overrides must map"):
+            make_grid(envs=["acc"], arms=[{**arm, "env_overrides": bad}], seeds=[0],
+                      out=tmp_path)  # fmt: skip
+    with pytest.raises(ConfigError, match="unknown env"):
+        make_grid(envs=["acc"], arms=[{**arm, "env_overrides": {"cartpole": {}}}], seeds=[0],
+                  out=tmp_path)  # fmt: skip
+
+
 def test_presets_name_their_arms_and_seeds(tmp_path: Path) -> None:
     """The main command's preset has the three arms on >= 3 seeds; every preset builds."""
     from agents.sweep import arm_name
