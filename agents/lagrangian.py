@@ -26,7 +26,9 @@ of periods per episode; an output layer starting near 0 reaches that only in uni
 It reuses SB3's PPO whole: the costs are recorded during ``collect_rollouts`` by a callback,
 the cost critic is evaluated on the rollout buffer's observations afterwards, and the combined
 advantage replaces the buffer's before SB3's ``train`` runs. Logged: ``lagrangian/lambda``,
-``lagrangian/episode_cost``, ``lagrangian/cost_value_loss``.
+``lagrangian/episode_cost``, ``lagrangian/cost_value_loss`` and
+``lagrangian/cost_explained_variance`` (of the cost returns by the cost critic, before its
+update, as SB3's ``train/explained_variance`` for the reward).
 """
 
 from __future__ import annotations
@@ -229,6 +231,10 @@ class PPOLagrangian(PPO):
             adv[step] = gae
         self._cost_adv = adv
         self._cost_returns = adv + values
+        var = float(np.var(self._cost_returns))
+        self._cost_explained = (
+            float("nan") if var == 0 else 1.0 - float(np.var(self._cost_returns - values)) / var
+        )
 
     # -- updates ---------------------------------------------------------------------------------
     def update_multiplier(self, episode_cost: float) -> float:
@@ -260,6 +266,7 @@ class PPOLagrangian(PPO):
         self.logger.record("lagrangian/lambda", lam)
         self.logger.record("lagrangian/episode_cost", self.last_episode_cost)
         self.logger.record("lagrangian/cost_value_loss", loss)
+        self.logger.record("lagrangian/cost_explained_variance", self._cost_explained)
 
     def _train_cost_critic(self) -> float:
         n, m = self.rollout_buffer.buffer_size, self.rollout_buffer.n_envs
@@ -298,6 +305,7 @@ class PPOLagrangian(PPO):
             "_finished_costs",
             "_cost_adv",
             "_cost_returns",
+            "_cost_explained",
             "_horizon_cache",
         ]
 

@@ -144,7 +144,12 @@ def test_presets_name_their_arms_and_seeds(tmp_path: Path) -> None:
     cells = make_grid(envs=quick.envs, arms=quick.arms, seeds=quick.seeds, out=tmp_path,
                       overrides=quick.overrides, env_overrides=quick.env_overrides)  # fmt: skip
     arms = {arm_name(c) for c in cells}
-    assert arms == {"ppo-esor", "ppo-esor-ip1", "ppo-none", "ppo_lagrangian-none"}
+    assert arms == {"ppo-esor", "ppo-esor-ip0.1", "ppo-esor-ip1", "ppo-none", "ppo_lagrangian-none"}
+    # the penalty is 0.1 on the ACC and 1 on the Segway
+    assert {(c.env, c.intervention_penalty) for c in cells if c.intervention_penalty} == {
+        ("esor_gym/ACC-v0", 0.1),
+        ("esor_gym/Segway-v0", 1.0),
+    }
     assert len(quick.seeds) >= 3
     for name in ("penalty", "tiny", "paper"):
         p = load_preset(name)
@@ -157,7 +162,7 @@ def test_presets_name_their_arms_and_seeds(tmp_path: Path) -> None:
             envs=["acc"], arms=load_preset("penalty").arms, seeds=[0], out=tmp_path / "p"
         )
     }
-    assert penalty["ppo-esor-ip1"].intervention_penalty == 1.0
+    assert penalty["ppo-esor-ip0.1"].intervention_penalty == 0.1
     assert penalty["ppo-esor"].intervention_penalty == 0.0
     paper = load_preset("paper")
     assert len(paper.seeds) >= 5 and {a["algo"] for a in paper.arms} >= {"ppo", "sac"}

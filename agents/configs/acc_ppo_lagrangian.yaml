@@ -15,11 +15,17 @@ algo_kwargs:
   cost_budget: 0.0
   lagrangian_lr: 0.05       # dual ascent step on lambda per rollout
   cost_vf_lr: 0.001
-  learning_rate: 0.0003
+  cost_vf_epochs: 20        # 5 left the cost critic at an explained variance of about 0
+  # 40 gradient steps per rollout at 1e-3 (was 20 at 3e-4): the policy barely moved before
+  # (approx_kl about 0.001 per update, std still 1.0 after 24k decisions).
+  learning_rate: 0.001
   n_steps: 256
   batch_size: 256
-  n_epochs: 5
+  n_epochs: 10
   gamma: 0.98
   gae_lambda: 0.95
   ent_coef: 0.0
 checkpoint_freq: 20000
+# The -2000 collision penalty, unscaled, left the value function at an explained variance of
+# about 0 and its loss dominating the clipped gradient; scaled by 0.01 it reaches 0.5-0.9.
+reward_scale: 0.01

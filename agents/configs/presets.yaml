@@ -1,11 +1,13 @@
 # Comparison presets (agents.compare): arms x seeds on both envs. An arm is an algorithm, a
 # training shield and optional overrides; `overrides` apply to every cell, `env_overrides` per
-# env (decisions = policy steps), then the arm's own overrides.
+# env (decisions = policy steps), then the arm's own overrides, then the arm's env_overrides.
+# The intervention penalty is 0.1 on the ACC: at 1 the ACC policy learned to drive slowly to
+# avoid every correction (training return -614 against -111 without the penalty).
 quick:    # the README's main command: about 10 minutes on 2 cores
   envs: [acc, segway]
   arms:
     - {algo: ppo, shield: esor}
-    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}, env_overrides: {acc: {intervention_penalty: 0.1}}}
     - {algo: ppo, shield: none}
     - {algo: ppo_lagrangian, shield: none}
   seeds: [0, 1, 2]
@@ -20,7 +22,7 @@ penalty:  # learning to be safe behind the shield: the intervention penalty on a
   envs: [acc, segway]
   arms:
     - {algo: ppo, shield: esor}
-    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}, env_overrides: {acc: {intervention_penalty: 0.1}}}
     - {algo: ppo, shield: none}
   seeds: [0, 1, 2]
   overrides:
@@ -51,7 +53,7 @@ paper:    # the study: 5 seeds, PPO and SAC; hours on 2 cores, run it on more (-
   envs: [acc, segway]
   arms:
     - {algo: ppo, shield: esor}
-    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}, env_overrides: {acc: {intervention_penalty: 0.1}}}
     - {algo: ppo, shield: none}
     - {algo: ppo_lagrangian, shield: none}
     - {algo: sac, shield: esor}

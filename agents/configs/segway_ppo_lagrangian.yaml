@@ -7,21 +7,24 @@ env_kwargs:
   disturbance: random      # (d1, d2) amplitudes, periods and phases drawn per episode
 total_timesteps: 100000
 n_envs: 4
-# A small initial action noise (std 0.6 instead of 1): full-range random voltages tip the
-# segway over within half a second and leave the shielded arm riding the pitch barrier.
-policy_kwargs: {net_arch: [64, 64], log_std_init: -0.5}
+# Initial action noise std 1 (log_std_init 0) and a small entropy bonus: with std 0.6 and no
+# bonus, 2 of 3 seeds of the shielded arm settled on pushing against the pitch barrier with
+# saturated voltages (intervention rate 0.93), where the shield cuts every proposal to the same
+# input and the policy gradient vanishes.
+policy_kwargs: {net_arch: [64, 64], log_std_init: 0.0}
 algo_kwargs:
   # The constraint: expected violation periods (info['cost']) per episode <= cost_budget.
   cost_budget: 0.0
   lagrangian_lr: 0.05       # dual ascent step on lambda per rollout
   cost_vf_lr: 0.001
+  cost_vf_epochs: 20        # 5 left the cost critic at an explained variance of about 0
   learning_rate: 0.001
   n_steps: 256
   batch_size: 256
   n_epochs: 10
   gamma: 0.99
   gae_lambda: 0.95
-  ent_coef: 0.0
+  ent_coef: 0.005
   # No gradient-norm clipping: the value loss on the -2000 fall penalty dominates the joint
   # gradient norm, so the default clip (0.5) shrinks the policy's update to almost nothing.
   max_grad_norm: 1.0e+9
