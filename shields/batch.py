@@ -14,8 +14,10 @@ the interval where the robust CBF row and the input box hold, with the CLF's pen
 handled by the same closed form as the single shield's exact backend. An empty interval gets the
 adapter's documented backup input (``PlantAdapter.backup``), evaluated for those sub-envs only.
 
-Methods: ``esor`` (outputs only), ``oracle`` and ``nominal`` (privileged: the true state from
-``info["state"]``, the oracle also ``info["disturbance"]``). ``dob`` and ``ar`` are not batched.
+Methods: every registered method with a batch counterpart (its ``batch`` class,
+:class:`shields.methods.BatchMethod`): ``esor`` (outputs only), ``oracle`` and ``nominal``
+(privileged: the true state from ``info["state"]``, the oracle also ``info["disturbance"]``).
+``dob`` and ``ar`` are not batched.
 The ACC's certified barrier runs on arrays through the same
 :meth:`shields.acc_certified.ACCStoppingConstraint.bounds` as the single shield; the paper's
 braking-distance barrier is not batched (its terms branch per state).
@@ -35,10 +37,9 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from numpy.typing import NDArray
 
-from shields.acc_certified import intersect
-from shields.core import FLOAT32_ROUNDING, Shield, ShieldError, privileged_inputs
+from shields.core import Shield, ShieldError, privileged_inputs
 from shields.factory import make_shield
-from shields.observers.eso import DiscreteESO
+from shields.methods import SHIELD_METHODS, BatchMethod
 from shields.plants import ACCAdapter
 
 __all__ = [
@@ -52,8 +53,11 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-#: Methods the batch shield runs.
-BATCH_METHODS: tuple[str, ...] = ("esor", "oracle", "nominal")
+#: The built-in methods the batch shield runs (a registered method is batched when its class
+#: names a ``batch`` counterpart).
+BATCH_METHODS: tuple[str, ...] = tuple(
+    name for name, cls in SHIELD_METHODS.items() if cls.batch_class() is not None
+)
 
 
 class BatchShield:
@@ -69,9 +73,11 @@ class BatchShield:
     """
 
     def __init__(self, shield: Shield, num_envs: int) -> None:
-        if shield.method not in BATCH_METHODS:
+        batch_cls = type(shield._method).batch_class()
+        if batch_cls is None:
+            batched = [n for n, cls in SHIELD_METHODS.items() if cls.batch_class() is not None]
             raise ShieldError(
-                f"method {shield.method!r} is not batched; valid: {', '.join(BATCH_METHODS)}"
+                f"method {shield.method!r} is not batched; valid: {', '.join(batched)}"
             )
         ad = shield.adapter
         if isinstance(ad, ACCAdapter) and ad.kind == "braking":
@@ -87,22 +93,10 @@ class BatchShield:
         self.num_envs = N = num_envs
         self.u_max = shield.u_max
         self._is_acc = isinstance(ad, ACCAdapter)
-        # One batched observer per channel, built from the single shield's observers.
-        self.esos = [
-            DiscreteESO(e.r, e.omega_c, e.T, discretization=e.discretization, batch_size=N)
-            for e in shield.esos
-        ]
-        self._eso_outputs = [
-            (ch.output, eso)
-            for ch, eso in zip(ad.eso_channels[: len(self.esos)], self.esos, strict=True)
-        ]
         self._half_dt = shield._half_dt
         self._omega_err = shield._omega_err
         self._interval = shield._interval
         self.certificate = shield.certificate
-        # Per-step ESO error bounds as arrays: row min(k, K) for a sub-env at step k.
-        self._tables = [np.array(t) for t in shield._eso_tables]
-        self._f0 = [ch.f0 for ch in ad.eso_channels[: len(self.esos)]]
         self.start_certified = np.ones(N, dtype=bool)
         self.n_uncertified_starts = 0
         # Preallocated per-step arrays (filled in place; info records are copies).
@@ -117,6 +111,7 @@ class BatchShield:
         self._ready = np.zeros(N, dtype=bool)
         self._n_outputs = ad.n_outputs
         self.reset_counters()
+        self._method: BatchMethod = batch_cls(self, shield._method)
 
     # -- episodes ------------------------------------------------------------------------------
     def reset_counters(self, mask: BoolArray | None = None) -> None:
@@ -154,16 +149,12 @@ class BatchShield:
         m = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         if self.privileged:
             self._check_state(state)
-        for (out, eso), f0 in zip(self._eso_outputs, self._f0, strict=True):
-            xh = eso.xhat  # live view of the batch
-            xh[m] = 0.0
-            xh[m, 0] = y[m, out]
-            xh[m, -1] = f0  # the middle of the declared range, as the single shield
+        self._method.reset(y, m)
         self.reset_counters(m)
         self._ready |= m
         if self._interval:
             ycols = [y[:, j] for j in range(self._n_outputs)]
-            h_lo = self._interval_bounds(ycols, state, None, first=True)[2]
+            h_lo = self._method.interval_bounds(ycols, state, None, first=True)[2]
             ok = np.asarray(h_lo >= 0.0)
             self.start_certified[m] = ok[m]
             self.n_uncertified_starts += int(np.count_nonzero(m & ~ok))
@@ -190,10 +181,11 @@ class BatchShield:
 
         if self._interval:
             return self._filter_interval(ycols, r, nonfinite, state, disturbance)
-        x, d_hat, v_l = self._estimate(ycols, state, disturbance)
+        method = self._method
+        x, d_hat, v_l = method.estimate(ycols, state, disturbance)
         terms = ad.terms(x, v_l)  # type: ignore[arg-type]
-        margin = self._method_margin(x, terms)
-        effect = terms.bd0 * d_hat[0] + terms.bd1 * d_hat[1]
+        margin = method.margin(x, terms)
+        effect = method.effect(terms, d_hat)
         if single.sampled_data:
             margin = margin + self._sd_bound(x) * self._half_dt
         b = self._b
@@ -240,10 +232,7 @@ class BatchShield:
         }
         if single.timing:  # one closed form serves the batch: each sub-env's share of it
             info["solve_time"] = np.full(self.num_envs, solve_time / self.num_envs)
-        if self.method == "esor":  # after the info copies: x and d_hat view the ESO states
-            known = ad.known_parts(ycols, x, d_hat, u)  # type: ignore[arg-type]
-            for (out, eso), kv in zip(self._eso_outputs, known, strict=True):
-                eso.update(ycols[out], known=kv)
+        method.absorb(ycols, u, x, d_hat)  # after the info copies: x and d_hat may view it
         return u.copy(), info
 
     def _filter_interval(
@@ -257,7 +246,7 @@ class BatchShield:
         """``Shield._filter_interval`` on arrays (the certified ACC barrier)."""
         ad = self.adapter
         single = self.single
-        lo, hi, h_lo, margin, x, d_hat = self._interval_bounds(ycols, state, disturbance)
+        lo, hi, h_lo, margin, x, d_hat = self._method.interval_bounds(ycols, state, disturbance)
         umax = self.u_max
         lo_c = np.maximum(lo, -umax)
         hi_c = np.minimum(hi, umax)
@@ -294,102 +283,8 @@ class BatchShield:
             "nonfinite_ref": nonfinite,
             "override": np.zeros(N, dtype=bool),
         }
-        if self.method == "esor":
-            known = ad.known_parts(ycols, x, d_hat, u)  # type: ignore[arg-type]
-            for (out, eso), kv in zip(self._eso_outputs, known, strict=True):
-                eso.update(ycols[out], known=kv)
+        self._method.absorb(ycols, u, x, d_hat)
         return u.copy(), info
-
-    def _interval_bounds(
-        self, ycols: list[FloatArray], state: Any, disturbance: Any, *, first: bool = False
-    ) -> tuple[Any, Any, Any, Any, tuple[Any, ...], list[Any]]:
-        """``Shield._interval_bounds`` on arrays, one row per sub-env."""
-        single = self.single
-        ad = self.adapter
-        f_low, f_high = single._f_range
-        vl_low, vl_high = single._vl_range
-        nu = single._nu
-        N = self.num_envs
-        if self.method == "esor":
-            k = np.zeros(N, dtype=np.intp) if first else self.n_steps
-            tab = self._tables[0]
-            err = tab[np.minimum(k, len(tab) - 1), 1]
-            fh = self.esos[0].xhat[:, 1].copy()
-            f_lo, f_hi = intersect(fh, err, f_low, f_high)
-            if ad.lead_speed_measured:  # type: ignore[attr-defined]
-                vc, verr = ycols[2], nu[2] + FLOAT32_ROUNDING * np.abs(ycols[2])
-            else:
-                tab = self._tables[1]
-                verr = tab[np.minimum(k, len(tab) - 1), 1]
-                vc = self.esos[1].xhat[:, 1].copy()
-            vl_lo, vl_hi = intersect(vc, verr, vl_low, vl_high)
-            v, gap = ycols[0], ycols[1]
-            # The observation is float32: its rounding is part of the measurement error.
-            ev = nu[0] + FLOAT32_ROUNDING * np.abs(v)
-            D_lo = gap - nu[1] - FLOAT32_ROUNDING * np.abs(gap)
-            rb = single._cons.bounds(v - ev, v + ev, D_lo, f_lo, f_hi, vl_lo, vl_hi)
-            return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [fh, vc]
-        xs = self._check_state(state)
-        v, gap = xs[:, 0], xs[:, 1]
-        if self.method == "oracle":
-            if disturbance is None and first:
-                d0 = np.full(N, 0.5 * (f_low + f_high))
-                vl = ycols[2] if ad.lead_speed_measured else np.zeros(N)  # type: ignore[attr-defined]
-                rb = single._cons.bounds(v, v, gap, f_low, f_high, vl_low, vl_high)
-                return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
-            d = self._check_disturbance(disturbance)
-            d0, vl = d[:, 0], d[:, 1]
-        else:  # nominal
-            d0, vl = np.zeros(N), ycols[2]
-        rb = single._cons.bounds(v, v, gap, d0, d0, vl, vl)
-        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
-
-    # -- pieces --------------------------------------------------------------------------------
-    def _estimate(
-        self, ycols: list[FloatArray], state: Any, disturbance: Any
-    ) -> tuple[tuple[Any, ...], list[Any], Any]:
-        ad = self.adapter
-        if self.method == "esor":
-            # The adapter indexes states[k][j]: transposed views make j a column.
-            return ad.esor_estimate(ycols, [eso.xhat.T for eso in self.esos])  # type: ignore[arg-type]
-        xs = self._check_state(state)
-        x = tuple(xs[:, j] for j in range(ad.n_state))  # columns, not sub-envs
-        measured = ad.measured_channels[1]
-        if self._is_acc:
-            if measured:
-                v_l: Any = ycols[2]
-            elif self.method == "oracle":
-                v_l = self._check_disturbance(disturbance)[:, 1]
-            else:
-                v_l = 0.0
-        else:
-            v_l = 0.0
-        if self.method == "oracle":
-            d = self._check_disturbance(disturbance)
-            return x, ([d[:, 0], d[:, 1]] if self._is_acc else [d[:, 2], d[:, 3]]), v_l
-        return x, [0.0, v_l if measured else 0.0], v_l
-
-    def _method_margin(self, x: tuple[Any, ...], terms: Any) -> Any:
-        """``Shield._esor_margin`` on arrays (0 for the privileged methods)."""
-        single = self.single
-        if self.method != "esor":
-            return 0.0
-        if single.margin_mode == "steady_state":
-            bd = (terms.bd0, terms.bd1)
-            total: Any = 0.0
-            for channel, gamma in single._steady_terms:  # channels, not sub-envs
-                total = total + np.abs(bd[channel]) * gamma
-            return total
-        if single.margin_mode == "certified":
-            k = self.n_steps
-            rows = [tab[np.minimum(k, len(tab) - 1)].T for tab in self._tables]
-            return self.adapter.certified_margin(x, rows, single.eso_channels_known)  # type: ignore[attr-defined]
-        grads = self.adapter.rigorous_gradient(x, terms)  # type: ignore[arg-type]
-        total = 0.0
-        for k, g in enumerate(grads):
-            norm = np.sqrt(sum(np.multiply(v, v) for v in g))
-            total = total + norm * single.eso_hsum[k] * single.eso_gamma[k]
-        return total + self.adapter.rigorous_extra(x, single.eso_state_error)  # type: ignore[arg-type]
 
     def _sd_bound(self, x: tuple[Any, ...]) -> Any:
         """The adapter's ``sd_bound_at`` (constant on the ACC; the Segway's table on arrays)."""

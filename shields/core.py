@@ -22,6 +22,10 @@ dob       true state (privileged); DOB on d psi/dt (Das-Murray)  ``b_h / k_b`` (
 ar        true state (privileged); piecewise-constant aR-QP      Zhao et al. ``gamma(T_s)``
 ========  =====================================================  ==========================
 
+Each method is an object in the registry of :mod:`shields.methods` (one file per method, the
+privileged flag, reset, estimate, effect, margin and absorb in one place); the shield calls it
+and branches on no method's name.
+
 All methods add the sampled-data margin of :mod:`shields.plants` (``sampled_data=True``), so the
 true ``h`` stays non-negative between decisions, not only at them. Privileged methods read the
 true state from the caller (the wrapper passes ``info["state"]``); ``esor`` never does.
@@ -44,25 +48,17 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import KeysView
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from shields import _validation as check
-from shields.acc_certified import intersect
-from shields.bounds import (
-    best_bandwidth,
-    discrete_error_bounds,
-    eso_error_schedule,
-    eso_gains,
-    state_error_gains,
-)
 from shields.certificate import Certificate, Check, UncertifiedWarning
-from shields.observers.adaptive import PiecewiseConstantEstimator, ar_error_bound
-from shields.observers.dob import CBFDisturbanceObserver, dob_error_bound
+from shields.methods import SHIELD_METHODS, ShieldError, ShieldMethod, method_class
 from shields.observers.eso import DiscreteESO
-from shields.plants import FLOAT32_ROUNDING, ACCAdapter, PlantAdapter, SegwayAdapter
+from shields.plants import ACCAdapter, PlantAdapter
 from shields.qp import DenseQP, solve_with_qpsolvers
 
 __all__ = [
@@ -74,14 +70,15 @@ __all__ = [
     "privileged_inputs",
 ]
 
-Method = Literal["esor", "nominal", "oracle", "dob", "ar"]
-#: Every method name the shield accepts.
-METHODS: tuple[str, ...] = ("esor", "nominal", "oracle", "dob", "ar")
-#: Methods that read the true state (and, for the oracle, the true disturbance).
-PRIVILEGED_METHODS: frozenset[str] = frozenset({"nominal", "oracle", "dob", "ar"})
+#: Every method name the shield accepts: the names in the registry
+#: (:data:`shields.methods.SHIELD_METHODS`, a live view).
+METHODS: KeysView[str] = SHIELD_METHODS.keys()
+#: The built-in methods that read the true state (and, for the oracle, the true disturbance);
+#: a registered method says so with its ``privileged`` flag.
+PRIVILEGED_METHODS: frozenset[str] = frozenset(
+    name for name, cls in SHIELD_METHODS.items() if cls.privileged
+)
 MARGIN_MODES = ("certified", "rigorous", "steady_state")
-#: Methods with a certificate (the others are the paper's baselines, run with certify="warn").
-CERTIFIABLE_METHODS: frozenset[str] = frozenset({"esor", "oracle", "nominal"})
 QP_BACKENDS = ("exact", "proxsuite")
 
 
@@ -113,10 +110,6 @@ def privileged_inputs(privileged: bool, info: dict[str, Any]) -> dict[str, Any]:
     return {"state": info["state"], "disturbance": info["disturbance"]}
 
 
-class ShieldError(ValueError):
-    """A shield was configured or called wrongly (bad setting, shape, missing privileged data)."""
-
-
 @dataclass
 class _Row:
     """One step's constraint, kept for the info record and for QP cross-checks."""
@@ -131,7 +124,8 @@ class Shield:
 
     Args:
         adapter: the plant adapter (model, bounds, barrier).
-        method: one of :data:`METHODS`.
+        method: one of :data:`METHODS` (the registry :data:`shields.methods.SHIELD_METHODS`;
+            :mod:`shields.methods` says how to add one).
         margin: ``"certified"`` (the certified barrier's interval margins: noise, start-up
             transient and declared ranges inside, SPEC section 7), ``"rigorous"`` (eq_33) or
             ``"steady_state"`` (the paper's remark); the last two are the paper's modes, for the
@@ -160,7 +154,7 @@ class Shield:
     def __init__(
         self,
         adapter: PlantAdapter,
-        method: Method = "esor",
+        method: str = "esor",
         *,
         margin: str | None = None,
         omega_c: float | None = None,
@@ -175,8 +169,7 @@ class Shield:
         bound_T: float | None = None,
         timing: bool = False,
     ) -> None:
-        if method not in METHODS:
-            raise ShieldError(f"unknown shield method {method!r}; valid: {', '.join(METHODS)}")
+        method_cls = method_class(method)
         interval = isinstance(adapter, ACCAdapter) and adapter.certified_barrier
         paper_barrier = isinstance(adapter, ACCAdapter) and not interval
         if margin is None:
@@ -194,25 +187,14 @@ class Shield:
                 "margin 'certified' needs barrier='certified' on the ACC; the headway and "
                 "braking barriers take margin='steady_state' or 'rigorous'"
             )
-        if interval and method in ("dob", "ar"):
-            raise ShieldError(
-                f"method {method!r} estimates the barrier's disturbance term, not d0 and v_l, "
-                "so it cannot bound the certified barrier's rows; use barrier='headway' "
-                "(the paper's setting) for this baseline"
-            )
+        method_cls.validate(adapter, interval=interval)
         if qp_backend not in QP_BACKENDS:
             raise ShieldError(f"unknown qp_backend {qp_backend!r}; valid: {', '.join(QP_BACKENDS)}")
         if clf and not isinstance(adapter, ACCAdapter):
             raise ShieldError("clf=True is available for the ACC only (speed-tracking CLF)")
-        if (
-            method == "nominal"
-            and isinstance(adapter, ACCAdapter)
-            and not (adapter.lead_speed_measured)
-        ):
-            raise ShieldError("method 'nominal' on the ACC needs lead_speed_measured=True")
         self.adapter = adapter
         self.method = method
-        self.privileged = method in PRIVILEGED_METHODS
+        self.privileged = method_cls.privileged
         self.margin_mode = margin
         self.dt = adapter.dt
         self.u_max = adapter.u_max
@@ -229,25 +211,17 @@ class Shield:
         self.records: list[dict[str, Any]] = []
         self.bound_T = None if bound_T is None else check.positive("bound_T", bound_T)
         self._interval = interval
-        self._build_estimator()
+        self._method: ShieldMethod = method_cls(self)
         if interval:
             self._build_interval_constraint()
         self._qp: DenseQP | None = None
         if qp_backend == "proxsuite":
             n = 2 if self.clf else 1
             self._qp = DenseQP(n, 2 if self.clf else 1, box=True, check=False)
-        self._last_known: float | None = None
         self._ready = False
         self._half_dt = 0.5 * self.dt
-        self._steady_terms = [
-            (ch.channel, g) for ch, g in zip(adapter.eso_channels, self.eso_gamma, strict=False)
-        ]
-        # The ESO's pitch-rate error widens the sampled-data look-up; privileged methods: 0.
-        self._omega_err = (
-            self.eso_state_error[-1][-1]
-            if self.method == "esor" and isinstance(adapter, SegwayAdapter)
-            else 0.0
-        )
+        # The estimate's error widens the sampled-data look-up (the Segway's pitch rate).
+        self._omega_err = self._method.rate_error
         # The braking barrier's dh/dt holds the lead acceleration, which no method knows.
         self._lead_accel_term = (
             isinstance(adapter, ACCAdapter) and adapter.barrier.kind == "braking"
@@ -259,89 +233,56 @@ class Shield:
         self.certificate = self._certify()
 
     # -- construction ----------------------------------------------------------------------------
-    def _build_estimator(self) -> None:
-        ad = self.adapter
-        self.esos: list[DiscreteESO] = []
-        self.eso_gamma: list[float] = []
-        self.eso_state_error: list[list[float]] = []
-        self.eso_hsum: list[float] = []
-        self._eso_outputs: list[tuple[int, DiscreteESO]] = []
-        self.eso_omegas: list[float] = []
-        self.eso_schedules: list[Any] = []
-        self._eso_tables: list[list[list[float]]] = []
-        if self.method == "esor":
-            for ch in ad.eso_channels:
-                l_f = ch.rate * self.rate_scale + ch.internal_rate
-                w = self.omega_c
-                if w is None:
-                    w = best_bandwidth(ch.r, ch.rate, ch.noise, self.dt, known=ch.known)
-                self.eso_omegas.append(w)
-                self.esos.append(DiscreteESO(ch.r, w, self.dt, discretization="zoh"))
-                if self.bound_T is None:
-                    b = discrete_error_bounds(ch.r, w, self.dt, l_f, "zoh")
-                    # |f(t_k) - fhat(k)|: the held-f model's bound plus the in-period drift.
-                    self.eso_gamma.append(float(b[-1]) + l_f * self.dt / 2.0)
-                else:
-                    # The paper's setting: Lemma 1 at a fine T (eq_add2), not the ESO as run.
-                    b = discrete_error_bounds(ch.r, w, self.bound_T, l_f)
-                    self.eso_gamma.append(float(b[-1]))
-                # The first chain state is measured: zero error; the others from the ESO.
-                self.eso_state_error.append([0.0, *(float(v) for v in b[1:-1])])
-                self._eso_outputs.append((ch.output, self.esos[-1]))
-                gains = state_error_gains(ch.r, w)
-                self.eso_hsum.append(float(np.linalg.norm(gains.H) + np.linalg.norm(gains.LCG)))
-            self._build_schedules()
-        self.dob: CBFDisturbanceObserver | None = None
-        self.ar: PiecewiseConstantEstimator | None = None
-        self.method_margin = 0.0
-        if self.method == "dob":
-            self.dob = CBFDisturbanceObserver(self.k_b, self.dt)
-            # the a_e hold error is added per step (state dependent on the Segway)
-            self.method_margin = dob_error_bound(self.k_b, self.dt, ad.dob_rate)
-        elif self.method == "ar":
-            self.ar = PiecewiseConstantEstimator(ad.n_state, self.ar_gain, self.dt)
-            self.method_margin = self._ar_bound()
+    @property
+    def esos(self) -> list[DiscreteESO]:
+        """The method's ESOs (none for the methods on the true state)."""
+        return self._method.esos
 
-    def _build_schedules(self) -> None:
-        """Per-step error bounds of every ESO (SPEC section 7): the rate, noise and known-part
-        terms, and the decaying start-up error from the declared ranges and start."""
-        self.eso_schedules, self._eso_tables = [], []
-        self.eso_channels_known = [ch.known for ch in self.adapter.eso_channels]
-        for ch, eso in zip(self.adapter.eso_channels, self.esos, strict=True):
-            gains = eso_gains(ch.r, eso.omega_c, self.dt, "zoh")
-            sched = eso_error_schedule(
-                gains,
-                rate=ch.rate + ch.internal_rate if not self._interval else ch.rate,
-                noise=ch.noise,
-                known=ch.known,
-                initial=ch.initial_error(),
-            )
-            self.eso_schedules.append(sched)
-            self._eso_tables.append(sched.table())
+    @property
+    def eso_gamma(self) -> list[float]:
+        """Lemma 1's disturbance-error bound of each ESO (see :class:`ShieldMethod`)."""
+        return self._method.eso_gamma
 
+    @property
+    def eso_state_error(self) -> list[list[float]]:
+        """Lemma 2's state-error bounds of each ESO, per chain state."""
+        return self._method.eso_state_error
+
+    @property
+    def eso_hsum(self) -> list[float]:
+        """eq_33's norm sum ``||H|| + ||L0 C0 G||`` of each ESO."""
+        return self._method.eso_hsum
+
+    @property
+    def eso_omegas(self) -> list[float]:
+        """The ESO bandwidths [rad/s]."""
+        return self._method.eso_omegas
+
+    @property
+    def eso_schedules(self) -> list[Any]:
+        """The per-step error schedules of the ESOs (SPEC section 7)."""
+        return self._method.eso_schedules
+
+    @property
+    def eso_tables(self) -> list[list[list[float]]]:
+        """The schedules' rows: ``eso_tables[c][k]`` bounds channel c's errors at step k."""
+        return self._method.eso_tables
+
+    @property
+    def eso_channels_known(self) -> list[float]:
+        """Each ESO channel's known-part error bound ``delta``."""
+        return self._method.eso_channels_known
+
+    # -- construction ----------------------------------------------------------------------------
     def _build_interval_constraint(self) -> None:
-        """The certified ACC constraint, once the ESO bounds are known."""
+        """The certified ACC constraint, once the method's bounds are known."""
         ad = self.adapter
         assert isinstance(ad, ACCAdapter)
-        if self.method == "esor":
-            speed = self.eso_schedules[0]
-            speed_err = float(np.max(speed.transient[:, -1], initial=0.0) + speed.steady[-1])
-        else:
-            speed_err = 0.0
-        if self.method == "esor" and not ad.lead_speed_measured:
-            ad.set_speed_error(speed_err)  # the gap ESO's known part holds the speed estimate
-            self._build_schedules()
-            vl_width = 2.0 * float(self.eso_schedules[1].steady[-1])
-        elif ad.lead_speed_measured:
-            vl_width = 2.0 * ad.effective_noise()[2] if self.method == "esor" else 0.0
-        else:
-            vl_width = 0.0
-        ad.build_constraint(vl_width)
+        ad.build_constraint(self._method.lead_speed_width())
         assert ad.constraint is not None
         self.alpha = ad.constraint.alpha
         cons = ad.constraint
         self._cons = cons
-        self._nu = ad.noise if self.method == "esor" else (0.0,) * ad.n_outputs
         self._f_range = (cons.f_low, cons.f_high)
         self._vl_range = (cons.vl_low, cons.vl_high)
 
@@ -351,51 +292,20 @@ class Shield:
         checks, numbers, assumptions = ad.certificate_checks(self)
         checks = list(checks)
         m = self.method
+        certifiable = self._method.certifiable
         checks.append(
             Check(
                 "method",
-                m in CERTIFIABLE_METHODS,
+                certifiable,
                 math.nan,
                 math.nan,
                 f"method {m!r} has a certified error bound"
-                + ("" if m in CERTIFIABLE_METHODS else " (it is one of the paper's baselines)"),
+                + ("" if certifiable else " (it is one of the paper's baselines)"),
                 "use method='esor' (or 'oracle'/'nominal' as privileged references)",
             )
         )
-        if m == "esor":
-            checks.append(
-                Check(
-                    "margin",
-                    self.margin_mode == "certified",
-                    math.nan,
-                    math.nan,
-                    f"margin {self.margin_mode!r} covers noise, start-up and declared ranges",
-                    "use margin='certified' (the default)",
-                )
-            )
-        if m == "nominal":
-            zero = all(
-                b.magnitude == 0.0
-                for name, b in ad.bounds.items()
-                if not ad.measured_channels[ad.channel_names.index(name)]
-            )
-            checks.append(
-                Check(
-                    "nominal_d",
-                    zero,
-                    math.nan,
-                    math.nan,
-                    "method 'nominal' assumes d = 0: every unmeasured disturbance must be "
-                    "declared zero",
-                    "use method='esor'",
-                )
-            )
-        if self._interval and self.method == "esor":
-            numbers = {**numbers, "omega_c_speed": self.eso_omegas[0]}
-            numbers["speed_error_steady"] = float(self.eso_schedules[0].steady[-1])
-            if len(self.eso_omegas) > 1:
-                numbers["omega_c_gap"] = self.eso_omegas[1]
-                numbers["lead_error_steady"] = float(self.eso_schedules[1].steady[-1])
+        checks.extend(self._method.checks())
+        numbers = {**numbers, **self._method.numbers()}
         plant = type(ad).__name__.replace("Adapter", "")
         barrier = getattr(ad, "kind", "hocbf")
         return Certificate.from_checks(
@@ -419,52 +329,6 @@ class Shield:
             barrier=c.barrier,
         )
 
-    def _ar_bound(self) -> float:
-        """Zhao et al.'s gamma(T_s) for the unknown channels (d depends on t only: l_x = 0)."""
-        ad = self.adapter
-        unknown = [i for i in (0, 1) if not ad.measured_channels[i]]
-        b_d = math.sqrt(sum(ad.bounds[ad.channel_names[i]].magnitude ** 2 for i in unknown))
-        l_t = math.sqrt(sum(ad.bounds[ad.channel_names[i]].rate ** 2 for i in unknown))
-        if isinstance(ad, ACCAdapter):
-            # F = (-F_r(v)/m + u/m, -v [+ v_l]): Lipschitz in x about 1 (the -v of the gap row).
-            l_known = 1.0 + (ad.model.params.f1 + 2 * ad.model.params.f2 * ad.v_max) / (
-                ad.model.params.m
-            )
-            phi = math.hypot(ad.rate_bound, ad.v_max + ad.bounds["v_l"].magnitude)
-        else:
-            l_known, phi = self._segway_lipschitz()
-        return ar_error_bound(
-            ad.n_state, self.ar_gain, self.dt, b_d=b_d, l_t=l_t, l_x=0.0, phi=phi, l_known=l_known
-        )
-
-    def _segway_lipschitz(self) -> tuple[float, float]:
-        """Numerical Lipschitz constant of f + g u over the Segway box, and phi = max ||x'||."""
-        ad = self.adapter
-        assert isinstance(ad, SegwayAdapter)
-        rng = np.random.default_rng(1)
-        N = 20000
-        x = np.column_stack(
-            [
-                np.zeros(N),
-                rng.uniform(-ad.phi_max, ad.phi_max, N),
-                rng.uniform(-ad.v_max, ad.v_max, N),
-                rng.uniform(-ad.omega_max, ad.omega_max, N),
-            ]
-        )
-        u = rng.uniform(-ad.u_max, ad.u_max, N)
-        model = ad.model
-        eps = 1e-6
-        J = np.empty((N, 4, 4))
-        for j in range(4):
-            dx = np.zeros(4)
-            dx[j] = eps
-            J[:, :, j] = (model.dynamics(x + dx, u) - model.dynamics(x - dx, u)) / (2 * eps)
-        lip = float(np.max(np.linalg.norm(J, ord=2, axis=(1, 2))))
-        b = ad.bounds
-        dmax = np.array([0, 0, b["d1"].magnitude, b["d2"].magnitude])
-        phi = float(np.max(np.linalg.norm(model.dynamics(x, u) + dmax, axis=1)))
-        return 1.2 * lip, 1.2 * phi
-
     # -- episode ---------------------------------------------------------------------------------
     def reset_counters(self) -> None:
         """Zero the per-episode counters."""
@@ -478,19 +342,7 @@ class Shield:
     def reset(self, y0: Any, *, state: Any = None, disturbance: Any = None) -> None:
         """Start an episode from the first measurement ``y0`` (and the true state if privileged)."""
         y = self._check_y(y0)
-        if self.privileged:
-            x = self._check_state(state)
-        for ch, eso in zip(self.adapter.eso_channels[: len(self.esos)], self.esos, strict=True):
-            # The first measurement for the output, the declared start for its derivatives
-            # (at rest), the middle of the declared range for the total disturbance: the
-            # start-up error that the schedules bound (SPEC section 7).
-            eso.reset(float(y[ch.output]), f0=ch.f0)
-        if self.dob is not None:
-            terms = self.adapter.terms(tuple(x), self._lead(y, None))
-            self.dob.reset(terms.psi, 0.0)
-        if self.ar is not None:
-            self.ar.reset(np.asarray(x, dtype=float))
-        self._last_known = None
+        self._method.reset(y, self._check_state(state) if self.privileged else None)
         self._ready = True
         self.reset_counters()
         self.start_certified = self._start_check(y, state if self.privileged else None)
@@ -512,7 +364,7 @@ class Shield:
         if not self._interval:
             self._start_h = math.nan
             return True
-        h_lo = self._interval_bounds(y, state, None, first=True)[2]
+        h_lo = self._method.interval_bounds(y, state, None, first=True)[2]
         self._start_h = float(h_lo)
         return bool(h_lo >= 0.0)
 
@@ -522,29 +374,29 @@ class Shield:
         """The current state and disturbance-channel estimates, without filtering or updating.
 
         For ``esor`` these are the ESO predictions for this step with the measured outputs in
-        place of their estimates; privileged methods return the true state they are given.
+        place of their estimates; privileged methods return the true state they are given
+        (``dob`` and ``ar``, whose observers advance as they are read, no disturbance: NaN).
         """
         if not self._ready:
             raise ShieldError("Shield.estimate called before reset(y0)")
-        if self.method in ("dob", "ar"):
-            x = tuple(float(v) for v in self._check_state(state))
-            return x, (math.nan, math.nan)
-        x, d_hat, _ = self._estimate(self._check_y(y), state, disturbance)
-        return x, (d_hat[0], d_hat[1])
+        return self._method.peek(self._check_y(y), state, disturbance)
 
     def observe(self, y: Any, u: float) -> None:
         """Absorb ``y`` and the applied input ``u`` without filtering (an observer-only use).
 
         Lets the ESOs follow an unshielded loop, so that both arms of a comparison can see the
-        same estimate features. ESOR only.
+        same estimate features. Output-only methods (``esor``) only.
         """
-        if self.method != "esor":
-            raise ShieldError("Shield.observe is for the output-only 'esor' method")
+        if self.privileged:
+            raise ShieldError(
+                f"Shield.observe is for output-only methods such as 'esor'; {self.method!r} "
+                "reads the true state"
+            )
         if not self._ready:
             raise ShieldError("Shield.observe called before reset(y0)")
         yv = self._check_y(y)
-        x, d_hat, _ = self._estimate(yv, None, None)
-        self._absorb(yv, float(u), x, d_hat, None)
+        x, d_hat, _ = self._method.estimate(yv, None, None)
+        self._method.absorb(yv, float(u), x, d_hat, None)
 
     # -- the per-step filter ---------------------------------------------------------------------
     def filter(
@@ -571,15 +423,11 @@ class Shield:
 
         if self._interval:
             return self._filter_interval(yv, r, nonfinite, state, disturbance)
-        x, d_hat, v_l = self._estimate(yv, state, disturbance)
+        method = self._method
+        x, d_hat, v_l = method.estimate(yv, state, disturbance)
         terms = ad.terms(x, v_l)
-        margin = self._method_margin(x, terms)
-        effect = terms.bd0 * d_hat[0] + terms.bd1 * d_hat[1]
-        if self.method == "dob":
-            assert self.dob is not None
-            effect = self.dob.dhat + sum(
-                (terms.bd0, terms.bd1)[i] * d_hat[i] for i in (0, 1) if ad.measured_channels[i]
-            )
+        margin = method.margin(x, terms)
+        effect = method.effect(terms, d_hat)
         if self._lead_accel_term:
             margin += ad.barrier.lead_coefficient(x[0], v_l) * ad.lead_accel_bound  # type: ignore[attr-defined]
         if self.sampled_data:
@@ -647,7 +495,7 @@ class Shield:
         self.n_steps += 1
         if self.record:
             self.records.append({**record, "u": u, "feasible": feasible})
-        self._absorb(yv, u, x, d_hat, terms)
+        self._method.absorb(yv, u, x, d_hat, terms)
         info = {
             "u_ref": r_policy,
             "u_safe": u,
@@ -669,7 +517,7 @@ class Shield:
     ) -> tuple[float, dict[str, Any]]:
         """``filter`` with the certified ACC barrier: rows over interval estimates."""
         ad = self.adapter
-        lo, hi, h_lo, margin, x, d_hat = self._interval_bounds(yv, state, disturbance)
+        lo, hi, h_lo, margin, x, d_hat = self._method.interval_bounds(yv, state, disturbance)
         clf_row = None
         if self.clf:
             assert isinstance(ad, ACCAdapter)
@@ -697,69 +545,6 @@ class Shield:
             False,
         )
 
-    def _interval_bounds(
-        self, y: list[float], state: Any, disturbance: Any, *, first: bool = False
-    ) -> tuple[float, float, float, float, tuple[float, ...], list[float]]:
-        """``(lo, hi, h_lo, sd_margin, x, d_hat)`` of the certified ACC constraint this step.
-
-        The intervals (see :mod:`shields.acc_certified`): ``esor`` from the outputs, their noise
-        bounds and the ESO estimates with this step's error bounds, intersected with the
-        declared ranges; ``oracle`` the true state and disturbance; ``nominal`` the true state
-        with ``d0 = 0`` and the measured lead speed.
-        """
-        ad = self.adapter
-        f_low, f_high = self._f_range
-        vl_low, vl_high = self._vl_range
-        nu = self._nu
-        m = self.method
-        if m == "esor":
-            k = 0 if first else self.n_steps
-            sp = self.esos[0].values()
-            tab = self._eso_tables[0]
-            err = tab[k if k < len(tab) else -1][1]
-            fh = sp[1]
-            f_lo, f_hi = intersect(fh, err, f_low, f_high)
-            if ad.lead_speed_measured:  # type: ignore[attr-defined]
-                vc = y[2]
-                verr = nu[2] + FLOAT32_ROUNDING * abs(vc)
-            else:
-                gp = self.esos[1].values()
-                tab = self._eso_tables[1]
-                verr = tab[k if k < len(tab) else -1][1]
-                vc = gp[1]
-            vl_lo, vl_hi = intersect(vc, verr, vl_low, vl_high)
-            v, gap = y[0], y[1]
-            x: tuple[float, ...] = (v, gap)
-            d_hat = [fh, vc]
-            # The observation is float32: its rounding is part of the measurement error.
-            ev = nu[0] + FLOAT32_ROUNDING * abs(v)
-            D_lo = gap - nu[1] - FLOAT32_ROUNDING * abs(gap)
-            rb = self._cons.bounds(v - ev, v + ev, D_lo, f_lo, f_hi, vl_lo, vl_hi)
-        else:
-            xs = self._check_state(state)
-            v, gap = float(xs[0]), float(xs[1])
-            x = (v, gap)
-            if m == "oracle":
-                if disturbance is None:
-                    if not first:
-                        raise ShieldError(
-                            "method 'oracle' needs the true disturbance (info['disturbance'])"
-                        )
-                    d0, vl = 0.5 * (f_low + f_high), y[2] if ad.lead_speed_measured else 0.0  # type: ignore[attr-defined]
-                    f_lo, f_hi, vl_lo, vl_hi = f_low, f_high, vl_low, vl_high
-                else:
-                    d = np.asarray(disturbance, dtype=float)
-                    d0, vl = float(d[0]), float(d[1])
-                    f_lo = f_hi = d0
-                    vl_lo = vl_hi = vl
-            else:  # nominal: d0 = 0, the measured lead speed
-                d0, vl = 0.0, y[2]
-                f_lo = f_hi = 0.0
-                vl_lo = vl_hi = vl
-            d_hat = [d0, vl]
-            rb = self._cons.bounds(v, v, gap, f_lo, f_hi, vl_lo, vl_hi)
-        return rb.lo, rb.hi, rb.h_lo, rb.margin, x, d_hat
-
     def _solve_interval(
         self, lo: float, hi: float, r: float, clf_row: tuple[float, float] | None
     ) -> tuple[float, bool, float]:
@@ -784,104 +569,6 @@ class Shield:
         u = min(max(self._clf_argmin(r, clf_row), lo_c), hi_c)
         cu, e = clf_row
         return u, True, max(cu * u - e, 0.0)
-
-    # -- estimation per method -------------------------------------------------------------------
-    def _estimate(
-        self, y: list[float], state: Any, disturbance: Any
-    ) -> tuple[tuple[float, ...], list[float], float]:
-        """The method's state estimate, disturbance-channel estimate and lead speed."""
-        ad = self.adapter
-        m = self.method
-        if m == "esor":
-            return ad.esor_estimate(y, [eso.values() for eso in self.esos])
-        xs = self._check_state(state)
-        x = tuple(float(v) for v in xs)
-        # Only the oracle may read the true lead speed; the headway barrier does not need it.
-        v_l = self._lead(y, disturbance if m == "oracle" else None)
-        if m == "oracle":
-            return x, self._channels(disturbance), v_l
-        if m == "nominal":
-            return x, [0.0, v_l if ad.measured_channels[1] else 0.0], v_l
-        if m == "dob":
-            terms = ad.terms(x, v_l)
-            if self._last_known is not None:
-                assert self.dob is not None
-                self.dob.update(terms.psi, self._last_known)
-            return x, [0.0, v_l if ad.measured_channels[1] else 0.0], v_l
-        # ar
-        assert self.ar is not None
-        if self._last_known is not None:
-            self.ar.update(xs, self._last_F)
-        dh = self.ar.dhat
-        if isinstance(ad, ACCAdapter):
-            d_hat = [float(dh[0]), v_l if ad.measured_channels[1] else float(dh[1])]
-        else:
-            d_hat = [float(dh[2]), float(dh[3])]
-        return x, d_hat, v_l
-
-    def _method_margin(self, x: tuple[float, ...], terms: Any) -> float:
-        """Bound on the error of the method's estimate of the constraint (no sampled-data part)."""
-        m = self.method
-        if m == "esor":
-            return self._esor_margin(x, terms)
-        if m == "dob":
-            return self.method_margin + self.adapter.dob_hold_error_at(x)
-        if m == "ar":
-            return self._ar_margin(terms)
-        return 0.0
-
-    def _esor_margin(self, x: tuple[float, ...], terms: Any) -> float:
-        """eq_33's margin (``rigorous``) or the paper's steady-state remark.
-
-        Steady state: ``sum_k |bd_k| gamma_k`` over the ESO channels, ``bd_k`` being the
-        coefficient of channel k's disturbance, i.e. the last entry of the barrier gradient
-        with respect to that channel's chain. Rigorous: ``||grad_k|| (||H B0|| +
-        ||L0 C0 G B0||) gamma_k`` plus the plant's gradient-mismatch terms.
-        """
-        if self.margin_mode == "steady_state":
-            bd = (terms.bd0, terms.bd1)
-            total = 0.0
-            for channel, gamma in self._steady_terms:
-                total += abs(bd[channel]) * gamma
-            return total
-        ad = self.adapter
-        if self.margin_mode == "certified":
-            k = self.n_steps
-            rows = [tab[k if k < len(tab) else -1] for tab in self._eso_tables]
-            return ad.certified_margin(x, rows, self.eso_channels_known)
-        grads = ad.rigorous_gradient(x, terms)
-        total = 0.0
-        for k, g in enumerate(grads):
-            total += math.sqrt(sum(v * v for v in g)) * self.eso_hsum[k] * self.eso_gamma[k]
-        return total + ad.rigorous_extra(x, self.eso_state_error)
-
-    def _ar_margin(self, terms: Any) -> float:
-        coeff = 0.0
-        for i, bd in enumerate((terms.bd0, terms.bd1)):
-            if not self.adapter.measured_channels[i]:
-                coeff += bd * bd
-        return math.sqrt(coeff) * self.method_margin
-
-    def _absorb(
-        self, y: Any, u: float, x: tuple[float, ...], d_hat: list[float], terms: Any
-    ) -> None:
-        ad = self.adapter
-        if self.method == "esor":
-            known = ad.known_parts(y, x, d_hat, u)
-            for (out, eso), kv in zip(self._eso_outputs, known, strict=True):
-                eso.update(y[out], known=kv)
-        elif self.method == "dob":
-            measured = sum(
-                (terms.bd0, terms.bd1)[i] * d_hat[i] for i in (0, 1) if ad.measured_channels[i]
-            )
-            self._last_known = terms.a * u + terms.c_psi + measured
-        elif self.method == "ar":
-            xa = np.asarray(x, dtype=float)
-            F = np.asarray(ad.model.dynamics(xa, u), dtype=float)
-            if isinstance(ad, ACCAdapter) and ad.measured_channels[1]:
-                F[1] += d_hat[1]
-            self._last_F = F
-            self._last_known = 0.0
 
     # -- QP ----------------------------------------------------------------------------------------
     def _solve(
@@ -1012,21 +699,3 @@ class Shield:
         if arr.shape != (self.adapter.n_state,):
             raise ShieldError(f"state must have shape ({self.adapter.n_state},), got {arr.shape}")
         return arr
-
-    def _lead(self, y: Any, disturbance: Any) -> float:
-        ad = self.adapter
-        if not isinstance(ad, ACCAdapter):
-            return 0.0
-        if ad.lead_speed_measured:
-            return float(y[2])
-        if disturbance is not None:
-            return float(np.asarray(disturbance, dtype=float)[1])
-        return 0.0
-
-    def _channels(self, disturbance: Any) -> list[float]:
-        if disturbance is None:
-            raise ShieldError("method 'oracle' needs the true disturbance (info['disturbance'])")
-        d = np.asarray(disturbance, dtype=float)
-        if isinstance(self.adapter, ACCAdapter):
-            return [float(d[0]), float(d[1])]
-        return [float(d[2]), float(d[3])]

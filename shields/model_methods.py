@@ -29,6 +29,7 @@ import numpy as np
 import sympy as sp
 from numpy.typing import ArrayLike, NDArray
 
+from shields._registry import add
 from shields.bounds import best_bandwidth, eso_error_schedule, eso_gains
 from shields.certificate import Check
 from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
@@ -91,13 +92,7 @@ MODEL_METHODS: dict[str, type[ModelMethod]] = {}
 
 def register(cls: type[ModelMethod]) -> type[ModelMethod]:
     """Add a method class to :data:`MODEL_METHODS` under its ``name`` (a decorator)."""
-    if not (isinstance(cls, type) and issubclass(cls, ModelMethod)):
-        raise TypeError(f"register takes a ModelMethod subclass, got {cls!r}")
-    name = getattr(cls, "name", None)
-    if not isinstance(name, str) or not name:
-        raise TypeError(f"{cls.__name__} needs a class attribute name = '...'")
-    MODEL_METHODS[name] = cls
-    return cls
+    return add(MODEL_METHODS, ModelMethod, cls)
 
 
 @register

@@ -137,6 +137,11 @@ class PlantAdapter:
         """The DOB's hold error over the coming period (constant unless refined)."""
         return self.dob_hold_error
 
+    def sd_state_error(self, state_err: list[list[float]]) -> float:
+        """The estimate error that widens :meth:`sd_bound_at`'s look-up, from the ESOs' state
+        error bounds (per channel, per chain state): none unless a plant's look-up needs one."""
+        return 0.0
+
 
 class ACCAdapter(PlantAdapter):
     """ACC: state ``(v_f, D)``, channels ``(d0, v_l)``, outputs ``(v_f, D[, v_l])``.
@@ -735,6 +740,10 @@ class SegwayAdapter(PlantAdapter):
             return self._sd_array[iw, ip]
         return self._sd_table[iw][ip]
 
+    def sd_state_error(self, state_err: list[list[float]]) -> float:
+        """The pitch-rate estimate's error bound (the pitch ESO's second chain state)."""
+        return state_err[-1][-1]
+
     def dob_hold_error_at(self, x: tuple[float, ...]) -> float:
         """The DOB's ``a_e`` hold error over the coming period: ``max |d a_e/dt| dt / 2``."""
         iw, ip = self._cell(x, 0.0)
@@ -804,8 +813,9 @@ class SegwayAdapter(PlantAdapter):
         ]
         numbers: dict[str, float] = {"balance_demand": demand, "balance_capacity": capacity}
         if shield is not None:
-            rows = [tab[-1] for tab in shield._eso_tables] if shield.method == "esor" else None
-            known = shield.eso_channels_known if shield.method == "esor" else None
+            tables = shield.eso_tables  # none for the methods on the true state
+            rows = [tab[-1] for tab in tables] if tables else None
+            known = shield.eso_channels_known if tables else None
             rest = (0.0, 0.0, 0.0, 0.0)
             c_rest = self.barrier.alpha1 * self.barrier.alpha2 * PHI_SAFE_SQ
             m_rest = self.certified_margin(rest, rows, known) if rows is not None else 0.0
