@@ -31,10 +31,10 @@ Lemma 3 (rate). ``||x'|| <= phi = max_{X x U} ||f(x) + g(x) u|| + b_f``.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from math import exp, factorial
-from typing import Literal
+from math import exp, factorial, sqrt
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -56,12 +56,14 @@ __all__ = [
     "discrete_error_bounds",
     "disturbance_error_bound",
     "disturbance_error_bound_continuous",
+    "eq_33_margin",
     "eso_error_bounds",
     "eso_error_schedule",
     "eso_gains",
     "p_sequence",
     "state_derivative_bound",
     "state_error_gains",
+    "steady_state_margin",
 ]
 
 #: Relative size of the neglected tail when summing the series of eq_add2.
@@ -489,6 +491,46 @@ def eso_error_bounds(r: int, omega_c: float, T: float, l_f: float) -> ESOErrorBo
 MarginMode = Literal["rigorous", "steady_state"]
 
 
+def eq_33_margin(
+    grads: Sequence[Sequence[Any]], norm_sums: Sequence[float], gammas: Sequence[float]
+) -> Any:
+    """The ESO part of eq_33's margin, ``sum_k ||grad_k|| (||H B0|| + ||L0 C0 G B0||)_k gamma_k``.
+
+    The one implementation of eq_33's first term: the shield, the batch shield and
+    :func:`cbf_margin` call it. Floats or arrays (one column per sub-env of a batch).
+
+    Args:
+        grads: per ESO channel, the gradient of the barrier (or HOCBF function) with respect to
+            the channel's chain state at the estimate (entries: floats or arrays).
+        norm_sums: per channel, ``||H B0||_L1 + ||L0 C0 G B0||_L1`` (Euclidean over the chain's
+            components, :class:`StateErrorGains`); dimensionless.
+        gammas: per channel, Lemma 1's bound of ``|f - fhat|``.
+
+    The gradient-mismatch term ``||h_x(x) - h_x(xhat)|| phi`` is the plant's (it depends on
+    the barrier); see ``rigorous_extra`` of the adapters and ``grad_lipschitz`` of
+    :func:`cbf_margin`.
+    """
+    total: Any = 0.0
+    for g, s, gamma in zip(grads, norm_sums, gammas, strict=False):
+        sq = sum(v * v for v in g)
+        total = total + (np.sqrt(sq) if isinstance(sq, np.ndarray) else sqrt(sq)) * s * gamma
+    return total
+
+
+def steady_state_margin(coeffs: Sequence[Any], channels: Sequence[tuple[int, float]]) -> Any:
+    """The paper's remark on eq_33: norm sum 1, no gradient mismatch, ``sum_k |bd_k| gamma_k``.
+
+    Args:
+        coeffs: the row's coefficient of each disturbance channel (``bd = h_x B0`` per channel;
+            floats or arrays).
+        channels: per ESO, ``(index into coeffs of its disturbance channel, gamma)``.
+    """
+    total: Any = 0.0
+    for channel, gamma in channels:
+        total = total + abs(coeffs[channel]) * gamma
+    return total
+
+
 def cbf_margin(
     grad: ArrayLike,
     bounds: ESOErrorBounds,
@@ -511,6 +553,8 @@ def cbf_margin(
         phi: the Lemma 3 rate bound (only used with a nonzero ``grad_lipschitz``).
 
     Vector norms over the r components are Euclidean (Cauchy-Schwarz on the component bounds).
+    The first term is :func:`eq_33_margin`'s, the steady-state one :func:`steady_state_margin`'s
+    (the functions the shields use).
     """
     g = np.asarray(grad, dtype=float).reshape(-1)
     if g.shape != (bounds.r,):
@@ -518,11 +562,12 @@ def cbf_margin(
     if not np.all(np.isfinite(g)):
         raise ValueError("grad must be finite")
     if mode == "steady_state":
-        return abs(float(g[-1])) * bounds.gamma
+        return float(steady_state_margin((float(g[-1]),), ((0, bounds.gamma),)))
     if mode != "rigorous":
         raise ValueError(f"unknown margin mode {mode!r}; valid: 'rigorous', 'steady_state'")
-    gnorm = float(np.linalg.norm(g))
-    total = gnorm * (np.linalg.norm(bounds.state_rate) + np.linalg.norm(bounds.injection))
+    gains = bounds.gains
+    norm_sum = float(np.linalg.norm(gains.H) + np.linalg.norm(gains.LCG))
+    total = float(eq_33_margin((g.tolist(),), (norm_sum,), (bounds.gamma,)))
     lip = check.nonnegative("grad_lipschitz", grad_lipschitz)
     if lip > 0.0:
         total += lip * float(np.linalg.norm(bounds.state)) * check.nonnegative("phi", phi)

@@ -22,6 +22,7 @@ from shields import (
     state_derivative_bound,
     state_error_gains,
 )
+from shields.bounds import eq_33_margin, steady_state_margin
 
 # --- closed forms and limits -------------------------------------------------------------------
 
@@ -326,6 +327,37 @@ def test_cbf_margin_modes_acc_speed_channel() -> None:
         cbf_margin([-tau], b, "optimistic")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="entries"):
         cbf_margin([1.0, 2.0], b)
+
+
+def test_eq_33_is_one_function_for_floats_and_batches() -> None:
+    """The shields' eq_33 margin: the closed form for r = 1 (norm sum 2 + 1), the sum over two
+    channels, cbf_margin's value, and the same numbers bit for bit on columns of a batch."""
+    tau = 1.8
+    acc = eso_error_bounds(1, 20.0, 0.01, 0.2 * 9.81 * 2 * np.pi / 10)
+    seg = eso_error_bounds(2, 20.0, 0.01, 2 * 2 * np.pi / 10)
+    sums = [float(np.linalg.norm(b.gains.H) + np.linalg.norm(b.gains.LCG)) for b in (acc, seg)]
+    assert sums[0] == pytest.approx(3.0, rel=1e-12)
+    gammas = [acc.gamma, seg.gamma]
+    grads = [[-tau], [0.3, -0.4]]
+    m = eq_33_margin(grads, sums, gammas)
+    assert m == pytest.approx(tau * 3.0 * acc.gamma + 0.5 * sums[1] * seg.gamma, rel=1e-12)
+    assert m == pytest.approx(cbf_margin([-tau], acc) + cbf_margin([0.3, -0.4], seg), rel=1e-12)
+    cols = [[np.array([-tau, 0.0])], [np.array([0.3, 3.0]), np.array([-0.4, 4.0])]]
+    batch = eq_33_margin(cols, sums, gammas)
+    assert batch[0] == m
+    assert batch[1] == pytest.approx(5.0 * sums[1] * seg.gamma, rel=1e-12)
+    # The steady-state remark: |bd| of each ESO's disturbance channel times its gamma.
+    bd = (-tau, 1.0)
+    steady = steady_state_margin(bd, [(0, acc.gamma), (1, 0.5)])
+    assert steady == tau * acc.gamma + 0.5
+    assert steady_state_margin(bd, [(0, acc.gamma)]) == cbf_margin([-tau], acc, "steady_state")
+    cols_bd = (np.array([-tau, 2.0]), np.array([1.0, -3.0]))
+    assert_allclose(
+        steady_state_margin(cols_bd, [(0, acc.gamma), (1, 0.5)]),
+        [steady, 2.0 * acc.gamma + 1.5],
+        rtol=0,
+        atol=0,
+    )
 
 
 # --- bad input ---------------------------------------------------------------------------------

@@ -20,9 +20,11 @@ from shields.acc_certified import intersect
 from shields.bounds import (
     best_bandwidth,
     discrete_error_bounds,
+    eq_33_margin,
     eso_error_schedule,
     eso_gains,
     state_error_gains,
+    steady_state_margin,
 )
 from shields.certificate import Check
 from shields.methods.base import BatchMethod, ShieldMethod, register
@@ -72,20 +74,13 @@ class BatchESOMethod(BatchMethod):
         single = self.single
         mode = single.shield.margin_mode
         if mode == "steady_state":
-            bd = (terms.bd0, terms.bd1)
-            total: Any = 0.0
-            for channel, gamma in single.steady_terms:  # channels, not sub-envs
-                total = total + np.abs(bd[channel]) * gamma
-            return total
+            return steady_state_margin((terms.bd0, terms.bd1), single.steady_terms)
         if mode == "certified":
             k = self.batch.n_steps
             rows = [tab[np.minimum(k, len(tab) - 1)].T for tab in self._tables]
             return self.adapter.certified_margin(x, rows, single.eso_channels_known)  # type: ignore[attr-defined]
         grads = self.adapter.rigorous_gradient(x, terms)  # type: ignore[arg-type]
-        total = 0.0
-        for k, g in enumerate(grads):
-            norm = np.sqrt(sum(np.multiply(v, v) for v in g))
-            total = total + norm * single.eso_hsum[k] * single.eso_gamma[k]
+        total = eq_33_margin(grads, single.eso_hsum, single.eso_gamma)
         return total + self.adapter.rigorous_extra(x, single.eso_state_error)  # type: ignore[arg-type]
 
     def absorb(
@@ -249,20 +244,14 @@ class ESOMethod(ShieldMethod):
         sh = self.shield
         mode = sh.margin_mode
         if mode == "steady_state":
-            bd = (terms.bd0, terms.bd1)
-            total = 0.0
-            for channel, gamma in self.steady_terms:
-                total += abs(bd[channel]) * gamma
-            return total
+            return steady_state_margin((terms.bd0, terms.bd1), self.steady_terms)  # type: ignore[no-any-return]
         ad = self.adapter
         if mode == "certified":
             k = sh.n_steps
             rows = [tab[k if k < len(tab) else -1] for tab in self.eso_tables]
             return ad.certified_margin(x, rows, self.eso_channels_known)  # type: ignore[attr-defined]
         grads = ad.rigorous_gradient(x, terms)  # type: ignore[attr-defined]
-        total = 0.0
-        for k, g in enumerate(grads):
-            total += math.sqrt(sum(v * v for v in g)) * self.eso_hsum[k] * self.eso_gamma[k]
+        total = eq_33_margin(grads, self.eso_hsum, self.eso_gamma)
         return total + ad.rigorous_extra(x, self.eso_state_error)  # type: ignore[attr-defined]
 
     def absorb(
