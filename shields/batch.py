@@ -232,7 +232,7 @@ class BatchShield:
         }
         if single.timing:  # one closed form serves the batch: each sub-env's share of it
             info["solve_time"] = np.full(self.num_envs, solve_time / self.num_envs)
-        method.absorb(ycols, u, x, d_hat)  # after the info copies: x and d_hat may view it
+        method.absorb(ycols, u, x, d_hat)  # after the info copies: x, d_hat may view its state
         return u.copy(), info
 
     def _filter_interval(
