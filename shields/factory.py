@@ -20,7 +20,8 @@ from esor_gym.envs.acc import ACCEnv
 from esor_gym.envs.segway import SegwayEnv
 from esor_gym.plants.acc import SPEED_LIMIT, ACCParams
 from shields.certificate import CERTIFY_MODES, Check, enforce
-from shields.core import METHODS, Shield, ShieldError
+from shields.core import Shield, ShieldError
+from shields.methods import method_class
 from shields.plants import ACCAdapter, SegwayAdapter
 
 __all__ = ["ACC_DEFAULTS", "SEGWAY_DEFAULTS", "SHIELD_DEFAULTS", "make_shield"]
@@ -78,7 +79,8 @@ def make_shield(
 
     Args:
         env: ``esor_gym/ACC-v0`` or ``esor_gym/Segway-v0`` (any wrappers around it).
-        method: one of ``esor``, ``nominal``, ``oracle``, ``dob``, ``ar``.
+        method: one of ``esor``, ``nominal``, ``oracle``, ``dob``, ``ar`` or a method added with
+            :func:`shields.methods.register`.
         certify: ``"raise"`` (default): an uncertifiable configuration raises
             :class:`~shields.certificate.UncertifiedError`; ``"warn"``: it warns and runs;
             ``"off"``: it runs silently. The certificate is ``shield.certificate`` either way.
@@ -89,8 +91,7 @@ def make_shield(
             that holds each decision for ``k`` env steps (:class:`shields.SafetyShield`
             decides every step and takes the env's).
     """
-    if method not in METHODS:
-        raise ShieldError(f"unknown shield method {method!r}; valid: {', '.join(METHODS)}")
+    method_class(method)  # an unknown name raises, listing the registered ones
     if certify not in CERTIFY_MODES:
         raise ShieldError(f"unknown certify mode {certify!r}; valid: {', '.join(CERTIFY_MODES)}")
     base = env.unwrapped
