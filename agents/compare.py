@@ -293,13 +293,22 @@ def _conclusion(
                 text += (
                     f" Arm {g['arm']} violates more than unshielded PPO once the shield is "
                     f"removed ({_cell(g, 'eval_off_cost', 0)} against "
-                    f"{_cell(base, 'eval_off_cost', 0)}): behind the shield, pushing towards the "
-                    "boundary costs nothing (the shield cuts it; intervention rate "
-                    f"{_cell(g, 'intervention_rate', 3)}), so it learns to lean on the shield "
-                    "instead of being safe by itself."
+                    f"{_cell(base, 'eval_off_cost', 0)}"
                 )
                 if g["penalty"] == 0:
-                    text += " The intervention penalty (`intervention_penalty`) is the remedy."
+                    text += (
+                        "): behind the shield, pushing towards the boundary costs nothing (the "
+                        "shield cuts it; intervention rate "
+                        f"{_cell(g, 'intervention_rate', 3)}), so it learns to lean on the "
+                        "shield instead of being safe by itself. The intervention penalty "
+                        "(`intervention_penalty`) is the remedy."
+                    )
+                else:
+                    text += (
+                        f"), although its corrections were penalised (weight {g['penalty']:g}; "
+                        f"intervention rate {_cell(g, 'intervention_rate', 3)}): the penalty "
+                        "did not make it safe by itself on every seed."
+                    )
         out += ["", text]
     return out
 

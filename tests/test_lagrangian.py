@@ -39,11 +39,19 @@ class Toy(gym.Env):
         return np.zeros(1, np.float32), a, True, False, {"cost": a * a}
 
 
+def quiet(model):
+    """A logger that writes nothing (SB3's default makes a folder in the temp directory)."""
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
+
 def toy_model(budget: float, seed: int = 0, **kwargs) -> PPOLagrangian:
-    return PPOLagrangian(
+    return quiet(PPOLagrangian(
         "MlpPolicy", Toy(), cost_budget=budget, lagrangian_lr=1.0, n_steps=256, batch_size=64,
         learning_rate=3e-3, seed=seed, device="cpu", cost_value_scale=1.0, **kwargs,
-    )  # fmt: skip
+    ))  # fmt: skip
 
 
 def test_toy_constrained_optimum_and_kkt_multiplier() -> None:
@@ -98,7 +106,7 @@ def test_save_load_keeps_multiplier_and_cost_critic(tmp_path: Path) -> None:
     x = np.zeros((1, 1), np.float32)
     before = model._cost_value(x)
     model.save(tmp_path / "m.zip")
-    loaded = PPOLagrangian.load(tmp_path / "m.zip", env=Toy(), device="cpu")
+    loaded = quiet(PPOLagrangian.load(tmp_path / "m.zip", env=Toy(), device="cpu"))
     assert loaded.lagrange_multiplier == model.lagrange_multiplier > 0
     assert loaded.cost_budget == 0.25
     np.testing.assert_allclose(loaded._cost_value(x), before)

@@ -151,3 +151,18 @@ def test_reward_scale_scales_what_is_learned_not_what_is_logged(tmp_path: Path) 
     for bad in (0.0, -1.0, float("inf"), True):
         with pytest.raises(ConfigError, match="reward_scale"):
             load_config(overrides={"env": "acc", "reward_scale": bad})
+
+
+def test_conclusion_explains_a_penalised_arm_differently() -> None:
+    """Both shielded arms violate more than unshielded PPO without the shield (the groups of
+    the main run's Segway): only the unpenalised one is said to lean on the shield."""
+    import json
+
+    from agents.compare import _conclusion
+
+    summary = json.loads((Path(__file__).parent / "data" / "segway_groups.json").read_text())
+    text = " ".join(_conclusion(summary, {}))
+    assert "Arm ppo-esor violates more than unshielded PPO" in text
+    assert "learns to lean on the shield" in text and text.count("lean on the shield") == 1
+    assert "Arm ppo-esor-ip1 violates more than unshielded PPO" in text
+    assert "although its corrections were penalised (weight 1;" in text

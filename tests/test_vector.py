@@ -189,6 +189,9 @@ def test_sb3_ppo_trains_on_the_vector_env() -> None:
         seed=0,
         device="cpu",
     )
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))  # no folder in the temp directory
     model.learn(256)
     assert model.num_timesteps >= 256
     assert len(model.ep_info_buffer) >= 4  # episodes finished and were counted by VecMonitor

@@ -12,7 +12,7 @@ quick:    # the README's main command: about 10 minutes on 2 cores
     - {algo: ppo_lagrangian, shield: none}
   seeds: [0, 1, 2]
   overrides:
-    eval_episodes: 5
+    eval_episodes: 10     # per test-time setting; with 5, one falling episode decided a goal
     checkpoint_freq: 20000
     tensorboard: true
   env_overrides:
