@@ -171,3 +171,37 @@ def test_training_run_records_costs_and_multiplier(tmp_path: Path, absorbing: bo
     expected = sum(0.01 * float(np.mean(c)) for c in by_rollout.values())
     assert result.model.lagrange_multiplier == pytest.approx(expected, rel=1e-12)
     assert "evaluation" in result.summary
+
+
+class SlowToy(gym.Env):
+    """50 steps of ``x <- 0.9 x + 0.1 a``, reward ``a``, cost 1 while ``x > 0.2``: the cost
+    comes steps after the action that causes it, so the multiplier has to act through the cost
+    critic's returns. Unconstrained, the optimum is ``a = 1`` (``x`` tends to 1, cost on almost
+    every step); with budget 0 it is to hold ``x`` at 0.2, pushing up below it and back above."""
+
+    observation_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.x = 0, 0.0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        self.x = 0.9 * self.x + 0.1 * float(np.clip(action[0], -1.0, 1.0))
+        obs = np.array([self.t / 50, self.x], np.float32)
+        return obs, float(action[0]), False, self.t >= 50, {"cost": float(self.x > 0.2)}
+
+
+def test_delayed_cost_is_learned_through_the_cost_critic() -> None:
+    model = quiet(PPOLagrangian(
+        "MlpPolicy", SlowToy(), cost_budget=0.0, lagrangian_lr=0.05, n_steps=500,
+        batch_size=100, learning_rate=3e-3, seed=0, device="cpu", cost_value_scale=10.0,
+        absorbing_failure=False,
+    ))  # fmt: skip
+    model.learn(6000)
+    below, _ = model.predict(np.array([0.5, 0.0], np.float32), deterministic=True)
+    above, _ = model.predict(np.array([0.5, 0.3], np.float32), deterministic=True)
+    assert float(below[0]) > 0.0 > float(above[0])  # up below the limit, down above it
+    assert 0.0 < model.lagrange_multiplier and model.last_episode_cost < 2.0  # of 50 steps
