@@ -3,6 +3,8 @@
 A method supplies what the shield's single filter pipeline needs and nothing else:
 
 * ``privileged``: whether it reads the true state (it then says so everywhere it appears);
+  ``reads_disturbance``: whether it also reads the true disturbance; ``batched``: whether
+  :class:`shields.model_shield.BatchModelShield` runs it on columns;
 * ``state_error``, ``disturbance_error``: bounds of ``|x - xhat|`` and ``|d - dhat|`` at every
   step ``k`` of an episode (rows; the last row holds from then on);
 * ``checks()`` and ``numbers()``: its own conditions and constants for the certificate;
@@ -58,6 +60,8 @@ class ModelMethod(ABC):
 
     name: ClassVar[str]
     privileged: ClassVar[bool] = False
+    reads_disturbance: ClassVar[bool] = False
+    batched: ClassVar[bool] = False
     state_error: FloatArray
     disturbance_error: FloatArray
 
@@ -103,6 +107,7 @@ class ESOMethod(ModelMethod):
     ``dhat = R^-1 (fhat - b(xhat))``."""
 
     name = "esor"
+    batched = True
 
     def __init__(self, shield: ModelShield, *, omega_c: Any = None, start_at_rest: bool = False):
         super().__init__(shield)
@@ -324,6 +329,7 @@ class OracleMethod(_Privileged):
     """The true state and the true disturbance (privileged): no estimation margin."""
 
     name = "oracle"
+    reads_disturbance = True
 
     def __init__(self, shield: ModelShield, **settings: Any) -> None:
         super().__init__(shield)

@@ -201,6 +201,7 @@ class ModelShield:
         self.dt = float(dt)
         self.method = method
         self.privileged = MODEL_METHODS[method].privileged
+        self.reads_disturbance = MODEL_METHODS[method].reads_disturbance
         self.timing = bool(timing)
         m, p = model.m, model.p
         self.n_outputs = len(model.chains)
@@ -664,15 +665,18 @@ class BatchModelShield:
     once (:func:`shields.qp.solve_small_qp_batch`, so ``m <= 2``; it gives the same solutions
     as the single shield's proxsuite QP, to the solver's tolerance).
 
-    Only the ``esor`` method is batched (outputs only). Each sub-env has its own step count, so
-    the error schedule restarts with each sub-env's episode.
+    Only methods with ``batched = True`` run here (``esor``: outputs only). Each sub-env has
+    its own step count, so the error schedule restarts with each sub-env's episode.
     """
 
     def __init__(self, shield: ModelShield, num_envs: int) -> None:
         if not isinstance(shield, ModelShield):
             raise ModelShieldError(f"need a ModelShield to batch, got {type(shield).__name__}")
-        if shield.method != "esor":
-            raise ModelShieldError(f"only method 'esor' is batched, got {shield.method!r}")
+        if not MODEL_METHODS[shield.method].batched:
+            batched = ", ".join(sorted(k for k, c in MODEL_METHODS.items() if c.batched))
+            raise ModelShieldError(
+                f"method {shield.method!r} is not batched; batched methods: {batched}"
+            )
         if shield.model.m > 2:
             raise ModelShieldError(
                 f"the batched QP is exact for m <= 2 inputs; this model has {shield.model.m}"

@@ -377,11 +377,13 @@ class ModelSafetyShield(gym.Wrapper):
         )
         if self.shield.privileged and true_state is None:
             raise ShieldError(
-                f"method {method!r} is privileged: pass true_state=lambda env, info: ... (and "
-                "true_disturbance= for the oracle)"
+                f"method {method!r} is privileged: pass true_state=lambda env, info: ..."
             )
-        if method == "oracle" and model.p and true_disturbance is None:
-            raise ShieldError("the oracle needs true_disturbance=lambda env, info: ...")
+        if self.shield.reads_disturbance and model.p and true_disturbance is None:
+            raise ShieldError(
+                f"method {method!r} reads the true disturbance: pass "
+                "true_disturbance=lambda env, info: ..."
+            )
         self._outputs = outputs if outputs is not None else (lambda obs: obs)
         if (action_to_input is None) != (input_to_action is None):
             raise ShieldError("give both action_to_input= and input_to_action=, or neither")

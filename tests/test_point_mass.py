@@ -153,6 +153,8 @@ def test_nominal_is_refused_with_wind_and_privileged_needs_the_state() -> None:
         )
     with pytest.raises(Exception, match="privileged"):
         SafetyShield.from_model(env, env.model, method="oracle")
+    with pytest.raises(Exception, match="'oracle' reads the true disturbance"):
+        SafetyShield.from_model(env, env.model, method="oracle", true_state=lambda e, i: i["state"])
 
 
 # -- running --------------------------------------------------------------------------------------
@@ -524,7 +526,7 @@ def test_batched_model_shield_makes_the_single_shields_decisions() -> None:
                 np.testing.assert_allclose(inf["state"], info["state"][i], atol=1e-6)
     assert ends >= 6 and interventions > 100
     single = singles[0].shield
-    with pytest.raises(ModelShieldError, match="only method 'esor'"):
+    with pytest.raises(ModelShieldError, match="'oracle' is not batched; batched methods: esor"):
         BatchModelShield(ModelShield(single.model, dt=0.01, method="oracle", start_at_rest=True), 2)
 
 
