@@ -41,6 +41,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.utils import explained_variance
 
 __all__ = ["PPOLagrangian"]
 
@@ -231,9 +232,8 @@ class PPOLagrangian(PPO):
             adv[step] = gae
         self._cost_adv = adv
         self._cost_returns = adv + values
-        var = float(np.var(self._cost_returns))
-        self._cost_explained = (
-            float("nan") if var == 0 else 1.0 - float(np.var(self._cost_returns - values)) / var
+        self._cost_explained = float(
+            explained_variance(values.reshape(-1), self._cost_returns.reshape(-1))
         )
 
     # -- updates ---------------------------------------------------------------------------------
