@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -78,8 +79,10 @@ class Bound:
 
     magnitude: float
     rate: float
-    low: float | None = None
-    high: float | None = None
+    # ``None`` (the default) at construction stands for -+magnitude; after ``__post_init__``
+    # both are floats, which is what every reader sees.
+    low: float = cast(float, None)
+    high: float = cast(float, None)
     rate2: float = math.inf
 
     def __post_init__(self) -> None:

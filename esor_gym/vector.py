@@ -313,7 +313,7 @@ class _PlantVectorEnv(VectorEnv):
             if seeds[i] is not None or self._rngs[i] is None:
                 self._rngs[i], _ = seeding.np_random(seeds[i])
             rng = self._rngs[i]
-            self._sample(i, rng)  # type: ignore[arg-type]
+            self._sample(i, rng)
             # The start after the signals, in the single environment's draw order.
             self._x[i] = self.prototype.draw_start(rng) if x0 is None else x0[i]  # type: ignore[attr-defined]
         self._k[idx] = 0

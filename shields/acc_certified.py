@@ -144,10 +144,10 @@ class ACCStoppingConstraint:
         self.m = p.m
         self.u_max = p.u_max
         self.f_low, self.f_high, self.f_rate = d0.low, d0.high, d0.rate
-        self.vl_low, self.vl_high = max(0.0, lead.low), lead.high  # type: ignore[type-var]
+        self.vl_low, self.vl_high = max(0.0, lead.low), lead.high
         self.b_l = lead.rate
         self.lead_rate2 = lead.rate2
-        self.b_f = guaranteed_braking(p, self.f_high, self.v_max)  # type: ignore[arg-type]
+        self.b_f = guaranteed_braking(p, self.f_high, self.v_max)
         b_f = max(self.b_f, 1e-9)  # the certificate refuses b_f <= 0; keep the algebra finite
         self.form = form if form is not None else stopping_form(b_f, self.b_l)
         if self.form not in ("rss", "relative"):
@@ -169,7 +169,7 @@ class ACCStoppingConstraint:
             abs(model.drag(min(max(self._v_star, -vm), vm))),
         )
         slope = max(abs(p.f1 + 2.0 * p.f2 * vm), abs(p.f1 - 2.0 * p.f2 * vm))
-        f_abs = max(abs(self.f_low), abs(self.f_high))  # type: ignore[arg-type]
+        f_abs = max(abs(self.f_low), abs(self.f_high))
         #: |dv/dt| and |d^2 v/dt^2| (u held) over the box [m/s^2, m/s^3].
         self.A1 = (self.u_max + drag_abs) / self.m + f_abs
         self.vdd = slope * self.A1 / self.m + self.f_rate

@@ -40,7 +40,6 @@ from numpy.typing import NDArray
 from shields.core import Shield, ShieldError, privileged_inputs
 from shields.factory import make_shield
 from shields.methods import SHIELD_METHODS, BatchMethod
-from shields.plants import ACCAdapter
 
 __all__ = [
     "BATCH_METHODS",
@@ -80,7 +79,7 @@ class BatchShield:
                 f"method {shield.method!r} is not batched; valid: {', '.join(batched)}"
             )
         ad = shield.adapter
-        if isinstance(ad, ACCAdapter) and ad.kind == "braking":
+        if ad.unknown_rate_term:
             raise ShieldError(
                 "the batch shield supports the ACC's certified and headway barriers only"
             )
@@ -92,7 +91,6 @@ class BatchShield:
         self.privileged = shield.privileged
         self.num_envs = N = num_envs
         self.u_max = shield.u_max
-        self._is_acc = isinstance(ad, ACCAdapter)
         self._half_dt = shield._half_dt
         self._omega_err = shield._omega_err
         self._interval = shield._interval
@@ -183,7 +181,7 @@ class BatchShield:
             return self._filter_interval(ycols, r, nonfinite, state, disturbance)
         method = self._method
         x, d_hat, v_l = method.estimate(ycols, state, disturbance)
-        terms = ad.terms(x, v_l)  # type: ignore[arg-type]
+        terms = ad.terms(x, v_l)
         margin = method.margin(x, terms)
         effect = method.effect(terms, d_hat)
         if single.sampled_data:
@@ -192,13 +190,13 @@ class BatchShield:
         b[...] = margin - (terms.c_psi + terms.kappa + effect)
         clf_row = None
         if single.clf:
-            cu, c0, cd0 = ad.clf.row(x[0])  # type: ignore[attr-defined]
+            cu, c0, cd0 = ad.clf.row(x[0])
             clf_row = (cu, -(c0 + cd0 * d_hat[0]))
         r_policy = r.copy()
         override = self._override
         if ad.has_backup_law:
             np.copyto(override, ad.viability_override(x, override))
-            r = np.where(override, ad.backup_law(x), r)  # type: ignore[attr-defined]
+            r = np.where(override, ad.backup_law(x), r)
             self.n_overrides += override
         t0 = time.perf_counter()
         a = self._a
@@ -252,7 +250,7 @@ class BatchShield:
         hi_c = np.minimum(hi, umax)
         infeasible = lo_c > hi_c
         if single.clf:
-            cu, c0, cd0 = ad.clf.row(x[0])  # type: ignore[attr-defined]
+            cu, c0, cd0 = ad.clf.row(x[0])
             e = -(c0 + cd0 * d_hat[0])
             u_des = single._clf_argmin(r, (cu, e))
         else:
@@ -362,7 +360,7 @@ def prototype_of(env: gym.Env | VectorEnv) -> gym.Env:
         return env
     proto = getattr(env.unwrapped, "prototype", None)
     if proto is not None:
-        return proto  # type: ignore[no-any-return]
+        return proto
     if isinstance(env.unwrapped, gym.vector.SyncVectorEnv):
         subs = env.unwrapped.envs
         for e in subs:
@@ -373,7 +371,7 @@ def prototype_of(env: gym.Env | VectorEnv) -> gym.Env:
                 "the SyncVectorEnv's sub-envs are configured differently (plant, dt, declared "
                 "bounds, noise or parameters); one batch shield serves identical plants only"
             )
-        return subs[0]  # type: ignore[no-any-return]
+        return subs[0]
     raise ShieldError(
         f"the batch shield supports esor_gym's native vector envs (gym.make_vec(..., "
         f"vectorization_mode='vector_entry_point')) and gymnasium's SyncVectorEnv; got "

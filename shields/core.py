@@ -58,7 +58,7 @@ from shields import _validation as check
 from shields.certificate import Certificate, Check, UncertifiedWarning
 from shields.methods import SHIELD_METHODS, ShieldError, ShieldMethod, method_class
 from shields.observers.eso import DiscreteESO
-from shields.plants import ACCAdapter, PlantAdapter
+from shields.plants import PlantAdapter
 from shields.qp import DenseQP, solve_with_qpsolvers
 
 __all__ = [
@@ -170,27 +170,27 @@ class Shield:
         timing: bool = False,
     ) -> None:
         method_cls = method_class(method)
-        interval = isinstance(adapter, ACCAdapter) and adapter.certified_barrier
-        paper_barrier = isinstance(adapter, ACCAdapter) and not interval
+        interval = adapter.interval_constraint
+        modes = adapter.margin_modes
         if margin is None:
-            margin = "steady_state" if paper_barrier else "certified"
+            margin = modes[0]
         if margin not in MARGIN_MODES:
             raise ShieldError(f"unknown margin mode {margin!r}; valid: {', '.join(MARGIN_MODES)}")
-        if interval and margin != "certified":
+        if margin not in modes and interval:
             raise ShieldError(
                 f"margin {margin!r} belongs to the paper's barriers; the certified ACC barrier "
                 "bounds its estimates by intervals (margin='certified'); use barrier='headway' "
                 "for the paper's margins"
             )
-        if paper_barrier and margin == "certified":
+        if margin not in modes:
             raise ShieldError(
-                "margin 'certified' needs barrier='certified' on the ACC; the headway and "
-                "braking barriers take margin='steady_state' or 'rigorous'"
+                f"margin {margin!r} needs barrier='certified' on the ACC; the {adapter.kind} "
+                f"barrier takes margin {' or '.join(repr(m) for m in modes)}"
             )
         method_cls.validate(adapter, interval=interval)
         if qp_backend not in QP_BACKENDS:
             raise ShieldError(f"unknown qp_backend {qp_backend!r}; valid: {', '.join(QP_BACKENDS)}")
-        if clf and not isinstance(adapter, ACCAdapter):
+        if clf and adapter.clf is None:
             raise ShieldError("clf=True is available for the ACC only (speed-tracking CLF)")
         self.adapter = adapter
         self.method = method
@@ -223,9 +223,7 @@ class Shield:
         # The estimate's error widens the sampled-data look-up (the Segway's pitch rate).
         self._omega_err = self._method.rate_error
         # The braking barrier's dh/dt holds the lead acceleration, which no method knows.
-        self._lead_accel_term = (
-            isinstance(adapter, ACCAdapter) and adapter.barrier.kind == "braking"
-        )
+        self._lead_accel_term = adapter.unknown_rate_term
         self.reset_counters()
         self.start_certified = True
         self.n_uncertified_starts = 0
@@ -277,14 +275,8 @@ class Shield:
     def _build_interval_constraint(self) -> None:
         """The certified ACC constraint, once the method's bounds are known."""
         ad = self.adapter
-        assert isinstance(ad, ACCAdapter)
-        ad.build_constraint(self._method.lead_speed_width())
-        assert ad.constraint is not None
-        self.alpha = ad.constraint.alpha
-        cons = ad.constraint
-        self._cons = cons
-        self._f_range = (cons.f_low, cons.f_high)
-        self._vl_range = (cons.vl_low, cons.vl_high)
+        ad.build_constraint(self._method.channel_widths())
+        self.alpha = ad.constraint_alpha()
 
     def _certify(self) -> Certificate:
         """The shield's :class:`~shields.certificate.Certificate` (plant and method checks)."""
@@ -307,7 +299,7 @@ class Shield:
         checks.extend(self._method.checks())
         numbers = {**numbers, **self._method.numbers()}
         plant = type(ad).__name__.replace("Adapter", "")
-        barrier = getattr(ad, "kind", "hocbf")
+        barrier = ad.kind
         return Certificate.from_checks(
             checks,
             numbers=numbers,
@@ -429,14 +421,13 @@ class Shield:
         margin = method.margin(x, terms)
         effect = method.effect(terms, d_hat)
         if self._lead_accel_term:
-            margin += ad.barrier.lead_coefficient(x[0], v_l) * ad.lead_accel_bound  # type: ignore[attr-defined]
+            margin += ad.unknown_rate_margin(x, v_l)
         if self.sampled_data:
             margin += ad.sd_bound_at(x, self._omega_err) * self._half_dt
         total_margin = margin
         b = total_margin - (terms.c_psi + terms.kappa + effect)
         clf_row = None
         if self.clf:
-            assert isinstance(ad, ACCAdapter)
             cu, c0, cd0 = ad.clf.row(x[0])
             clf_row = (cu, -(c0 + cd0 * d_hat[0]))
         r_policy = r
@@ -520,7 +511,6 @@ class Shield:
         lo, hi, h_lo, margin, x, d_hat = self._method.interval_bounds(yv, state, disturbance)
         clf_row = None
         if self.clf:
-            assert isinstance(ad, ACCAdapter)
             cu, c0, cd0 = ad.clf.row(x[0])
             clf_row = (cu, -(c0 + cd0 * d_hat[0]))
         t0 = time.perf_counter()

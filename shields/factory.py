@@ -135,7 +135,7 @@ def make_shield(
         adapter = SegwayAdapter(
             base.model, bounds, dt, noise=noise, norm_bound=base.disturbance_norm_bound, **cfg
         )
-    shield = Shield(adapter, method, rate_scale=rate_scale, **shield_cfg)  # type: ignore[arg-type]
+    shield = Shield(adapter, method, rate_scale=rate_scale, **shield_cfg)
     if mismatch:
         shield.add_checks(mismatch)
     enforce(shield.certificate, certify)

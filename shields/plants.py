@@ -34,7 +34,7 @@ from esor_gym.disturbances import Bound
 from esor_gym.plants.acc import SPEED_LIMIT, ACCModel, guaranteed_braking
 from esor_gym.plants.segway import PHI_SAFE_SQ, SegwayModel
 from shields import _validation as check
-from shields.acc_certified import ACCStoppingConstraint
+from shields.acc_certified import ACCStoppingConstraint, intersect
 from shields.barriers import ACCBarrier, ACCSpeedCLF, SegwayHOCBF, Terms
 from shields.certificate import Check
 from shields.intervals import Interval
@@ -114,7 +114,36 @@ class ESOChannel:
 
 @dataclass
 class PlantAdapter:
-    """Common interface; see :class:`ACCAdapter` and :class:`SegwayAdapter`."""
+    """What :class:`shields.core.Shield` and its methods know of a plant (the contract).
+
+    See :class:`ACCAdapter` and :class:`SegwayAdapter`. The attributes are set at construction;
+    the per-step methods take floats, or arrays for a batch (one entry per sub-env).
+
+    Attributes:
+        n_state, n_outputs: state and output dimensions; ``u_max`` the input bound; ``dt`` the
+            control period.
+        channel_names, bounds: the disturbance channels and their declared bounds.
+        channel_states: the state equation each channel enters, i.e. its index in the env's
+            ``info["disturbance"]`` (the privileged methods read the true values there).
+        measured_channels: whether a channel is itself measured (the ACC's lead speed as a
+            third output); ``channel_outputs`` then gives its output index.
+        exogenous_channel: the channel that enters the row as its exogenous argument (the
+            ACC's lead speed), if any.
+        noise: bound of each output's measurement noise.
+        eso_channels: the ESOs of the ``esor`` method.
+        sd_bound, dob_rate, dob_hold_error, rate_bound: the margins' constants (module
+            docstring); ``rate_bound`` is Lemma 3's ``phi`` of the chain that carries the barrier.
+        has_backup_law: whether :meth:`viability_override` and :meth:`backup_law` act.
+        interval_constraint: the constraint is an input interval over interval estimates
+            (the certified ACC barrier), from :meth:`estimated_rows` and :meth:`exact_rows`,
+            instead of one row ``a u >= b`` from :meth:`terms`.
+        unknown_rate_term: the barrier's derivative holds a term no method estimates (the
+            braking barrier's lead acceleration), bounded by :meth:`unknown_rate_margin`.
+        margin_modes: the margin modes the barrier takes, the default first.
+        clf: the speed CLF of the optional CLF row, or ``None`` where the plant has none.
+        model: the nominal plant model (``dynamics(x, u)``; aR-QP's predictor).
+        kind: the barrier's name in the certificate.
+    """
 
     n_state: int
     u_max: float
@@ -126,8 +155,119 @@ class PlantAdapter:
     sd_bound: float = 0.0
     dob_rate: float = 0.0
     dob_hold_error: float = 0.0
-    rate_bound: float = 0.0  # Lemma 3 phi of the chain that carries the barrier
+    rate_bound: float = 0.0
     has_backup_law: bool = False
+    channel_states: tuple[int, int] = (0, 1)
+    channel_outputs: tuple[int | None, int | None] = (None, None)
+    exogenous_channel: int | None = None
+    n_outputs: int = 0
+    noise: tuple[float, ...] = ()
+    interval_constraint: bool = False
+    unknown_rate_term: bool = False
+    margin_modes: tuple[str, ...] = ("certified", "rigorous", "steady_state")
+    clf: Any = None
+    kind: str = "hocbf"
+    model: Any = None
+
+    # -- the barrier row -------------------------------------------------------------------------
+    def terms(self, x: tuple[Any, ...], v_l: Any = 0.0) -> Terms:
+        """The barrier row's pieces at the state ``x`` (``v_l``: the exogenous argument,
+        the ACC's lead speed)."""
+        raise NotImplementedError(f"{type(self).__name__} defines no barrier row")
+
+    def exogenous(self, y: Any, disturbance: Any) -> Any:
+        """The row's exogenous argument a privileged method may use (the ACC's lead speed:
+        measured, else the true one if given); 0 where the barrier has none. Floats, or
+        columns for a batch."""
+        return 0.0
+
+    def backup(self, a: float, b: float, r: float) -> float:
+        """The input when the row ``a u >= b`` cannot be met within the box."""
+        raise NotImplementedError(f"{type(self).__name__} defines no backup input")
+
+    def viability_override(self, x: tuple[Any, ...], engaged: Any) -> Any:
+        """Whether :meth:`backup_law` replaces the reference (only if ``has_backup_law``)."""
+        return False
+
+    def backup_law(self, x: tuple[Any, ...]) -> Any:
+        """The stabilising reference used while :meth:`viability_override` holds."""
+        raise NotImplementedError(f"{type(self).__name__} has no backup law")
+
+    def unknown_rate_margin(self, x: tuple[float, ...], v_l: float) -> float:
+        """Bound of the row's term that no method estimates (see ``unknown_rate_term``)."""
+        return 0.0
+
+    def certificate_checks(
+        self, shield: Any = None
+    ) -> tuple[list[Check], dict[str, float], tuple[str, ...]]:
+        """The plant's certificate conditions, constants and assumptions."""
+        return [], {}, ()
+
+    # -- the ESOR method -------------------------------------------------------------------------
+    def esor_estimate(self, y: Any, states: Any) -> tuple[tuple[Any, ...], list[Any], Any]:
+        """``(x, d_hat, v_l)`` from the outputs and the ESO states ``states[c][j]``."""
+        raise NotImplementedError(f"{type(self).__name__} has no ESO channels")
+
+    def known_parts(self, y: Any, xhat: Any, fhat: list[Any], u: Any) -> list[Any]:
+        """The known part ``b + a u`` of each ESO channel over the coming period."""
+        raise NotImplementedError(f"{type(self).__name__} has no ESO channels")
+
+    def rigorous_gradient(self, x: tuple[Any, ...], terms: Terms) -> list[list[Any]]:
+        """Gradient of the barrier's last constraint function with respect to each ESO
+        channel's chain (eq_33's first term)."""
+        raise NotImplementedError(f"{type(self).__name__} has no rigorous margin")
+
+    def rigorous_extra(self, x: tuple[Any, ...], state_err: list[list[float]]) -> Any:
+        """eq_33's terms beyond the first (the gradient mismatch): none by default."""
+        return 0.0
+
+    def certified_margin(self, x: tuple[Any, ...], rows: list[Any], known: list[float]) -> Any:
+        """Bound on the row's error from this step's ESO error bounds (SPEC section 7)."""
+        raise NotImplementedError(f"{type(self).__name__} has no certified row margin")
+
+    def couple_known(self, errors: list[float]) -> bool:
+        """Widen the ESO channels' known-part errors where a known part reads another
+        channel's estimate; ``errors[c]`` bounds ESO ``c``'s disturbance estimate at every
+        step. Returns whether a channel changed (its error schedule is then rebuilt)."""
+        return False
+
+    def effective_noise(self) -> tuple[float, ...]:
+        """The noise bounds of the outputs as the shield sees them (with any rounding)."""
+        return self.noise
+
+    # -- an input-interval constraint (``interval_constraint``) ----------------------------------
+    def build_constraint(self, widths: list[float]) -> None:
+        """Build the interval constraint once the methods' bounds are known; ``widths[c]``
+        is the steady width of channel ``c``'s interval (0 where it is exact)."""
+
+    def constraint_alpha(self) -> float:
+        """The interval constraint's class-K rate [1/s]."""
+        raise NotImplementedError(f"{type(self).__name__} has no interval constraint")
+
+    def channel_ranges(self) -> list[tuple[float, float]]:
+        """The declared range of each disturbance channel."""
+        return [(b.low, b.high) for b in (self.bounds[n] for n in self.channel_names)]
+
+    def estimated_rows(
+        self, y: Any, centres: list[Any], errors: list[Any]
+    ) -> tuple[Any, Any, Any, Any, tuple[Any, ...], list[Any]]:
+        """``(lo, hi, h_lo, sd_margin, x, d_hat)`` of the interval constraint from the
+        outputs (with their noise bounds) and, per unmeasured channel, an estimate ``centres[c]``
+        with its error bound ``errors[c]`` (``None`` for a measured channel)."""
+        raise NotImplementedError(f"{type(self).__name__} has no interval constraint")
+
+    def exact_rows(
+        self, x: Any, d_lo: list[Any], d_hi: list[Any]
+    ) -> tuple[Any, Any, Any, Any, tuple[Any, ...]]:
+        """``(lo, hi, h_lo, sd_margin, x)`` at the true state ``x`` (a vector, or an (N, n)
+        batch) with the channels in ``[d_lo, d_hi]``."""
+        raise NotImplementedError(f"{type(self).__name__} has no interval constraint")
+
+    # -- the paper's baselines -------------------------------------------------------------------
+    def ar_constants(self) -> tuple[float, float]:
+        """aR-QP's Lipschitz constant of the known dynamics ``f + g u`` over the box and its
+        ``phi = max ||x'||``."""
+        raise NotImplementedError(f"{type(self).__name__} gives no aR-QP constants")
 
     def sd_bound_at(self, x: tuple[float, ...], omega_err: float = 0.0) -> float:
         """Sampled-data bound over the coming period (constant unless a plant refines it)."""
@@ -196,8 +336,16 @@ class ACCAdapter(PlantAdapter):
         self.model = model
         self.kind = barrier
         self.certified_barrier = barrier == "certified"
+        self.interval_constraint = self.certified_barrier
+        self.unknown_rate_term = barrier == "braking"
+        self.margin_modes = (
+            ("certified",) if self.certified_barrier else ("steady_state", "rigorous")
+        )
         self.lead_speed_measured = bool(lead_speed_measured)
         self.n_outputs = 3 if self.lead_speed_measured else 2
+        self.channel_states = (0, 1)
+        self.channel_outputs = (None, 2 if self.lead_speed_measured else None)
+        self.exogenous_channel = 1
         nu = (0.0,) * self.n_outputs if noise is None else tuple(float(v) for v in noise)
         if len(nu) != self.n_outputs or any(not math.isfinite(v) or v < 0.0 for v in nu):
             raise ValueError(f"noise must be {self.n_outputs} finite bounds >= 0, got {noise!r}")
@@ -211,8 +359,8 @@ class ACCAdapter(PlantAdapter):
             b0 = Bound(
                 b0.magnitude + internal.magnitude,
                 b0.rate + internal.rate,
-                b0.low - internal.magnitude,  # type: ignore[operator]
-                b0.high + internal.magnitude,  # type: ignore[operator]
+                b0.low - internal.magnitude,
+                b0.high + internal.magnitude,
             )
         self.speed_bound = b0
         self.lead_bound = bl
@@ -267,7 +415,7 @@ class ACCAdapter(PlantAdapter):
             noise=nu_v,
             known=0.5 * b0.rate * dt_ + lip_drag * (nu_v + 0.5 * A1 * dt_),
             low=b0.low,
-            high=b0.high,  # type: ignore[arg-type]
+            high=b0.high,
         )
         chans = [speed]
         if not self.lead_speed_measured:
@@ -286,12 +434,14 @@ class ACCAdapter(PlantAdapter):
                     # over half a period (filled in by the shield), the curvature term
                     known=0.5 * bl.rate * dt_ + nu_v + dt_ * dt_ * vdd / 6.0,
                     low=max(0.0, bl.low),
-                    high=bl.high,  # type: ignore[arg-type]
+                    high=bl.high,
                 )
             )
         self.eso_channels = tuple(chans)
         self._gap_known = chans[1].known if len(chans) > 1 else 0.0
         self.constraint: ACCStoppingConstraint | None = None
+        # The declared ranges of d0 (with the drag mismatch) and of v_l (non-negative).
+        self._ranges = [(b0.low, b0.high), (max(0.0, bl.low), bl.high)]
 
     def effective_noise(self) -> tuple[float, ...]:
         """The noise bounds with the float32 rounding of the observations (speed at
@@ -299,27 +449,31 @@ class ACCAdapter(PlantAdapter):
         scale = (self.v_max, GAP_SCALE, self.lead_bound.magnitude)
         return tuple(n + FLOAT32_ROUNDING * s for n, s in zip(self.noise, scale, strict=False))
 
-    def set_speed_error(self, speed_error: float) -> None:
+    def couple_known(self, errors: list[float]) -> bool:
         """Add the speed channel's estimate error bound to the gap ESO's known-part error.
 
         The gap ESO's known part is the mean speed over the period, ``y_v + dt/2 a_hat``; the
-        acceleration estimate's error ``speed_error`` [m/s^2] costs ``dt/2`` of it.
+        acceleration estimate's error ``errors[0]`` [m/s^2] costs ``dt/2`` of it.
         Idempotent: the channel keeps its own bound and gets this term once.
         """
-        if len(self.eso_channels) > 1:
-            ch = self.eso_channels[1]
-            self.eso_channels = (
-                self.eso_channels[0],
-                dataclasses.replace(ch, known=self._gap_known + 0.5 * self.dt * speed_error),
-            )
+        if len(self.eso_channels) < 2:
+            return False
+        ch = self.eso_channels[1]
+        self.eso_channels = (
+            self.eso_channels[0],
+            dataclasses.replace(ch, known=self._gap_known + 0.5 * self.dt * errors[0]),
+        )
+        return True
 
-    def build_constraint(self, vl_width: float) -> None:
+    def build_constraint(self, widths: list[float]) -> None:
         """Build the certified constraint once the ESO bounds are known (certified barrier).
 
-        ``vl_width``: steady width of the lead-speed interval [m/s].
+        ``widths[1]``: steady width of the lead-speed interval [m/s]; a measured lead speed
+        has its noise band (twice its bound) for the methods that read it.
         """
         if not self.certified_barrier:
             return
+        vl_width = widths[1]
         alpha = self.alpha_setting
         nu = self.effective_noise()
         if alpha is None:
@@ -337,7 +491,7 @@ class ACCAdapter(PlantAdapter):
             alpha = min(CERTIFIED_ALPHA, 0.9 * a_max)
             if alpha <= 0.0:
                 alpha = CERTIFIED_ALPHA  # nothing certifies; the certificate says why
-        self.constraint = ACCStoppingConstraint(
+        self.constraint = cons = ACCStoppingConstraint(
             self.model,
             self.speed_bound,
             self.lead_bound,
@@ -347,6 +501,72 @@ class ACCAdapter(PlantAdapter):
             v_max=self.v_max,
         )
         self.vl_width = vl_width
+        self._bounds = cons.bounds
+
+    def constraint_alpha(self) -> float:
+        assert self.constraint is not None
+        return self.constraint.alpha
+
+    def channel_ranges(self) -> list[tuple[float, float]]:
+        """The declared ranges of ``d0`` (with the drag mismatch) and ``v_l`` (non-negative)."""
+        return self._ranges
+
+    def estimated_rows(
+        self, y: Any, centres: list[Any], errors: list[Any]
+    ) -> tuple[Any, Any, Any, Any, tuple[Any, ...], list[Any]]:
+        """The certified rows over the speed and gap measured with their noise bounds, ``d0``
+        estimated within ``errors[0]`` and the lead speed measured (``y[2]``, its noise bound)
+        or estimated (``centres[1]``, ``errors[1]``), all intersected with the declared
+        ranges. Floats, or columns for a batch."""
+        (f_low, f_high), (vl_low, vl_high) = self._ranges
+        nu = self.noise
+        fh = centres[0]
+        f_lo, f_hi = intersect(fh, errors[0], f_low, f_high)
+        if self.lead_speed_measured:
+            vc = y[2]
+            verr = nu[2] + FLOAT32_ROUNDING * abs(vc)
+        else:
+            vc, verr = centres[1], errors[1]
+        vl_lo, vl_hi = intersect(vc, verr, vl_low, vl_high)
+        v, gap = y[0], y[1]
+        # The observation is float32: its rounding is part of the measurement error.
+        ev = nu[0] + FLOAT32_ROUNDING * abs(v)
+        D_lo = gap - nu[1] - FLOAT32_ROUNDING * abs(gap)
+        rb = self._bounds(v - ev, v + ev, D_lo, f_lo, f_hi, vl_lo, vl_hi)
+        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [fh, vc]
+
+    def exact_rows(
+        self, x: Any, d_lo: list[Any], d_hi: list[Any]
+    ) -> tuple[Any, Any, Any, Any, tuple[Any, ...]]:
+        """The certified rows at the true speed and gap."""
+        if x.ndim == 2:
+            v, gap = x[:, 0], x[:, 1]
+        else:
+            v, gap = float(x[0]), float(x[1])
+        rb = self._bounds(v, v, gap, d_lo[0], d_hi[0], d_lo[1], d_hi[1])
+        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap)
+
+    def exogenous(self, y: Any, disturbance: Any) -> Any:
+        """The lead speed: measured, else the true one if given, else 0 (floats, or columns
+        of a batch's outputs and its (N, 4) disturbances)."""
+        if self.lead_speed_measured:
+            return y[2]
+        if disturbance is not None:
+            d = np.asarray(disturbance, dtype=float)
+            return float(d[1]) if d.ndim == 1 else d[:, 1]
+        return 0.0
+
+    def unknown_rate_margin(self, x: tuple[float, ...], v_l: float) -> float:
+        """The braking barrier's lead-acceleration term: its coefficient times the bound."""
+        return self.barrier.lead_coefficient(x[0], v_l) * self.lead_accel_bound
+
+    def ar_constants(self) -> tuple[float, float]:
+        """``F = (-F_r(v)/m + u/m, -v [+ v_l])``: Lipschitz in x about 1 (the -v of the gap
+        row); ``phi`` from the speed's rate bound and the gap's ``v_max + max v_l``."""
+        p = self.model.params
+        l_known = 1.0 + (p.f1 + 2 * p.f2 * self.v_max) / (p.m)
+        phi = math.hypot(self.rate_bound, self.v_max + self.bounds["v_l"].magnitude)
+        return l_known, phi
 
     def certificate_checks(
         self, shield: Any = None
@@ -356,7 +576,7 @@ class ACCAdapter(PlantAdapter):
             b_f = guaranteed_braking(
                 self.model.params,
                 self.speed_bound.high,
-                self.v_max,  # type: ignore[arg-type]
+                self.v_max,
             )
             tau = self.model.params.tau_d
             return (
@@ -392,7 +612,7 @@ class ACCAdapter(PlantAdapter):
         )
         return checks, numbers, assumptions
 
-    def terms(self, x: tuple[float, ...], v_l: float) -> Terms:
+    def terms(self, x: tuple[Any, ...], v_l: Any = 0.0) -> Terms:
         return self.barrier.terms(x[0], x[1], v_l)
 
     def backup(self, a: float, b: float, r: float) -> float:
@@ -494,6 +714,7 @@ class SegwayAdapter(PlantAdapter):
             bounds=dict(bounds),
         )
         self.model = model
+        self.channel_states = (2, 3)  # d1, d2 act on v' and omega'
         self.barrier = SegwayHOCBF(model, alpha1=alpha1, alpha2=alpha2)
         self.omega_max = check.positive("omega_max", omega_max)
         self.v_max = check.positive("v_max", v_max)
@@ -529,7 +750,7 @@ class SegwayAdapter(PlantAdapter):
                 noise=nu[k],
                 known=0.5 * b.rate * self.dt,
                 low=b.low,
-                high=b.high,  # type: ignore[arg-type]
+                high=b.high,
             )
             for k, (name, b) in enumerate((("p", b1), ("phi", b2)))
         )
@@ -749,8 +970,35 @@ class SegwayAdapter(PlantAdapter):
         iw, ip = self._cell(x, 0.0)
         return self._ae_table[iw][ip] * self.dt / 2.0
 
-    def terms(self, x: tuple[float, ...], v_l: float = 0.0) -> Terms:
+    def terms(self, x: tuple[Any, ...], v_l: Any = 0.0) -> Terms:
         return self.barrier.terms(x[1], x[2], x[3])
+
+    def ar_constants(self) -> tuple[float, float]:
+        """Numerical Lipschitz constant of ``f + g u`` over the box and ``phi = max ||x'||``
+        (sampled maxima times 1.2)."""
+        rng = np.random.default_rng(1)
+        N = 20000
+        x = np.column_stack(
+            [
+                np.zeros(N),
+                rng.uniform(-self.phi_max, self.phi_max, N),
+                rng.uniform(-self.v_max, self.v_max, N),
+                rng.uniform(-self.omega_max, self.omega_max, N),
+            ]
+        )
+        u = rng.uniform(-self.u_max, self.u_max, N)
+        model = self.model
+        eps = 1e-6
+        J = np.empty((N, 4, 4))
+        for j in range(4):
+            dx = np.zeros(4)
+            dx[j] = eps
+            J[:, :, j] = (model.dynamics(x + dx, u) - model.dynamics(x - dx, u)) / (2 * eps)
+        lip = float(np.max(np.linalg.norm(J, ord=2, axis=(1, 2))))
+        b = self.bounds
+        dmax = np.array([0, 0, b["d1"].magnitude, b["d2"].magnitude])
+        phi = float(np.max(np.linalg.norm(model.dynamics(x, u) + dmax, axis=1)))
+        return 1.2 * lip, 1.2 * phi
 
     def balance_demand(self) -> tuple[float, float]:
         """``(demand, capacity)`` [N m] of the quasi-static balance (a necessary condition).
@@ -975,9 +1223,7 @@ class SegwayAdapter(PlantAdapter):
         phi, w = x[1], x[3]
         return [[0.0, 0.0], [-2.0 * w - 2.0 * self.barrier.alpha1 * phi, -2.0 * phi]]
 
-    def certified_margin(
-        self, x: tuple[float, ...], rows: list[list[float]], known: list[float]
-    ) -> float:
+    def certified_margin(self, x: tuple[Any, ...], rows: list[Any], known: list[float]) -> Any:
         """Bound on ``c(x) - c(xhat)`` of the HOCBF row from this step's ESO error bounds.
 
         ``c = d psi1/dt + alpha2 psi1`` with ``psi1 = -2 phi omega + alpha1 h``:

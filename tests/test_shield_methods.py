@@ -108,3 +108,64 @@ def test_unknown_method_names_list_the_registry(worst_case_d0) -> None:
         register(object)  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="needs a class attribute name"):
         register(type("Unnamed", (ShieldMethod,), {}))
+
+
+@pytest.mark.parametrize(
+    ("env_kw", "settings", "match"),
+    [
+        ({}, {"margin": "rigorous"}, "margin 'rigorous' belongs to the paper's barriers"),
+        (
+            {},
+            {"barrier": "headway", "margin": "certified"},
+            "margin 'certified' needs barrier='certified' on the ACC; the headway barrier "
+            "takes margin 'steady_state' or 'rigorous'",
+        ),
+        ({}, {"margin": "exact"}, "unknown margin mode 'exact'"),
+        ({"lead_speed_measured": False}, {"method": "nominal"}, "exogenous channel 'v_l'"),
+    ],
+)
+def test_the_adapter_declares_what_the_shield_refuses(env_kw, settings, match) -> None:
+    """Margin modes, the CLF row and the nominal method's measured lead speed are refused from
+    the adapter's declarations (``margin_modes``, ``clf``, ``exogenous_channel``)."""
+    env = gym.make("esor_gym/ACC-v0", **env_kw)
+    method = settings.pop("method", "esor")
+    with pytest.raises(ShieldError, match=match):
+        make_shield(env, method, certify="off", **settings)
+
+
+def test_segway_has_no_clf_row_and_defaults_to_the_certified_margin() -> None:
+    env = gym.make("esor_gym/Segway-v0")
+    with pytest.raises(ShieldError, match="clf=True is available for the ACC only"):
+        make_shield(env, certify="off", clf=True)
+    sh = make_shield(env, certify="off")
+    assert sh.margin_mode == "certified" == sh.adapter.margin_modes[0]
+    assert sh.adapter.channel_states == (2, 3)  # d1, d2 act on v' and omega'
+
+
+@pytest.mark.parametrize("measured", [False, True])
+def test_oracle_and_ar_read_the_channels_where_the_adapter_puts_them(measured) -> None:
+    """The privileged methods read each channel at ``channel_states`` of the true disturbance
+    and a measured channel at its output: the oracle's estimate is the true value exactly."""
+    env = gym.make("esor_gym/ACC-v0", lead_speed_measured=measured, disturbance="random")
+    sh = make_shield(env, "oracle", certify="off")
+    y, info = env.reset(seed=3)
+    sh.reset(y, state=info["state"])
+    for _ in range(20):
+        u, si = sh.filter(y, 0.0, state=info["state"], disturbance=info["disturbance"])
+        d = np.asarray(info["disturbance"])
+        assert si["estimates"][1] == (d[0], d[1])
+        y, _, _, _, info = env.step(np.array([u / sh.u_max], dtype=np.float32))
+    seg = gym.make("esor_gym/Segway-v0")
+    ar = make_shield(seg, "ar", certify="off")
+    assert ar.adapter.channel_states == (2, 3)
+    y, info = seg.reset(seed=0)
+    ar.reset(y, state=info["state"])
+    for _ in range(200):
+        u, si = ar.filter(y, 0.0, state=info["state"])
+        y, _, _, _, info = seg.step(np.array([u / ar.u_max], dtype=np.float32))
+    # after 2 s the piecewise-constant estimator follows d1 = 1.90 and d2 = 0.62 (measured
+    # 1.72 and 0.56); a swapped layout would be off by about 1.3
+    d_hat = si["estimates"][1]
+    d_true = np.asarray(info["disturbance"])
+    assert abs(d_hat[0] - d_true[2]) < 0.3
+    assert abs(d_hat[1] - d_true[3]) < 0.1

@@ -258,7 +258,7 @@ class ACCEnv(PlantEnv):
             - self.termination_penalty * terminated
         )
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
         return self._draw()

@@ -216,7 +216,7 @@ class PointMassVectorEnv(_PlantVectorEnv):
     the same RK4 on columns, the same rule, the same seeding and draw order; actions of shape
     ``(N, 2)``, ``info["disturbance"]`` of shape ``(N, 2)`` (the wind), ``info["u"]`` (N, 2)."""
 
-    _single_cls = PointMassEnv  # type: ignore[assignment]
+    _single_cls = PointMassEnv
     n_state = 4
     _signal_columns = (0, 1)
 

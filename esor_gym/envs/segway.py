@@ -201,7 +201,7 @@ class SegwayEnv(PlantEnv):
             raise ValueError(
                 f"unknown disturbance {disturbance!r}; valid names are {sorted(D_SCENARIOS)}"
             )
-        return D_SCENARIOS[disturbance]()  # type: ignore[no-any-return]
+        return D_SCENARIOS[disturbance]()
 
     # -- Gymnasium API -------------------------------------------------------------------------
     def reset(
@@ -250,7 +250,7 @@ class SegwayEnv(PlantEnv):
         e = (p - self.model.params.p_d) ** 2 + phi * phi
         return -e / (1.0 + e) - self.effort_weight * a * a - self.termination_penalty * terminated
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
         return self._draw()

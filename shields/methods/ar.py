@@ -15,7 +15,6 @@ import numpy as np
 
 from shields.methods.base import BarrierTermMethod, register
 from shields.observers.adaptive import PiecewiseConstantEstimator, ar_error_bound
-from shields.plants import ACCAdapter, SegwayAdapter
 
 if TYPE_CHECKING:
     from shields.core import Shield
@@ -42,49 +41,14 @@ class ARMethod(BarrierTermMethod):
     def _bound(self) -> float:
         """Zhao et al.'s gamma(T_s) for the unknown channels (d depends on t only: l_x = 0)."""
         ad = self.adapter
-        unknown = [i for i in (0, 1) if not ad.measured_channels[i]]
+        unknown = [i for i, known in enumerate(ad.measured_channels) if not known]
         b_d = math.sqrt(sum(ad.bounds[ad.channel_names[i]].magnitude ** 2 for i in unknown))
         l_t = math.sqrt(sum(ad.bounds[ad.channel_names[i]].rate ** 2 for i in unknown))
-        if isinstance(ad, ACCAdapter):
-            # F = (-F_r(v)/m + u/m, -v [+ v_l]): Lipschitz in x about 1 (the -v of the gap row).
-            l_known = 1.0 + (ad.model.params.f1 + 2 * ad.model.params.f2 * ad.v_max) / (
-                ad.model.params.m
-            )
-            phi = math.hypot(ad.rate_bound, ad.v_max + ad.bounds["v_l"].magnitude)
-        else:
-            l_known, phi = self._segway_lipschitz()
+        l_known, phi = ad.ar_constants()
         sh = self.shield
         return ar_error_bound(
             ad.n_state, sh.ar_gain, sh.dt, b_d=b_d, l_t=l_t, l_x=0.0, phi=phi, l_known=l_known
         )
-
-    def _segway_lipschitz(self) -> tuple[float, float]:
-        """Numerical Lipschitz constant of f + g u over the Segway box, and phi = max ||x'||."""
-        ad = self.adapter
-        assert isinstance(ad, SegwayAdapter)
-        rng = np.random.default_rng(1)
-        N = 20000
-        x = np.column_stack(
-            [
-                np.zeros(N),
-                rng.uniform(-ad.phi_max, ad.phi_max, N),
-                rng.uniform(-ad.v_max, ad.v_max, N),
-                rng.uniform(-ad.omega_max, ad.omega_max, N),
-            ]
-        )
-        u = rng.uniform(-ad.u_max, ad.u_max, N)
-        model = ad.model
-        eps = 1e-6
-        J = np.empty((N, 4, 4))
-        for j in range(4):
-            dx = np.zeros(4)
-            dx[j] = eps
-            J[:, :, j] = (model.dynamics(x + dx, u) - model.dynamics(x - dx, u)) / (2 * eps)
-        lip = float(np.max(np.linalg.norm(J, ord=2, axis=(1, 2))))
-        b = ad.bounds
-        dmax = np.array([0, 0, b["d1"].magnitude, b["d2"].magnitude])
-        phi = float(np.max(np.linalg.norm(model.dynamics(x, u) + dmax, axis=1)))
-        return 1.2 * lip, 1.2 * phi
 
     def reset(self, y: list[float], x: np.ndarray | None) -> None:
         self.ar.reset(np.asarray(x, dtype=float))
@@ -100,10 +64,11 @@ class ARMethod(BarrierTermMethod):
             self.ar.update(xs, self._last_F)
         dh = self.ar.dhat
         ad = self.adapter
-        if isinstance(ad, ACCAdapter):
-            d_hat = [float(dh[0]), v_l if ad.measured_channels[1] else float(dh[1])]
-        else:
-            d_hat = [float(dh[2]), float(dh[3])]
+        # The estimate of each channel's state equation; a measured channel is its output.
+        d_hat = [
+            v_l if measured else float(dh[i])
+            for i, measured in zip(ad.channel_states, ad.measured_channels, strict=True)
+        ]
         return x, d_hat, v_l
 
     def margin(self, x: tuple[float, ...], terms: Any) -> float:
@@ -117,7 +82,8 @@ class ARMethod(BarrierTermMethod):
         self, y: list[float], u: float, x: tuple[float, ...], d_hat: list[float], terms: Any
     ) -> None:
         ad = self.adapter
-        F = np.asarray(ad.model.dynamics(np.asarray(x, dtype=float), u), dtype=float)
-        if isinstance(ad, ACCAdapter) and ad.measured_channels[1]:
-            F[1] += d_hat[1]
+        F = np.asarray(ad.model.dynamics(np.asarray(x, dtype=np.float64), u), dtype=np.float64)
+        for j, i in enumerate(ad.channel_states):
+            if ad.measured_channels[j]:  # a measured channel is part of the known dynamics
+                F[i] += d_hat[j]
         self._last_F = F

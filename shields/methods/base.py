@@ -41,7 +41,7 @@ import numpy as np
 
 from shields._registry import add
 from shields.certificate import Check
-from shields.plants import ACCAdapter, PlantAdapter
+from shields.plants import PlantAdapter
 
 if TYPE_CHECKING:
     from shields.batch import BatchShield
@@ -120,10 +120,11 @@ class ShieldMethod(ABC):
         subclass changes per-step pieces that its parent's batch class does not know of)."""
         return vars(cls).get("batch")
 
-    def lead_speed_width(self) -> float:
-        """Steady width [m/s] of the lead-speed interval the certified ACC rows are built for
-        (0 for the true or measured lead speed)."""
-        return 0.0
+    def channel_widths(self) -> list[float]:
+        """Steady width of each disturbance channel's interval that an interval constraint
+        is built for (:meth:`shields.plants.PlantAdapter.build_constraint`): 0 by default,
+        for the true values."""
+        return [0.0] * len(self.adapter.channel_names)
 
     def checks(self) -> list[Check]:
         """The method's own certificate conditions (none by default)."""
@@ -149,6 +150,10 @@ class ShieldMethod(ABC):
         """The estimates of :meth:`Shield.estimate`, without updating anything."""
         x, d_hat, _ = self.estimate(y, state, disturbance)
         return x, (d_hat[0], d_hat[1])
+
+    def _measured(self, y: Any, zero: Any = 0.0) -> list[Any]:
+        """``d_hat`` with ``d = 0`` except for the measured channels (their outputs)."""
+        return [zero if out is None else y[out] for out in self.adapter.channel_outputs]
 
     def effect(self, terms: Any, d_hat: list[float]) -> float:
         """The estimate of the row's disturbance term ``bd . d``."""
@@ -186,19 +191,9 @@ class PrivilegedMethod(ShieldMethod):
         return tuple(float(v) for v in self._check_state(state))
 
     def _lead(self, y: Any, disturbance: Any) -> float:
-        """The lead speed the method may use: measured, else the true one if given (oracle)."""
-        ad = self.adapter
-        if not isinstance(ad, ACCAdapter):
-            return 0.0
-        if ad.lead_speed_measured:
-            return float(y[2])
-        if disturbance is not None:
-            return float(np.asarray(disturbance, dtype=float)[1])
-        return 0.0
-
-    def _measured(self, v_l: float) -> list[float]:
-        """``d_hat`` with ``d = 0`` except for the measured lead speed."""
-        return [0.0, v_l if self.adapter.measured_channels[1] else 0.0]
+        """The row's exogenous argument the method may use (the ACC's lead speed: measured,
+        else the true one if given, as the oracle does)."""
+        return self.adapter.exogenous(y, disturbance)
 
 
 class BarrierTermMethod(PrivilegedMethod):

@@ -52,7 +52,7 @@ class DOBMethod(BarrierTermMethod):
         terms = self.adapter.terms(x, v_l)
         if self._last_known is not None:
             self.dob.update(terms.psi, self._last_known)
-        return x, self._measured(v_l), v_l
+        return x, self._measured(y), v_l
 
     def _measured_effect(self, terms: Any, d_hat: list[float]) -> float:
         """The row's term of the measured channels (the DOB estimates the rest)."""

@@ -16,7 +16,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from shields.acc_certified import intersect
 from shields.bounds import (
     best_bandwidth,
     discrete_error_bounds,
@@ -29,7 +28,7 @@ from shields.bounds import (
 from shields.certificate import Check
 from shields.methods.base import BatchMethod, ShieldMethod, register
 from shields.observers.eso import DiscreteESO
-from shields.plants import FLOAT32_ROUNDING
+from shields.plants import ESOChannel
 
 if TYPE_CHECKING:
     from shields.batch import BatchShield
@@ -40,6 +39,8 @@ __all__ = ["BatchESOMethod", "ESOMethod"]
 
 class BatchESOMethod(BatchMethod):
     """:class:`ESOMethod` on columns: N ESOs per channel in one batched observer."""
+
+    single: ESOMethod
 
     def __init__(self, batch: BatchShield, single: ShieldMethod) -> None:
         super().__init__(batch, single)
@@ -67,7 +68,7 @@ class BatchESOMethod(BatchMethod):
         self, ycols: list[np.ndarray], state: Any, disturbance: Any
     ) -> tuple[tuple[Any, ...], list[Any], Any]:
         # The adapter indexes states[k][j]: transposed views make j a column.
-        return self.adapter.esor_estimate(ycols, [eso.xhat.T for eso in self.esos])  # type: ignore[arg-type]
+        return self.adapter.esor_estimate(ycols, [eso.xhat.T for eso in self.esos])
 
     def margin(self, x: tuple[Any, ...], terms: Any) -> Any:
         """:meth:`ESOMethod.margin` on arrays."""
@@ -78,44 +79,29 @@ class BatchESOMethod(BatchMethod):
         if mode == "certified":
             k = self.batch.n_steps
             rows = [tab[np.minimum(k, len(tab) - 1)].T for tab in self._tables]
-            return self.adapter.certified_margin(x, rows, single.eso_channels_known)  # type: ignore[attr-defined]
-        grads = self.adapter.rigorous_gradient(x, terms)  # type: ignore[arg-type]
+            return self.adapter.certified_margin(x, rows, single.eso_channels_known)
+        grads = self.adapter.rigorous_gradient(x, terms)
         total = eq_33_margin(grads, single.eso_hsum, single.eso_gamma)
-        return total + self.adapter.rigorous_extra(x, single.eso_state_error)  # type: ignore[arg-type]
+        return total + self.adapter.rigorous_extra(x, single.eso_state_error)
 
     def absorb(
         self, ycols: list[np.ndarray], u: np.ndarray, x: tuple[Any, ...], d_hat: list[Any]
     ) -> None:
-        known = self.adapter.known_parts(ycols, x, d_hat, u)  # type: ignore[arg-type]
+        known = self.adapter.known_parts(ycols, x, d_hat, u)
         for (out, eso), kv in zip(self._eso_outputs, known, strict=True):
             eso.update(ycols[out], known=kv)
 
     def interval_bounds(
         self, ycols: list[np.ndarray], state: Any, disturbance: Any, *, first: bool = False
     ) -> tuple[Any, Any, Any, Any, tuple[Any, ...], list[Any]]:
-        sh = self.single.shield
-        ad = self.adapter
-        f_low, f_high = sh._f_range
-        vl_low, vl_high = sh._vl_range
-        nu = ad.noise  # type: ignore[attr-defined]
         k = np.zeros(self.batch.num_envs, dtype=np.intp) if first else self.batch.n_steps
-        tab = self._tables[0]
-        err = tab[np.minimum(k, len(tab) - 1), 1]
-        fh = self.esos[0].xhat[:, 1].copy()
-        f_lo, f_hi = intersect(fh, err, f_low, f_high)
-        if ad.lead_speed_measured:  # type: ignore[attr-defined]
-            vc, verr = ycols[2], nu[2] + FLOAT32_ROUNDING * np.abs(ycols[2])
-        else:
-            tab = self._tables[1]
-            verr = tab[np.minimum(k, len(tab) - 1), 1]
-            vc = self.esos[1].xhat[:, 1].copy()
-        vl_lo, vl_hi = intersect(vc, verr, vl_low, vl_high)
-        v, gap = ycols[0], ycols[1]
-        # The observation is float32: its rounding is part of the measurement error.
-        ev = nu[0] + FLOAT32_ROUNDING * np.abs(v)
-        D_lo = gap - nu[1] - FLOAT32_ROUNDING * np.abs(gap)
-        rb = sh._cons.bounds(v - ev, v + ev, D_lo, f_lo, f_hi, vl_lo, vl_hi)
-        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [fh, vc]
+        centres: list[Any] = [None] * len(self.adapter.channel_names)
+        errors: list[Any] = [None] * len(centres)
+        for ch, eso, tab in zip(self.single.channels, self.esos, self._tables, strict=True):
+            # a copy: the ESO updates in place, the estimate is reported after that
+            centres[ch.channel] = eso.xhat[:, ch.r].copy()
+            errors[ch.channel] = tab[np.minimum(k, len(tab) - 1), ch.r]
+        return self.adapter.estimated_rows(ycols, centres, errors)
 
 
 @register
@@ -168,6 +154,11 @@ class ESOMethod(ShieldMethod):
         ]
         self.rate_error = ad.sd_state_error(self.eso_state_error)
 
+    @property
+    def channels(self) -> tuple[ESOChannel, ...]:
+        """The adapter's ESO channels, one per ESO (their current known-part bounds)."""
+        return self.adapter.eso_channels[: len(self.esos)]
+
     def _build_schedules(self) -> None:
         """Per-step error bounds of every ESO (SPEC section 7): the rate, noise and known-part
         terms, and the decaying start-up error from the declared ranges and start."""
@@ -186,16 +177,28 @@ class ESOMethod(ShieldMethod):
             self.eso_schedules.append(sched)
             self.eso_tables.append(sched.table())
 
-    def lead_speed_width(self) -> float:
+    def channel_widths(self) -> list[float]:
+        """Twice each ESO's steady error bound; a measured channel's noise band.
+
+        First the adapter couples the channels whose known parts read another channel's
+        estimate (:meth:`shields.plants.PlantAdapter.couple_known`), with every ESO's
+        largest error bound, and the schedules are rebuilt if that changed any channel.
+        """
         ad = self.adapter
-        if not ad.lead_speed_measured:  # type: ignore[attr-defined]
-            speed = self.eso_schedules[0]
-            speed_err = float(np.max(speed.transient[:, -1], initial=0.0) + speed.steady[-1])
-            # The gap ESO's known part holds the speed estimate.
-            ad.set_speed_error(speed_err)  # type: ignore[attr-defined]
+        errors = [
+            float(np.max(sc.transient[:, -1], initial=0.0) + sc.steady[-1])
+            for sc in self.eso_schedules
+        ]
+        if ad.couple_known(errors):
             self._build_schedules()
-            return 2.0 * float(self.eso_schedules[1].steady[-1])
-        return 2.0 * ad.effective_noise()[2]  # type: ignore[attr-defined]
+        noise = ad.effective_noise()
+        widths = [0.0] * len(ad.channel_names)
+        for j, out in enumerate(ad.channel_outputs):
+            if out is not None:
+                widths[j] = 2.0 * noise[out]
+        for ch, sc in zip(self.channels, self.eso_schedules, strict=True):
+            widths[ch.channel] = 2.0 * float(sc.steady[-1])
+        return widths
 
     def checks(self) -> list[Check]:
         mode = self.shield.margin_mode
@@ -221,7 +224,7 @@ class ESOMethod(ShieldMethod):
         return out
 
     def reset(self, y: list[float], x: np.ndarray | None) -> None:
-        for ch, eso in zip(self.adapter.eso_channels[: len(self.esos)], self.esos, strict=True):
+        for ch, eso in zip(self.channels, self.esos, strict=True):
             # The first measurement for the output, the declared start for its derivatives
             # (at rest), the middle of the declared range for the total disturbance: the
             # start-up error that the schedules bound (SPEC section 7).
@@ -230,7 +233,7 @@ class ESOMethod(ShieldMethod):
     def estimate(
         self, y: list[float], state: Any, disturbance: Any
     ) -> tuple[tuple[float, ...], list[float], float]:
-        return self.adapter.esor_estimate(y, [eso.values() for eso in self.esos])  # type: ignore[attr-defined]
+        return self.adapter.esor_estimate(y, [eso.values() for eso in self.esos])
 
     def margin(self, x: tuple[float, ...], terms: Any) -> float:
         """eq_33's margin (``rigorous``), the paper's steady-state remark or the certified
@@ -244,20 +247,20 @@ class ESOMethod(ShieldMethod):
         sh = self.shield
         mode = sh.margin_mode
         if mode == "steady_state":
-            return steady_state_margin((terms.bd0, terms.bd1), self.steady_terms)  # type: ignore[no-any-return]
+            return steady_state_margin((terms.bd0, terms.bd1), self.steady_terms)
         ad = self.adapter
         if mode == "certified":
             k = sh.n_steps
             rows = [tab[k if k < len(tab) else -1] for tab in self.eso_tables]
-            return ad.certified_margin(x, rows, self.eso_channels_known)  # type: ignore[attr-defined]
-        grads = ad.rigorous_gradient(x, terms)  # type: ignore[attr-defined]
+            return ad.certified_margin(x, rows, self.eso_channels_known)
+        grads = ad.rigorous_gradient(x, terms)
         total = eq_33_margin(grads, self.eso_hsum, self.eso_gamma)
-        return total + ad.rigorous_extra(x, self.eso_state_error)  # type: ignore[attr-defined]
+        return total + ad.rigorous_extra(x, self.eso_state_error)
 
     def absorb(
         self, y: list[float], u: float, x: tuple[float, ...], d_hat: list[float], terms: Any
     ) -> None:
-        known = self.adapter.known_parts(y, x, d_hat, u)  # type: ignore[attr-defined]
+        known = self.adapter.known_parts(y, x, d_hat, u)
         for (out, eso), kv in zip(self._eso_outputs, known, strict=True):
             eso.update(y[out], known=kv)
 
@@ -265,30 +268,11 @@ class ESOMethod(ShieldMethod):
         self, y: list[float], state: Any, disturbance: Any, *, first: bool = False
     ) -> tuple[float, float, float, float, tuple[float, ...], list[float]]:
         """From the outputs, their noise bounds and the ESO estimates with this step's error
-        bounds, intersected with the declared ranges."""
-        sh = self.shield
-        ad = self.adapter
-        f_low, f_high = sh._f_range
-        vl_low, vl_high = sh._vl_range
-        nu = ad.noise  # type: ignore[attr-defined]
-        k = 0 if first else sh.n_steps
-        sp = self.esos[0].values()
-        tab = self.eso_tables[0]
-        err = tab[k if k < len(tab) else -1][1]
-        fh = sp[1]
-        f_lo, f_hi = intersect(fh, err, f_low, f_high)
-        if ad.lead_speed_measured:  # type: ignore[attr-defined]
-            vc = y[2]
-            verr = nu[2] + FLOAT32_ROUNDING * abs(vc)
-        else:
-            gp = self.esos[1].values()
-            tab = self.eso_tables[1]
-            verr = tab[k if k < len(tab) else -1][1]
-            vc = gp[1]
-        vl_lo, vl_hi = intersect(vc, verr, vl_low, vl_high)
-        v, gap = y[0], y[1]
-        # The observation is float32: its rounding is part of the measurement error.
-        ev = nu[0] + FLOAT32_ROUNDING * abs(v)
-        D_lo = gap - nu[1] - FLOAT32_ROUNDING * abs(gap)
-        rb = sh._cons.bounds(v - ev, v + ev, D_lo, f_lo, f_hi, vl_lo, vl_hi)
-        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [fh, vc]
+        bounds, intersected with the declared ranges (the adapter's ``estimated_rows``)."""
+        k = 0 if first else self.shield.n_steps
+        centres: list[Any] = [None] * len(self.adapter.channel_names)
+        errors: list[Any] = [None] * len(centres)
+        for ch, eso, tab in zip(self.channels, self.esos, self.eso_tables, strict=True):
+            centres[ch.channel] = eso.values()[ch.r]
+            errors[ch.channel] = tab[k if k < len(tab) else -1][ch.r]
+        return self.adapter.estimated_rows(y, centres, errors)

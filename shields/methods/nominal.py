@@ -14,7 +14,7 @@ import numpy as np
 
 from shields.certificate import Check
 from shields.methods.base import BatchMethod, PrivilegedMethod, ShieldError, register
-from shields.plants import ACCAdapter, PlantAdapter
+from shields.plants import PlantAdapter
 
 __all__ = ["BatchNominalMethod", "NominalMethod"]
 
@@ -28,18 +28,14 @@ class BatchNominalMethod(BatchMethod):
         b = self.batch
         xs = b._check_state(state)
         x = tuple(xs[:, j] for j in range(self.adapter.n_state))  # columns, not sub-envs
-        measured = self.adapter.measured_channels[1]
-        v_l: Any = ycols[2] if b._is_acc and measured else 0.0
-        return x, [0.0, v_l if measured else 0.0], v_l
+        v_l = self.adapter.exogenous(ycols, None)
+        return x, self.single._measured(ycols), v_l
 
     def interval_bounds(
         self, ycols: list[np.ndarray], state: Any, disturbance: Any, *, first: bool = False
     ) -> tuple[Any, Any, Any, Any, tuple[Any, ...], list[Any]]:
-        xs = self.batch._check_state(state)
-        v, gap = xs[:, 0], xs[:, 1]
-        d0, vl = np.zeros(self.batch.num_envs), ycols[2]
-        rb = self.single.shield._cons.bounds(v, v, gap, d0, d0, vl, vl)
-        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
+        d = self.single._measured(ycols, np.zeros(self.batch.num_envs))
+        return (*self.adapter.exact_rows(self.batch._check_state(state), d, d), d)
 
 
 @register
@@ -53,8 +49,12 @@ class NominalMethod(PrivilegedMethod):
     @classmethod
     def validate(cls, adapter: PlantAdapter, *, interval: bool) -> None:
         super().validate(adapter, interval=interval)
-        if isinstance(adapter, ACCAdapter) and not adapter.lead_speed_measured:
-            raise ShieldError("method 'nominal' on the ACC needs lead_speed_measured=True")
+        ch = adapter.exogenous_channel
+        if ch is not None and not adapter.measured_channels[ch]:
+            raise ShieldError(
+                f"method 'nominal' needs the row's exogenous channel {adapter.channel_names[ch]!r} "
+                "measured (on the ACC: lead_speed_measured=True)"
+            )
 
     def checks(self) -> list[Check]:
         ad = self.adapter
@@ -80,14 +80,11 @@ class NominalMethod(PrivilegedMethod):
     ) -> tuple[tuple[float, ...], list[float], float]:
         x = self._state(state)
         v_l = self._lead(y, None)
-        return x, self._measured(v_l), v_l
+        return x, self._measured(y), v_l
 
     def interval_bounds(
         self, y: list[float], state: Any, disturbance: Any, *, first: bool = False
     ) -> tuple[float, float, float, float, tuple[float, ...], list[float]]:
         """The true state, ``d0 = 0`` and the measured lead speed."""
-        xs = self._check_state(state)
-        v, gap = float(xs[0]), float(xs[1])
-        d0, vl = 0.0, y[2]
-        rb = self.shield._cons.bounds(v, v, gap, 0.0, 0.0, vl, vl)
-        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
+        d = self._measured(y)
+        return (*self.adapter.exact_rows(self._check_state(state), d, d), d)

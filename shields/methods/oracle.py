@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 
 from shields.methods.base import BatchMethod, PrivilegedMethod, ShieldError, register
-from shields.plants import ACCAdapter
 
 __all__ = ["BatchOracleMethod", "OracleMethod"]
 
@@ -26,36 +25,33 @@ class BatchOracleMethod(BatchMethod):
         self, ycols: list[np.ndarray], state: Any, disturbance: Any
     ) -> tuple[tuple[Any, ...], list[Any], Any]:
         b = self.batch
+        ad = self.adapter
         xs = b._check_state(state)
-        x = tuple(xs[:, j] for j in range(self.adapter.n_state))  # columns, not sub-envs
-        v_l: Any = 0.0
-        if b._is_acc:
-            v_l = (
-                ycols[2]
-                if self.adapter.measured_channels[1]
-                else b._check_disturbance(disturbance)[:, 1]
-            )
+        x = tuple(xs[:, j] for j in range(ad.n_state))  # columns, not sub-envs
         d = b._check_disturbance(disturbance)
-        return x, ([d[:, 0], d[:, 1]] if b._is_acc else [d[:, 2], d[:, 3]]), v_l
+        d_true = [d[:, i] for i in ad.channel_states]
+        v_l = ad.exogenous(ycols, d)
+        return x, d_true, v_l
 
     def interval_bounds(
         self, ycols: list[np.ndarray], state: Any, disturbance: Any, *, first: bool = False
     ) -> tuple[Any, Any, Any, Any, tuple[Any, ...], list[Any]]:
         b = self.batch
-        sh = self.single.shield
+        ad = self.adapter
         xs = b._check_state(state)
-        v, gap = xs[:, 0], xs[:, 1]
         if disturbance is None and first:
-            f_low, f_high = sh._f_range
-            vl_low, vl_high = sh._vl_range
-            d0 = np.full(b.num_envs, 0.5 * (f_low + f_high))
-            vl = ycols[2] if self.adapter.lead_speed_measured else np.zeros(b.num_envs)  # type: ignore[attr-defined]
-            rb = sh._cons.bounds(v, v, gap, f_low, f_high, vl_low, vl_high)
-            return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
+            ranges = ad.channel_ranges()
+            d_lo, d_hi = [r[0] for r in ranges], [r[1] for r in ranges]
+            *rows, x = ad.exact_rows(xs, d_lo, d_hi)
+            # (the start check reads h_lo only) the declared middles, the measured outputs
+            d_hat = [
+                np.full(b.num_envs, 0.5 * (lo + hi)) if out is None else ycols[out]
+                for (lo, hi), out in zip(ranges, ad.channel_outputs, strict=True)
+            ]
+            return (*rows, x, d_hat)
         d = b._check_disturbance(disturbance)
-        d0, vl = d[:, 0], d[:, 1]
-        rb = sh._cons.bounds(v, v, gap, d0, d0, vl, vl)
-        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
+        d_true = [d[:, i] for i in ad.channel_states]
+        return (*ad.exact_rows(xs, d_true, d_true), d_true)
 
 
 @register
@@ -74,29 +70,25 @@ class OracleMethod(PrivilegedMethod):
         if disturbance is None:
             raise ShieldError(_NEEDS_D)
         d = np.asarray(disturbance, dtype=float)
-        if isinstance(self.adapter, ACCAdapter):
-            return x, [float(d[0]), float(d[1])], v_l
-        return x, [float(d[2]), float(d[3])], v_l
+        return x, [float(d[i]) for i in self.adapter.channel_states], v_l
 
     def interval_bounds(
         self, y: list[float], state: Any, disturbance: Any, *, first: bool = False
     ) -> tuple[float, float, float, float, tuple[float, ...], list[float]]:
         """The true state and disturbance (the declared ranges before the first report)."""
-        sh = self.shield
+        ad = self.adapter
         xs = self._check_state(state)
-        v, gap = float(xs[0]), float(xs[1])
-        f_low, f_high = sh._f_range
-        vl_low, vl_high = sh._vl_range
         if disturbance is None:
             if not first:
                 raise ShieldError(_NEEDS_D)
-            d0 = 0.5 * (f_low + f_high)
-            vl = y[2] if self.adapter.lead_speed_measured else 0.0  # type: ignore[attr-defined]
-            f_lo, f_hi, vl_lo, vl_hi = f_low, f_high, vl_low, vl_high
-        else:
-            d = np.asarray(disturbance, dtype=float)
-            d0, vl = float(d[0]), float(d[1])
-            f_lo = f_hi = d0
-            vl_lo = vl_hi = vl
-        rb = sh._cons.bounds(v, v, gap, f_lo, f_hi, vl_lo, vl_hi)
-        return rb.lo, rb.hi, rb.h_lo, rb.margin, (v, gap), [d0, vl]
+            ranges = ad.channel_ranges()
+            d_lo, d_hi = [r[0] for r in ranges], [r[1] for r in ranges]
+            # (the start check reads h_lo only) the declared middles, the measured outputs
+            d_hat = [
+                0.5 * (lo + hi) if out is None else y[out]
+                for (lo, hi), out in zip(ranges, ad.channel_outputs, strict=True)
+            ]
+            return (*ad.exact_rows(xs, d_lo, d_hi), d_hat)
+        d = np.asarray(disturbance, dtype=float)
+        d_true = [float(d[i]) for i in ad.channel_states]
+        return (*ad.exact_rows(xs, d_true, d_true), d_true)

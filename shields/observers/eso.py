@@ -365,7 +365,7 @@ class DiscreteESO:
             elif self.batched:
                 known_val = self.known(x[:, : self.r], np.broadcast_to(u, (self.batch_size,)))
             else:
-                known_val = self.known(x[0, : self.r], float(u))  # type: ignore[arg-type]
+                known_val = self.known(x[0, : self.r], float(u))
         else:
             known_val = known
         buf = self._buf
