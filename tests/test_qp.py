@@ -724,3 +724,73 @@ def test_dense_without_box_and_with_more_variables(rng: np.random.Generator) -> 
             n_found += 1
             assert_allclose(r.x, ref.x, atol=1e-6, rtol=0)
     assert n_found >= 30
+
+
+# --- the free-minimiser check of DenseQP ----------------------------------------------------
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_dense_free_check_is_exact_and_proxsuite_takes_the_rest(n: int) -> None:
+    """Diagonal P: where the box-clipped free minimiser meets the rows it is returned without
+    proxsuite (0 iterations) and equals the exact optimum; elsewhere proxsuite solves. Both
+    agree with the same solver run without the check."""
+    rng = np.random.default_rng(7 + n)
+    m, N = 2, 300
+    d = rng.uniform(0.5, 3.0, n)
+    P = np.diag(d)
+    with_check, without = DenseQP(n, m, check=False), DenseQP(n, m, check=False, free_check=False)
+    lb, ub = -np.ones(n), np.ones(n)
+    free_steps = 0
+    for k in range(N):
+        q = rng.uniform(-4.0, 4.0, n)
+        C = rng.normal(size=(m, n))
+        l = np.array([rng.uniform(-2.0, 0.0), -np.inf])  # x = 0 stays feasible
+        u = np.array([np.inf, rng.uniform(0.0, 2.0)])
+        args = {"q": q, "C": C, "l": l, "u": u}
+        if k == 0:
+            args.update(P=P, lb=lb, ub=ub)
+        a, b = with_check.solve(**args), without.solve(**args)
+        x_free = np.clip(-q / d, lb, ub)
+        r = C @ x_free
+        free = bool(np.all(r >= l) and np.all(r <= u))
+        free_steps += free and k > 0
+        assert a.found and b.found
+        if free and k > 0:
+            assert a.iterations == 0 and np.array_equal(a.x, x_free)
+            # the multipliers: rows inactive, the box's from stationarity P x + q + z_box = 0
+            assert np.array_equal(a.z, np.zeros(m))
+            assert_allclose(P @ a.x + q + a.z_box, 0.0, atol=1e-14)
+            assert a.obj == pytest.approx(0.5 * a.x @ P @ a.x + q @ a.x, abs=1e-12)
+        else:
+            assert a.iterations > 0 or k == 0
+        assert_allclose(a.x, b.x, atol=1e-7, rtol=0)
+    assert with_check.n_free == free_steps and 0.2 * N < free_steps < 0.8 * N
+
+
+def test_dense_free_check_hands_held_back_data_to_proxsuite() -> None:
+    """Data given on free steps (a new C, new bounds) reaches proxsuite on the next step that
+    needs it, also when that step passes None for it."""
+    P = np.eye(2)
+    qp, exact = DenseQP(2, 1, check=False), SmallQP(2, 1)
+    C1, C2 = np.array([[1.0, 0.0]]), np.array([[0.0, 1.0]])
+    inf = np.array([np.inf])
+    # 1: row x0 >= 0.5 active (proxsuite); 2: a new row x1 >= -5 and a free reference
+    qp.solve(P=P, q=np.array([0.0, 0.0]), C=C1, l=np.array([0.5]), u=inf)
+    step2 = qp.solve(q=np.array([-0.2, 0.1]), C=C2, l=np.array([-5.0]))
+    assert step2.iterations == 0 and qp.n_free == 1
+    # 3: C and l passed as None keep C2, -5 -> the row x1 >= -5 binds at x1 = -5
+    step3 = qp.solve(q=np.array([0.0, 8.0]))
+    box = np.full(2, np.inf)
+    ref = exact.solve(P=P, q=np.array([0.0, 8.0]), C=C2, l=np.array([-5.0]), u=inf, lb=-box, ub=box)
+    assert step3.iterations > 0
+    assert_allclose(step3.x, ref.x, atol=1e-8)
+    assert_allclose(step3.x, [0.0, -5.0], atol=1e-8)
+
+
+def test_dense_free_check_needs_a_diagonal_positive_p() -> None:
+    qp = DenseQP(2, 1, check=False)
+    P = np.array([[2.0, 0.5], [0.5, 1.0]])
+    C, l, u = np.array([[1.0, 1.0]]), np.array([-10.0]), np.array([10.0])
+    for k in range(5):
+        q = np.array([0.1 * k, -0.2])  # the free minimiser is feasible every step
+        res = qp.solve(P=P, q=q, C=C, l=l, u=u) if k == 0 else qp.solve(q=q)
+        assert_allclose(res.x, np.linalg.solve(P, -q), atol=1e-8)
+    assert qp.n_free == 0

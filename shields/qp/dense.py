@@ -72,6 +72,11 @@ class DenseQP:
         exact_fallback: On a proxsuite failure of a feasible problem, return the exact solution.
         eps_infeasible: proxsuite's ``eps_primal_inf``/``eps_dual_inf``. Its default 1e-4
             declares about 1 % of random feasible 1- and 2-variable problems infeasible.
+        free_check: with a diagonal positive P, first try the box-clipped unconstrained
+            minimiser ``clip(-q / diag(P), lb, ub)``: if it meets every row it is the exact
+            optimum (the rows inactive, the box separable), and proxsuite is not called
+            (``iterations`` 0). A safety filter's QP is of this kind on most steps (the
+            reference is safe); the other steps go to proxsuite as before.
     """
 
     def __init__(
@@ -87,6 +92,7 @@ class DenseQP:
         check: bool = True,
         exact_fallback: bool = True,
         eps_infeasible: float = 1e-9,
+        free_check: bool = True,
     ) -> None:
         from proxsuite import proxqp  # heavy import kept out of `import shields.qp`
 
@@ -139,6 +145,13 @@ class DenseQP:
         self._initialised = False
         self._restart_cold = False
         self.n_solves = 0
+        #: Solves answered by the free-minimiser check (see ``free_check``).
+        self.n_free = 0
+        self.free_check = bool(free_check)
+        # diag(P) when P is diagonal and positive (the free check applies), else None; and
+        # the latest data given, as bytes (refreshed each call, handed to proxsuite or not).
+        self._pdiag: FloatArray | None = None
+        self._given = list(self._raw)
         # Views of proxsuite's result storage (fixed size, so they stay valid); set by init.
         self._info: Any = None
         self._rx: FloatArray = np.empty(0)
@@ -177,6 +190,7 @@ class DenseQP:
             return self._solve_checked(P, q, C, l, u, lb, ub)
         # Fast path: find the changed data, hand only that over, build the result directly.
         raw = self._raw
+        given = list(self._given)  # stored once every argument has passed
         new: list[Any] = [None, None, None, None, None, None, None]
         changed: list[tuple[int, bytes]] = []
         k = 0
@@ -189,15 +203,30 @@ class DenseQP:
                     if type(v) is np.ndarray and (v.dtype is _F64 or v.dtype == _F64)
                     else None
                 )
+                if b is None or (b != raw[k] and v.shape != self._shapes[k]):
+                    v = as_float_array(_NAMES[k], v, self._shapes[k])
+                    b = v.tobytes()
+                given[k] = b
                 if b != raw[k]:
-                    if b is None or v.shape != self._shapes[k]:
-                        v = as_float_array(_NAMES[k], v, self._shapes[k])
-                        b = v.tobytes()
-                    if b != raw[k]:
-                        new[k] = v
-                        changed.append((k, b))
+                    new[k] = v
+                    changed.append((k, b))
             k += 1
+        self._given = given
+        if new[0] is not None:
+            self._set_pdiag(new[0])
+        if self._pdiag is not None:
+            t0 = _clock()
+            free = self._free(given)
+            if free is not None:
+                return free
         qp = self._qp
+        # proxsuite gets everything given since it last ran (the free check may have kept
+        # some of it back): compare with what it holds, not only with this call's arguments.
+        for k in range(7):
+            b = given[k]
+            if new[k] is None and b != raw[k]:
+                new[k] = self._array_from(b, k)
+                changed.append((k, b))
         t0 = _clock()
         if changed:
             if self.box:
@@ -220,6 +249,58 @@ class DenseQP:
             return self._failure(solve_time)
         return self._success(info.iter, solve_time)
 
+    def _array_from(self, b: bytes, k: int) -> FloatArray:
+        return np.frombuffer(b, dtype=_F64).reshape(self._shapes[k]).copy()
+
+    def _set_pdiag(self, P: FloatArray) -> None:
+        """Enable the free check for a diagonal positive ``P`` (see ``free_check``)."""
+        d = np.diag(P).copy()
+        diagonal = not np.any(P - np.diag(d)) and bool(np.all(d > 0.0))
+        self._pdiag = d if (self.free_check and diagonal) else None
+        self._pdiag_list = d.tolist()
+
+    def _free(self, given: list[bytes]) -> QPResult | None:
+        """The box-clipped unconstrained minimiser if it meets every row, else None.
+
+        In Python floats (the data read from its bytes without copies): for the shields'
+        few variables and rows numpy's per-call overhead would cost more than the arithmetic.
+        """
+        t0 = _clock()
+        q = memoryview(given[1]).cast("d")
+        d = self._pdiag_list
+        x = [-qi / di for qi, di in zip(q, d, strict=True)]
+        if self.box:
+            lb, ub = memoryview(given[5]).cast("d"), memoryview(given[6]).cast("d")
+            x = [
+                lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(x, lb, ub, strict=True)
+            ]
+        m, n = self.m, self.n
+        if m:
+            C = memoryview(given[2]).cast("d")
+            lo_r, hi_r = memoryview(given[3]).cast("d"), memoryview(given[4]).cast("d")
+            for i in range(m):
+                r = 0.0
+                for j in range(n):
+                    r += C[i * n + j] * x[j]
+                if r < lo_r[i] or r > hi_r[i]:
+                    return None
+        self.n_solves += 1
+        self.n_free += 1
+        g = [di * v + qi for di, v, qi in zip(d, x, q, strict=True)]  # P x + q
+        obj = 0.0
+        for gi, qi, v in zip(g, q, x, strict=True):
+            obj += 0.5 * (gi + qi) * v  # 1/2 x'Px + q'x with P diagonal
+        return QPResult(
+            True,
+            np.array(x),
+            obj,
+            0,
+            _clock() - t0,
+            QPStatus.SOLVED,
+            np.zeros(m),
+            np.array([-v for v in g]) if self.box else None,
+        )
+
     def _solve_checked(
         self,
         P: object,
@@ -234,23 +315,31 @@ class DenseQP:
         first = not self._initialised
         if first and (P is None or q is None or (self.m > 0 and C is None)):
             raise QPInputError("the first solve needs P, q and C (when m > 0)")
-        raw = self._raw
-        new: list[FloatArray | None] = [None] * 7
-        for k, v in enumerate((P, q, C, l, u, lb, ub)):
-            if v is None:
-                continue
-            arr = as_float_array(_NAMES[k], v, self._shapes[k])
-            b = arr.tobytes()
-            if first or b != raw[k]:
-                new[k] = arr
-        # Validate the data as it would be after this call, before storing any of it.
-        data = [self._array(k) if a is None else a for k, a in enumerate(new)]
+        raw, given = self._raw, self._given
+        # The data as it will be after this call (the latest given where an argument is None),
+        # validated before any of it is stored.
+        data = [
+            self._array_from(given[k], k)
+            if v is None
+            else as_float_array(_NAMES[k], v, self._shapes[k])
+            for k, v in enumerate((P, q, C, l, u, lb, ub))
+        ]
         check_problem(*data, require_pd=False)
-        for k, a in enumerate(new):
-            if a is not None:
-                raw[k] = a.tobytes()
+        for k, a in enumerate(data):
+            given[k] = a.tobytes()
         self._P_list = data[0].tolist()
         self._q_list = data[1].tolist()
+        if first or P is not None:
+            self._set_pdiag(data[0])
+        if not first and self._pdiag is not None:
+            free = self._free(given)
+            if free is not None:
+                return free
+        new: list[FloatArray | None] = [
+            a if (first or given[k] != raw[k]) else None for k, a in enumerate(data)
+        ]
+        for k in range(7):
+            raw[k] = given[k]
 
         qp = self._qp
         t0 = _clock()
