@@ -1,6 +1,7 @@
 """The shield for N environments at once: N observers in one numpy update, N QPs in closed form.
 
-:class:`BatchShield` runs the per-step filter of :class:`shields.core.Shield` on arrays. It is
+:class:`BatchShield` runs the per-step filter of :class:`shields.core.Shield` on arrays: the
+same decision, :func:`shields.pipeline.decide`, with its QP, counters and info on columns. It is
 built from one single :class:`~shields.core.Shield` (``make_shield(env, method, **settings)``)
 and reads every constant from it and from its plant adapter: ESO gains and bounds
 (``eso_gamma``, ``eso_hsum``, ``eso_state_error``), the steady-state margin terms, the
@@ -29,7 +30,6 @@ observers restarted on the first observation of the next one in the same step.
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import gymnasium as gym
@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from shields.core import Shield, ShieldError, privileged_inputs
 from shields.factory import make_shield
 from shields.methods import SHIELD_METHODS, BatchMethod
+from shields.pipeline import decide
 
 __all__ = [
     "BATCH_METHODS",
@@ -94,6 +95,10 @@ class BatchShield:
         self._half_dt = shield._half_dt
         self._omega_err = shield._omega_err
         self._interval = shield._interval
+        self.clf = shield.clf
+        self.sampled_data = shield.sampled_data
+        self.timing = shield.timing
+        self._lead_accel_term = False  # refused above (the braking barrier)
         self.certificate = shield.certificate
         self.start_certified = np.ones(N, dtype=bool)
         self.n_uncertified_starts = 0
@@ -168,120 +173,87 @@ class BatchShield:
         """
         if not self._ready.all():
             raise ShieldError("BatchShield.filter called before reset(y0) of every sub-env")
-        ad = self.adapter
-        single = self.single
         yv = self._check_y(y)
         ycols = [yv[:, j] for j in range(self._n_outputs)]  # columns, not sub-envs
         r = np.array(u_ref, dtype=np.float64).reshape(self.num_envs)
         nonfinite = ~np.isfinite(r)
         r[nonfinite] = 0.0
         self.n_nonfinite += nonfinite
+        return decide(self, ycols, r, nonfinite, state, disturbance)
 
-        if self._interval:
-            return self._filter_interval(ycols, r, nonfinite, state, disturbance)
-        method = self._method
-        x, d_hat, v_l = method.estimate(ycols, state, disturbance)
-        terms = ad.terms(x, v_l)
-        margin = method.margin(x, terms)
-        effect = method.effect(terms, d_hat)
-        if single.sampled_data:
-            margin = margin + self._sd_bound(x) * self._half_dt
-        b = self._b
-        b[...] = margin - (terms.c_psi + terms.kappa + effect)
-        clf_row = None
-        if single.clf:
-            cu, c0, cd0 = ad.clf.row(x[0])
-            clf_row = (cu, -(c0 + cd0 * d_hat[0]))
-        r_policy = r.copy()
+    # -- the hooks of shields.pipeline.decide ----------------------------------------------------
+    def _apply_override(self, x: tuple[Any, ...], r: FloatArray) -> tuple[FloatArray, BoolArray]:
+        """``Shield._apply_override`` per sub-env (hysteresis per column)."""
+        ad = self.adapter
         override = self._override
-        if ad.has_backup_law:
-            np.copyto(override, ad.viability_override(x, override))
-            r = np.where(override, ad.backup_law(x), r)
-            self.n_overrides += override
-        t0 = time.perf_counter()
-        a = self._a
-        a[...] = terms.a
-        u, feasible, slack = self._solve(a, b, r, clf_row)
-        solve_time = time.perf_counter() - t0
+        np.copyto(override, ad.viability_override(x, override))
+        self.n_overrides += override
+        return np.where(override, ad.backup_law(x), r), override
+
+    def _solve_interval(
+        self, lo: Any, hi: Any, r: FloatArray, clf_row: tuple[Any, Any] | None
+    ) -> tuple[FloatArray, BoolArray, FloatArray]:
+        """``Shield._solve_interval`` (exact backend) on arrays: ``(u, feasible, slack)``."""
+        umax = self.u_max
+        lo_c = np.maximum(lo, -umax)
+        hi_c = np.minimum(hi, umax)
+        infeasible = lo_c > hi_c
+        if clf_row is not None:
+            cu, e = clf_row
+            u_des = self.single._clf_argmin(r, (cu, e))
+        else:
+            u_des = r
+        u = np.minimum(np.maximum(u_des, lo_c), hi_c)
+        slack = np.maximum(cu * u - e, 0.0) if clf_row is not None else np.zeros(self.num_envs)
+        if infeasible.any():  # the documented backup (Shield._solve_interval)
+            backup = np.where(hi < -umax, -umax, hi_c)
+            u = np.where(infeasible, backup, u)
+            slack = np.where(infeasible, np.maximum(lo_c - u, u - hi), slack)
+        return u, ~infeasible, slack
+
+    def _finish(
+        self,
+        ycols: list[FloatArray],
+        r: FloatArray,
+        r_policy: FloatArray,
+        u: FloatArray,
+        feasible: BoolArray,
+        slack: FloatArray,
+        solve_time: float,
+        row: tuple[Any, ...],
+        x: tuple[Any, ...],
+        d_hat: list[Any],
+        terms: Any,
+        h_hat: Any,
+        margin: Any,
+        nonfinite: BoolArray,
+        override: Any,
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        """``Shield._finish`` on columns: counters, info record (copies), observer update."""
         self.n_infeasible += ~feasible
         umax = self.u_max
         intervened = np.abs(u - np.clip(r, -umax, umax)) > 1e-9 * umax
         self.n_interventions += intervened
         self.n_steps += 1
         N = self.num_envs
-        x_hat, d_est = np.empty((N, len(x))), np.empty((N, 2))
-        for j, col in enumerate(x):  # state dimensions, not sub-envs
-            x_hat[:, j] = col
-        d_est[:, 0], d_est[:, 1] = d_hat[0], d_hat[1]
-        h_hat, margins = np.empty(N), np.empty(N)
-        h_hat[...] = terms.h
-        margins[...] = margin
         info = {
-            "u_ref": r_policy,
-            "u_safe": u.copy(),
-            "intervened": intervened,
-            "feasible": feasible,
-            "slack": slack.copy(),
-            "h_hat": h_hat,
-            "margin": margins,
-            "estimates": (x_hat, d_est),
-            "nonfinite_ref": nonfinite,
-            "override": override.copy(),
-        }
-        if single.timing:  # one closed form serves the batch: each sub-env's share of it
-            info["solve_time"] = np.full(self.num_envs, solve_time / self.num_envs)
-        method.absorb(ycols, u, x, d_hat)  # after the info copies: x, d_hat may view its state
-        return u.copy(), info
-
-    def _filter_interval(
-        self,
-        ycols: list[FloatArray],
-        r: FloatArray,
-        nonfinite: BoolArray,
-        state: Any,
-        disturbance: Any,
-    ) -> tuple[FloatArray, dict[str, Any]]:
-        """``Shield._filter_interval`` on arrays (the certified ACC barrier)."""
-        ad = self.adapter
-        single = self.single
-        lo, hi, h_lo, margin, x, d_hat = self._method.interval_bounds(ycols, state, disturbance)
-        umax = self.u_max
-        lo_c = np.maximum(lo, -umax)
-        hi_c = np.minimum(hi, umax)
-        infeasible = lo_c > hi_c
-        if single.clf:
-            cu, c0, cd0 = ad.clf.row(x[0])
-            e = -(c0 + cd0 * d_hat[0])
-            u_des = single._clf_argmin(r, (cu, e))
-        else:
-            u_des = r
-        u = np.minimum(np.maximum(u_des, lo_c), hi_c)
-        slack = np.maximum(cu * u - e, 0.0) if single.clf else np.zeros(self.num_envs)
-        if infeasible.any():  # the documented backup (Shield._solve_interval)
-            backup = np.where(hi < -umax, -umax, hi_c)
-            u = np.where(infeasible, backup, u)
-            slack = np.where(infeasible, np.maximum(lo_c - u, u - hi), slack)
-        feasible = ~infeasible
-        self.n_infeasible += infeasible
-        intervened = np.abs(u - np.clip(r, -umax, umax)) > 1e-9 * umax
-        self.n_interventions += intervened
-        self.n_steps += 1
-        N = self.num_envs
-        x_hat = np.column_stack([np.broadcast_to(c, (N,)) for c in x])
-        d_est = np.column_stack([np.broadcast_to(c, (N,)) for c in d_hat])
-        info = {
-            "u_ref": r.copy(),
+            "u_ref": r_policy.copy(),
             "u_safe": u.copy(),
             "intervened": intervened,
             "feasible": feasible,
             "slack": np.asarray(slack, dtype=np.float64).copy(),
-            "h_hat": np.array(h_lo, dtype=np.float64),
+            "h_hat": np.broadcast_to(np.asarray(h_hat, dtype=np.float64), (N,)).copy(),
             "margin": np.broadcast_to(np.asarray(margin, dtype=np.float64), (N,)).copy(),
-            "estimates": (x_hat, d_est),
+            "estimates": (
+                np.column_stack([np.broadcast_to(c, (N,)) for c in x]),
+                np.column_stack([np.broadcast_to(c, (N,)) for c in d_hat]),
+            ),
             "nonfinite_ref": nonfinite,
-            "override": np.zeros(N, dtype=bool),
+            "override": self._override.copy(),
         }
-        self._method.absorb(ycols, u, x, d_hat)
+        if self.timing:  # one closed form serves the batch: each sub-env's share of it
+            info["solve_time"] = np.full(N, solve_time / N)
+        self._method.absorb(ycols, u, x, d_hat)  # after the info copies: x, d_hat may view it
         return u.copy(), info
 
     def _sd_bound(self, x: tuple[Any, ...]) -> Any:
@@ -293,6 +265,9 @@ class BatchShield:
     ) -> tuple[FloatArray, BoolArray, FloatArray]:
         """``Shield._solve`` (exact backend) on arrays: ``(u, feasible, slack)``."""
         umax = self.u_max
+        self._a[...] = a
+        self._b[...] = b
+        a, b = self._a, self._b
         lo, hi, q, u, slack = self._lo, self._hi, self._q, self._u, self._slack
         pos, neg = a > 0.0, a < 0.0
         np.divide(b, a, out=q, where=pos | neg)

@@ -24,7 +24,8 @@ ar        true state (privileged); piecewise-constant aR-QP      Zhao et al. ``g
 
 Each method is an object in the registry of :mod:`shields.methods` (one file per method, the
 privileged flag, reset, estimate, effect, margin and absorb in one place); the shield calls it
-and branches on no method's name.
+and branches on no method's name. The decision itself is :func:`shields.pipeline.decide`, the
+one written for floats here and for the columns of :class:`shields.batch.BatchShield`.
 
 All methods add the sampled-data margin of :mod:`shields.plants` (``sampled_data=True``), so the
 true ``h`` stays non-negative between decisions, not only at them. Privileged methods read the
@@ -46,7 +47,6 @@ the least-violating input. The returned input is always finite.
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from collections.abc import KeysView
 from dataclasses import dataclass
@@ -58,6 +58,7 @@ from shields import _validation as check
 from shields.certificate import Certificate, Check, UncertifiedWarning
 from shields.methods import SHIELD_METHODS, ShieldError, ShieldMethod, method_class
 from shields.observers.eso import DiscreteESO
+from shields.pipeline import decide
 from shields.plants import PlantAdapter
 from shields.qp import DenseQP, solve_with_qpsolvers
 
@@ -403,7 +404,6 @@ class Shield:
         if not self._ready:
             raise ShieldError("Shield.filter called before reset(y0)")
         yv = self._check_y(y)
-        ad = self.adapter
         try:
             r = float(u_ref)
         except (TypeError, ValueError):
@@ -412,51 +412,18 @@ class Shield:
         if nonfinite:
             r = 0.0
             self.n_nonfinite += 1
+        return decide(self, yv, r, nonfinite, state, disturbance)
 
-        if self._interval:
-            return self._filter_interval(yv, r, nonfinite, state, disturbance)
-        method = self._method
-        x, d_hat, v_l = method.estimate(yv, state, disturbance)
-        terms = ad.terms(x, v_l)
-        margin = method.margin(x, terms)
-        effect = method.effect(terms, d_hat)
-        if self._lead_accel_term:
-            margin += ad.unknown_rate_margin(x, v_l)
-        if self.sampled_data:
-            margin += ad.sd_bound_at(x, self._omega_err) * self._half_dt
-        total_margin = margin
-        b = total_margin - (terms.c_psi + terms.kappa + effect)
-        clf_row = None
-        if self.clf:
-            cu, c0, cd0 = ad.clf.row(x[0])
-            clf_row = (cu, -(c0 + cd0 * d_hat[0]))
-        r_policy = r
-        override = ad.viability_override(x, self._override) if ad.has_backup_law else False
+    # -- the hooks of shields.pipeline.decide ----------------------------------------------------
+    def _apply_override(self, x: tuple[float, ...], r: float) -> tuple[float, bool]:
+        """The viability backup's reference while its override holds (with hysteresis)."""
+        ad = self.adapter
+        override = ad.viability_override(x, self._override)
         self._override = override
         if override:
             r = ad.backup_law(x)
             self.n_overrides += 1
-        t0 = time.perf_counter()
-        u, feasible, slack = self._solve(terms.a, b, r, clf_row)
-        solve_time = time.perf_counter() - t0
-        record = {"a": terms.a, "b": b, "u_ref": r, "clf": clf_row}
-        return self._finish(
-            yv,
-            r,
-            r_policy,
-            u,
-            feasible,
-            slack,
-            solve_time,
-            record,
-            x,
-            d_hat,
-            terms,
-            terms.h,
-            total_margin,
-            nonfinite,
-            override,
-        )
+        return r, override
 
     def _finish(
         self,
@@ -467,7 +434,7 @@ class Shield:
         feasible: bool,
         slack: float,
         solve_time: float,
-        record: dict[str, Any],
+        row: tuple[Any, ...],
         x: tuple[float, ...],
         d_hat: list[float],
         terms: Any,
@@ -485,7 +452,17 @@ class Shield:
             self.n_interventions += 1
         self.n_steps += 1
         if self.record:
-            self.records.append({**record, "u": u, "feasible": feasible})
+            keys = ("lo", "hi") if terms is None else ("a", "b")
+            self.records.append(
+                {
+                    keys[0]: row[0],
+                    keys[1]: row[1],
+                    "u_ref": r,
+                    "clf": row[2],
+                    "u": u,
+                    "feasible": feasible,
+                }
+            )
         self._method.absorb(yv, u, x, d_hat, terms)
         info = {
             "u_ref": r_policy,
@@ -502,38 +479,6 @@ class Shield:
         if self.timing:
             info["solve_time"] = solve_time
         return u, info
-
-    def _filter_interval(
-        self, yv: list[float], r: float, nonfinite: bool, state: Any, disturbance: Any
-    ) -> tuple[float, dict[str, Any]]:
-        """``filter`` with the certified ACC barrier: rows over interval estimates."""
-        ad = self.adapter
-        lo, hi, h_lo, margin, x, d_hat = self._method.interval_bounds(yv, state, disturbance)
-        clf_row = None
-        if self.clf:
-            cu, c0, cd0 = ad.clf.row(x[0])
-            clf_row = (cu, -(c0 + cd0 * d_hat[0]))
-        t0 = time.perf_counter()
-        u, feasible, slack = self._solve_interval(lo, hi, r, clf_row)
-        solve_time = time.perf_counter() - t0
-        record = {"lo": lo, "hi": hi, "u_ref": r, "clf": clf_row}
-        return self._finish(
-            yv,
-            r,
-            r,
-            u,
-            feasible,
-            slack,
-            solve_time,
-            record,
-            x,
-            d_hat,
-            None,
-            h_lo,
-            margin,
-            nonfinite,
-            False,
-        )
 
     def _solve_interval(
         self, lo: float, hi: float, r: float, clf_row: tuple[float, float] | None

@@ -158,3 +158,22 @@ def test_viability_override_matches_the_single_shield_under_bang_bang() -> None:
             if terminated or truncated:
                 env.reset()
     assert n_override > 0  # the backup law did take over
+
+
+@pytest.mark.parametrize("barrier", ["certified", "headway"])
+def test_batch_timing_reports_each_sub_envs_share_on_both_paths(barrier: str) -> None:
+    """``timing=True``: the row and the interval constraint both report the solve's wall time,
+    shared among the sub-envs (one closed form serves the batch), as non-negative floats."""
+    settings = {"barrier": barrier, "timing": True}
+    if barrier == "headway":
+        settings.update(alpha=0.25, certify="off")
+    env = gym.make(ACC, initial_state=(20.0, 60.0))
+    batch = make_batch_shield(env, 4, **settings)
+    y = np.tile(np.array([20.0, 60.0]), (4, 1))
+    batch.reset(y)
+    _, info = batch.filter(y, np.full(4, 1e4))
+    t = info["solve_time"]
+    assert t.shape == (4,) and np.all(t >= 0.0) and np.all(t == t[0]) and t[0] < 0.1
+    quiet = make_batch_shield(env, 4, **{**settings, "timing": False})
+    quiet.reset(y)
+    assert "solve_time" not in quiet.filter(y, np.zeros(4))[1]
