@@ -129,9 +129,9 @@ class ESOMethod(ModelMethod):
         # on e_x depends on delta in turn: the two are solved by a fixed-point iteration.
         gains = [sp.simplify(v) for ch in chains for v in ch.a]
         self._gain_constant = all(not v.free_symbols for v in gains)
-        self._a_rows = [
-            np.array([float(v) if not v.free_symbols else np.nan for v in ch.a]) for ch in chains
-        ]
+        self._a_rows = np.array(
+            [[float(v) if not v.free_symbols else np.nan for v in ch.a] for ch in chains]
+        ).reshape(len(chains), model.m)
         self._gain = sp.lambdify(model.x, gains, modules="math")
         m = model.m
         if omega_c is None:
@@ -294,8 +294,8 @@ class ESOMethod(ModelMethod):
 
     def absorb(self, y: FloatArray, u: FloatArray) -> None:
         if self._gain_constant:
-            for i, eso in enumerate(self.esos):
-                eso.update(y[i], known=float(self._a_rows[i] @ u))
+            for eso, yi, ki in zip(self.esos, y.tolist(), (self._a_rows @ u).tolist(), strict=True):
+                eso.update(yi, known=ki)
             return
         z = [v for eso in self.esos for v in eso.values()[: eso.r]]
         a = self._gain(*self.model.state_from_chain(z))  # at the estimate used for u

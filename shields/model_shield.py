@@ -555,7 +555,7 @@ class ModelShield:
         arr = np.asarray(y, dtype=np.float64).reshape(-1)
         if arr.shape != (self.n_outputs,):
             raise ModelShieldError(f"expected {self.n_outputs} outputs, got shape {np.shape(y)}")
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise ModelShieldError(f"outputs must be finite, got {arr!r}")
         return arr
 
@@ -585,7 +585,7 @@ class ModelShield:
         ur = np.asarray(u_ref, dtype=np.float64).reshape(-1)
         if ur.shape != (m,):
             raise ModelShieldError(f"u_ref must have {m} entries, got shape {np.shape(u_ref)}")
-        nonfinite = not np.all(np.isfinite(ur))
+        nonfinite = not np.isfinite(ur).all()
         if nonfinite:
             ur = np.clip(np.zeros(m), self.u_low, self.u_high)
         xhat, dhat, _, e_d = self._estimate(state, disturbance)
@@ -593,12 +593,13 @@ class ModelShield:
         rows = self._rows
         nr = rows.n_rows
         npart = 1 + m + p
-        out = np.array(rows.values(*xhat))
+        xs = xhat.tolist()  # Python floats: the compiled rows' arithmetic is cheaper on them
+        out = np.array(rows.values(*xs))
         V = out[: nr * npart].reshape(nr, npart)
         G = np.abs(out[nr * npart :].reshape(nr, npart * n))
         cell = 0  # _cell_index on floats: numpy costs more than the arithmetic for one point
         for xi, lo, sc, top, st in zip(
-            xhat.tolist(),
+            xs,
             self._cell_low,
             self._cell_scale,
             self._cell_top,
@@ -633,20 +634,21 @@ class ModelShield:
             res = self._qp.solve(q=self._q, C=C, l=l)
         u = np.minimum(np.maximum(res.x, self.u_low), self.u_high)
         ref_clipped = np.minimum(np.maximum(ur, self.u_low), self.u_high)
-        intervened = bool(np.max(np.abs(u - ref_clipped)) > 1e-9)
+        intervened = bool(np.abs(u - ref_clipped).max() > 1e-9)
         self.n_steps += 1
         self.n_interventions += intervened
         self.n_infeasible += not res.found
         self.n_nonfinite += nonfinite
         self._method.absorb(yv, u)
         self._k += 1
-        slack = float(np.max(l - C @ u, initial=0.0))
+        # the violation of the rows, for an infeasible QP only (the backup's slack)
+        slack = 0.0 if res.found else max(float((l - C @ u).max()), 0.0)
         info = {
             "u_ref": ur,
             "u_safe": u,
             "intervened": intervened,
             "feasible": bool(res.found),
-            "slack": max(slack, 0.0) if not res.found else 0.0,
+            "slack": slack,
             "row_values": V[:, 0] + C @ u + (V[:, 1 + m :] @ dhat if p else 0.0) - margin,
             "margin": margin,
             "state_estimate": xhat,
