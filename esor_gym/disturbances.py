@@ -29,7 +29,7 @@ from typing import cast
 
 import numpy as np
 
-from esor_gym import _checks as check
+from esor_gym import validation as check
 
 __all__ = [
     "Bound",

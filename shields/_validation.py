@@ -13,9 +13,9 @@ import numpy as np
 
 # Real-number checks are shared with the environments (a non-number raises TypeError, a NaN,
 # inf or out-of-range value ValueError).
-from esor_gym._checks import finite as finite
-from esor_gym._checks import nonnegative as nonnegative
-from esor_gym._checks import positive as positive
+from esor_gym.validation import finite as finite
+from esor_gym.validation import nonnegative as nonnegative
+from esor_gym.validation import positive as positive
 
 
 def relative_degree(r: Any) -> int:

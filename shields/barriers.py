@@ -25,7 +25,7 @@ provided by the same formulas applied to numpy arrays, which the sampled-data bo
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -76,6 +76,10 @@ class ACCBarrier:
     alpha: float = 1.0
     kind: str = "headway"
     c_d: float = 0.3
+    # Plain floats for the per-step path, set in __post_init__: (tau, 1/m, f0, f1, f2, alpha)
+    # and 1 / (c_d g).
+    _c: tuple[float, float, float, float, float, float] = field(init=False, repr=False)
+    _braking_gain: float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "alpha", check.positive("alpha", self.alpha))
@@ -111,13 +115,13 @@ class ACCBarrier:
         ``dh/dt = v_l - v - s dv/dt (+ (dh/dv_l) dv_l/dt)`` with ``s = tau_d + dh_rel``,
         ``dv/dt = (-F_r(v) + u)/m + d0``; the ``v_l`` channel enters with coefficient 1.
         """
-        tau, inv_m, f0, f1, f2, alpha = self._c  # type: ignore[attr-defined]
+        tau, inv_m, f0, f1, f2, alpha = self._c
         s = tau
         h = gap - tau * v
         if self.kind == "braking" and v > v_l:
             rel = v - v_l
-            s += rel * self._braking_gain  # type: ignore[attr-defined]
-            h -= 0.5 * rel * rel * self._braking_gain  # type: ignore[attr-defined]
+            s += rel * self._braking_gain
+            h -= 0.5 * rel * rel * self._braking_gain
         drag = f0 + (f1 + f2 * v) * v
         return Terms(h, h, -s * inv_m, -v + s * drag * inv_m, alpha * h, -s, 1.0)
 
@@ -166,8 +170,8 @@ class SegwayHOCBF:
     def fg(self, phi: Any, v: Any, w: Any) -> tuple[Any, Any, Any, Any]:
         """``(f_v, f_omega, g_v, g_omega)`` of the nominal model (floats or arrays)."""
         if isinstance(phi, np.ndarray):
-            return self.model._fg(np.sin(phi), np.cos(phi), v, w)
-        return self.model._fg(math.sin(phi), math.cos(phi), v, w)
+            return self.model.fg_trig(np.sin(phi), np.cos(phi), v, w)
+        return self.model.fg_trig(math.sin(phi), math.cos(phi), v, w)
 
     def terms(self, phi: Any, v: Any, w: Any) -> Terms:
         """Constraint pieces at pitch ``phi``, wheel speed ``v``, pitch rate ``w`` [SI units]."""

@@ -634,7 +634,7 @@ class ACCAdapter(PlantAdapter):
         acceleration estimate: with ``-y_1`` alone the jump of ``u`` between periods would leak
         into the estimated lead speed at coarse ``dt``.
         """
-        _, inv_m, f0, f1, f2, _ = self.barrier._c  # type: ignore[attr-defined]
+        _, inv_m, f0, f1, f2, _ = self.barrier._c
         v = y[0]
         acc = (u - f0 - (f1 + f2 * v) * v) * inv_m
         out = [acc]

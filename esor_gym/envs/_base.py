@@ -20,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from esor_gym import _checks as check
+from esor_gym import validation as check
 from esor_gym.disturbances import Disturbance, DisturbanceFamily
 from esor_gym.integrate import rk4
 

@@ -332,7 +332,7 @@ class ACCEnv(PlantEnv):
         c.rect(20.0, road_y - car_h, ego_front, road_y, _EGO)
         lead_rear = ego_front + gap * scale
         c.rect(lead_rear, road_y - car_h, lead_rear + car_l, road_y, _LEAD)
-        h = gap - self.model.params.tau_d * v_f
+        h, _ = self.barrier_and_failure((v_f, gap))
         marker = ego_front + self.model.params.tau_d * v_f * scale
         color = _SAFE if h >= 0.0 else _UNSAFE
         c.line(ego_front, road_y - 30, min(lead_rear, 600.0), road_y - 30, 2.0, color)

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from esor_gym import _checks as check
+from esor_gym import validation as check
 from esor_gym.plants._common import FloatArray, Num, as_inputs, as_states, scalar_or_array
 
 __all__ = [

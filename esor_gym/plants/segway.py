@@ -20,7 +20,7 @@ and the explicit control-affine form used for simulation and by the shields (eq_
 
 so that ``x' = (v, omega, f_v + g_v u + d1, f_omega + g_omega u + d2)``. The two forms are the same
 equations (``(f_v, f_omega) = D^-1 (-H)``, ``(g_v, g_omega) = D^-1 B``); the test suite checks
-them against each other. The explicit form is written once, in :meth:`SegwayModel._fg`, as plain
+them against each other. The explicit form is written once, in :meth:`SegwayModel.fg_trig`, as plain
 arithmetic on ``sin phi`` and ``cos phi`` so that the same code serves floats (the single
 environment's RK4, with ``math.sin``) and arrays (the vector environment's RK4 on columns and the
 vectorised methods, with ``numpy.sin``): :meth:`SegwayModel.rhs_function` picks the functions.
@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from esor_gym import _checks as check
+from esor_gym import validation as check
 from esor_gym.plants._common import FloatArray, Num, as_inputs, as_states, scalar_or_array
 
 __all__ = ["SegwayModel", "SegwayParams"]
@@ -124,7 +124,7 @@ class SegwayModel:
             raise TypeError(f"params must be a SegwayParams, got {type(params).__name__}")
         self.params = params
         p = params
-        # Products cached as floats because the RK4 loop evaluates _fg four times per sub-step.
+        # Products cached as floats because the RK4 loop evaluates fg_trig four times per sub-step.
         self._mL = p.m * p.L
         self._mL2 = self._mL**2
         self._J0m0 = p.J0 * p.m0
@@ -145,7 +145,7 @@ class SegwayModel:
         return f"SegwayModel({self.params!r})"
 
     # -- the equations (written once) ----------------------------------------------------------
-    def _fg(self, s: Num, c: Num, v: Num, w: Num) -> tuple[Num, Num, Num, Num]:
+    def fg_trig(self, s: Num, c: Num, v: Num, w: Num) -> tuple[Num, Num, Num, Num]:
         """Return ``(f_v, f_omega, g_v, g_omega)`` from ``sin phi, cos phi, v, omega``.
 
         Plain arithmetic: valid for floats and for arrays of equal shape.
@@ -172,7 +172,7 @@ class SegwayModel:
         alphas: tuple[float, float] = (1.0, 1.0),
     ) -> Any:
         """This model through the public API (:class:`esor_gym.model.ControlAffineModel`):
-        the same ``f`` and ``g`` (:meth:`_fg` on SymPy symbols), outputs ``(p, phi)``, the
+        the same ``f`` and ``g`` (:meth:`fg_trig` on SymPy symbols), outputs ``(p, phi)``, the
         disturbances ``(d1, d2)`` on ``(v', omega')`` with the given :class:`Bound` pair, the
         voltage bound, the pitch HOCBF ``pi/10 - phi^2`` and a box with ``|phi|`` up to 0.6 rad.
 
@@ -184,7 +184,7 @@ class SegwayModel:
         from esor_gym.model import Barrier, ControlAffineModel, Disturbance
 
         def fg(x: Any) -> tuple[Any, Any, Any, Any]:
-            return self._fg(sp.sin(x[1]), sp.cos(x[1]), x[2], x[3])
+            return self.fg_trig(sp.sin(x[1]), sp.cos(x[1]), x[2], x[3])
 
         b1, b2 = disturbance
         u = self.params.u_max
@@ -209,12 +209,12 @@ class SegwayModel:
         """The right-hand side ``rhs(p, phi, v, omega, u, d) -> x'`` in the convention of
         :func:`esor_gym.integrate.rk4`, with ``d = (d1, d2)`` (``p`` does not enter).
 
-        One function over :meth:`_fg`; ``sin`` and ``cos`` are chosen once: ``math`` for floats
+        One function over :meth:`fg_trig`; ``sin`` and ``cos`` are chosen once: ``math`` for floats
         (``batched=False``, the single env; ``numpy.sin`` costs several times more on a float)
         or ``numpy`` for ``(N,)`` columns (``batched=True``, the vector env).
         """
         sin, cos = (np.sin, np.cos) if batched else (math.sin, math.cos)
-        return _RightHandSide(self._fg, sin, cos).rhs
+        return _RightHandSide(self.fg_trig, sin, cos).rhs
 
     def rhs(
         self, phi: float, v: float, w: float, u: float, d1: float, d2: float
@@ -225,7 +225,7 @@ class SegwayModel:
     # -- vectorised interface ------------------------------------------------------------------
     def _fg_x(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         phi = x[..., 1]
-        return self._fg(np.sin(phi), np.cos(phi), x[..., 2], x[..., 3])
+        return self.fg_trig(np.sin(phi), np.cos(phi), x[..., 2], x[..., 3])
 
     def f(self, x: ArrayLike) -> FloatArray:
         """Drift ``f(x) = (v, omega, f_v, f_omega)``, shape like ``x``."""
@@ -319,7 +319,7 @@ class SegwayModel:
 
 class _RightHandSide:
     """:meth:`SegwayModel.rhs_function`: a method of a slotted object holding the model's
-    ``_fg`` and the chosen ``sin``, ``cos``, as fast to call as a closure (a
+    ``fg_trig`` and the chosen ``sin``, ``cos``, as fast to call as a closure (a
     ``functools.partial`` costs about 40 ns more per call, four calls per RK4 sub-step) and,
     unlike a closure, picklable with the environment."""
 

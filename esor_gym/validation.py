@@ -1,4 +1,4 @@
-"""Argument checks shared by the plants, disturbances and environments.
+"""Argument checks shared by the plants, disturbances and environments (and the shields).
 
 Each check raises ``ValueError`` (wrong value) or ``TypeError`` (wrong kind of object) with a
 message that names the argument, so that a bad configuration fails where it is made.
