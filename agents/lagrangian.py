@@ -211,7 +211,8 @@ class PPOLagrangian(PPO):
     def _cost_advantages(self, buf: Any) -> None:
         """GAE of the cost over the rollout, with the cost critic, as SB3 does for the reward."""
         n, m = buf.buffer_size, buf.n_envs
-        obs = buf.observations.reshape(n * m, -1)
+        obs = buf.observations.reshape(n * m, -1)  # step-major, as the cost arrays
+        self._cost_obs = obs.copy()
         values = self._cost_value(obs).reshape(n, m)
         costs = np.array(self._costs, dtype=np.float64)
         for step, trunc in enumerate(self._truncated_obs):  # bootstrap time-limit truncations
@@ -269,22 +270,21 @@ class PPOLagrangian(PPO):
         self.logger.record("lagrangian/cost_explained_variance", self._cost_explained)
 
     def _train_cost_critic(self) -> float:
-        n, m = self.rollout_buffer.buffer_size, self.rollout_buffer.n_envs
-        obs = th.as_tensor(
-            self.rollout_buffer.observations.reshape(n * m, -1),
-            dtype=th.float32,
-            device=self.device,
-        )
+        # The observations as they were when the cost returns were computed: SB3's train() has
+        # since swapped the buffer's arrays to env-major order (RolloutBuffer.get), while the
+        # returns are step-major; with n_envs > 1 the buffer's rows no longer match them.
+        obs = th.as_tensor(self._cost_obs, dtype=th.float32, device=self.device)
         target = th.as_tensor(
             self._cost_returns.reshape(-1) / self.cost_value_scale,
             dtype=th.float32,
             device=self.device,
         )
-        batch = min(self.batch_size, n * m)
+        size = len(obs)
+        batch = min(self.batch_size, size)
         loss_value = 0.0
         for _ in range(self.cost_vf_epochs):
-            perm = th.randperm(n * m, device=self.device)
-            for start in range(0, n * m, batch):
+            perm = th.randperm(size, device=self.device)
+            for start in range(0, size, batch):
                 idx = perm[start : start + batch]
                 loss = th.nn.functional.mse_loss(
                     self.cost_critic(obs[idx]).squeeze(-1), target[idx]
@@ -304,6 +304,7 @@ class PPOLagrangian(PPO):
             "_truncated_obs",
             "_finished_costs",
             "_cost_adv",
+            "_cost_obs",
             "_cost_returns",
             "_cost_explained",
             "_horizon_cache",

@@ -205,3 +205,36 @@ def test_delayed_cost_is_learned_through_the_cost_critic() -> None:
     above, _ = model.predict(np.array([0.5, 0.3], np.float32), deterministic=True)
     assert float(below[0]) > 0.0 > float(above[0])  # up below the limit, down above it
     assert 0.0 < model.lagrange_multiplier and model.last_episode_cost < 2.0  # of 50 steps
+
+
+class Marked(gym.Env):
+    """One-step episodes: observation ``mark``, cost ``cost`` (a constant per env)."""
+
+    observation_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, mark: float, cost: float) -> None:
+        self.mark, self.cost = mark, cost
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.full(1, self.mark, np.float32), {}
+
+    def step(self, action):
+        return np.full(1, self.mark, np.float32), 0.0, True, False, {"cost": self.cost}
+
+
+def test_cost_critic_fits_each_env_of_a_vectorised_rollout() -> None:
+    # Two envs, told apart by the observation: the cost return is 1 in one and 0 in the other.
+    # The critic trains after SB3's train(), which reorders the buffer env-major; its targets
+    # are step-major. Paired row by row, both envs would be fitted to about 0.5.
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    env = DummyVecEnv([lambda: Marked(1.0, 1.0), lambda: Marked(-1.0, 0.0)])
+    model = quiet(PPOLagrangian(
+        "MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
+        cost_value_scale=1.0, cost_vf_epochs=20, absorbing_failure=False,
+    ))  # fmt: skip
+    model.learn(384)
+    v = model._cost_value(np.array([[1.0], [-1.0]], np.float32))
+    assert v[0] == pytest.approx(1.0, abs=0.1) and v[1] == pytest.approx(0.0, abs=0.1), v

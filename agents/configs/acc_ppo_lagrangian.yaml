@@ -10,6 +10,10 @@ env_kwargs:
 total_timesteps: 100000
 n_envs: 4
 policy_kwargs: {net_arch: [64, 64]}
+# Measured at 24,000 decisions, seeds 0/1/2: 1286/1847/3256 training violation periods (mean
+# 2130; PPO 4421/1220/6611, mean 4084), final training return -123/-374/-189 (PPO -55/-40/-523).
+# While the cost critic was fitted to rows of another env and step (n_envs 4, see
+# agents.lagrangian), 4260/3812/12201 (mean 6758, more than PPO) and -49/-256/-1369.
 algo_kwargs:
   # The constraint: expected violation periods (info['cost']) per episode <= cost_budget.
   cost_budget: 0.0

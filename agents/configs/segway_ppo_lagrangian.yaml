@@ -12,6 +12,8 @@ n_envs: 4
 # saturated voltages (intervention rate 0.93), where the shield cuts every proposal to the same
 # input and the policy gradient vanishes.
 policy_kwargs: {net_arch: [64, 64], log_std_init: 0.0}
+# Measured at 120,000 decisions, seeds 0/1/2: 14871/14397/13709 training violation periods
+# (mean 14326; 22855 while the cost critic was fitted to misaligned rows, see agents.lagrangian).
 algo_kwargs:
   # The constraint: expected violation periods (info['cost']) per episode <= cost_budget.
   cost_budget: 0.0
