@@ -256,10 +256,6 @@ class BatchShield:
         self._method.absorb(ycols, u, x, d_hat)  # after the info copies: x, d_hat may view it
         return u.copy(), info
 
-    def _sd_bound(self, x: tuple[Any, ...]) -> Any:
-        """The adapter's ``sd_bound_at`` (constant on the ACC; the Segway's table on arrays)."""
-        return self.adapter.sd_bound_at(x, self._omega_err)
-
     def _solve(
         self, a: FloatArray, b: FloatArray, r: FloatArray, clf_row: tuple[Any, Any] | None
     ) -> tuple[FloatArray, BoolArray, FloatArray]:

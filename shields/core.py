@@ -185,8 +185,8 @@ class Shield:
             )
         if margin not in modes:
             raise ShieldError(
-                f"margin {margin!r} needs barrier='certified' on the ACC; the {adapter.kind} "
-                f"barrier takes margin {' or '.join(repr(m) for m in modes)}"
+                f"the {adapter.kind} barrier takes margin {' or '.join(repr(m) for m in modes)}, "
+                f"not {margin!r}" + (f" ({adapter.margin_hint})" if adapter.margin_hint else "")
             )
         method_cls.validate(adapter, interval=interval)
         if qp_backend not in QP_BACKENDS:

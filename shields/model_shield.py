@@ -594,7 +594,13 @@ class ModelShield:
         nr = rows.n_rows
         npart = 1 + m + p
         xs = xhat.tolist()  # Python floats: the compiled rows' arithmetic is cheaper on them
-        out = np.array(rows.values(*xs))
+        try:
+            out = np.array(rows.values(*xs), dtype=np.float64)
+        except (ArithmeticError, TypeError):
+            # a division by an exact 0, an overflow or a complex power: numpy's scalars give
+            # inf or nan there, as the rows' numpy evaluation always did (the QP then refuses)
+            with np.errstate(all="ignore"):
+                out = np.array(rows.values(*xhat), dtype=np.float64)
         V = out[: nr * npart].reshape(nr, npart)
         G = np.abs(out[nr * npart :].reshape(nr, npart * n))
         cell = 0  # _cell_index on floats: numpy costs more than the arithmetic for one point

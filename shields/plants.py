@@ -139,7 +139,8 @@ class PlantAdapter:
             instead of one row ``a u >= b`` from :meth:`terms`.
         unknown_rate_term: the barrier's derivative holds a term no method estimates (the
             braking barrier's lead acceleration), bounded by :meth:`unknown_rate_margin`.
-        margin_modes: the margin modes the barrier takes, the default first.
+        margin_modes: the margin modes the barrier takes, the default first; ``margin_hint``
+            what to change for another (shown when a mode is refused).
         clf: the speed CLF of the optional CLF row, or ``None`` where the plant has none.
         model: the nominal plant model (``dynamics(x, u)``; aR-QP's predictor).
         kind: the barrier's name in the certificate.
@@ -165,6 +166,7 @@ class PlantAdapter:
     interval_constraint: bool = False
     unknown_rate_term: bool = False
     margin_modes: tuple[str, ...] = ("certified", "rigorous", "steady_state")
+    margin_hint: str = ""
     clf: Any = None
     kind: str = "hocbf"
     model: Any = None
@@ -341,6 +343,8 @@ class ACCAdapter(PlantAdapter):
         self.margin_modes = (
             ("certified",) if self.certified_barrier else ("steady_state", "rigorous")
         )
+        if not self.certified_barrier:
+            self.margin_hint = "margin 'certified' needs barrier='certified' on the ACC"
         self.lead_speed_measured = bool(lead_speed_measured)
         self.n_outputs = 3 if self.lead_speed_measured else 2
         self.channel_states = (0, 1)

@@ -548,3 +548,38 @@ def test_a_second_shield_of_the_same_configuration_reuses_the_derivation() -> No
         envs[1].model, dt=0.02, noise_bound=envs[1].noise_bound, start_at_rest=True, certify="off"
     )
     assert c.certificate is not a.certificate  # another dt: derived anew
+
+
+def test_rows_that_fail_on_python_floats_are_evaluated_on_numpy_scalars(
+    shielded: ModelSafetyShield,
+) -> None:
+    """The compiled rows run on Python floats (cheaper); where those raise (a division by an
+    exact 0, an overflow, a complex power) the step evaluates them on numpy scalars instead, as
+    before, and decides the same."""
+    import dataclasses
+
+    sh = shielded.shield
+    twin = ModelShield(
+        sh.model, dt=sh.dt, noise_bound=sh.noise_bound, start_at_rest=True, certify="off"
+    )
+    rows = sh._rows
+    kinds: list[str] = []
+
+    def picky(*x: float) -> list[float]:
+        if all(type(v) is float for v in x):
+            kinds.append("float")
+            raise ZeroDivisionError("float division by zero")
+        kinds.append("numpy")
+        return rows.values(*x)
+
+    twin._rows = dataclasses.replace(rows, values=picky)
+    obs, _ = shielded.reset(seed=4)
+    twin.reset(obs)
+    for k in range(30):
+        u_ref = np.array([0.8, -0.3 + 0.02 * k])
+        u, info = sh.filter(obs, u_ref)
+        u_twin, info_twin = twin.filter(obs, u_ref)
+        assert np.array_equal(u, u_twin)
+        assert np.array_equal(info["row_values"], info_twin["row_values"])
+        obs, *_ = shielded.env.step(u / sh.u_max)
+    assert kinds == ["float", "numpy"] * 30

@@ -794,3 +794,29 @@ def test_dense_free_check_needs_a_diagonal_positive_p() -> None:
         res = qp.solve(P=P, q=q, C=C, l=l, u=u) if k == 0 else qp.solve(q=q)
         assert_allclose(res.x, np.linalg.solve(P, -q), atol=1e-8)
     assert qp.n_free == 0
+
+
+def test_dense_free_check_follows_p_given_back_and_declines_bad_data() -> None:
+    """A P given back after a free step (equal to what proxsuite holds) is the P the next free
+    check uses; NaN rows and an empty box are never answered as free; the validated path
+    refuses bounds that cannot be met."""
+    P1 = np.array([[2.0, 0.5], [0.5, 1.0]])
+    C, l, u = np.array([[1.0, 1.0]]), np.array([-100.0]), np.array([100.0])
+    q = np.array([1.0, -2.0])
+    qp = DenseQP(2, 1, check=False)
+    qp.solve(P=P1, q=q, C=C, l=l, u=u)
+    assert qp.solve(P=np.eye(2), q=q).iterations == 0  # free, with P = I
+    assert_allclose(qp.solve(P=P1, q=q).x, np.linalg.solve(P1, -q), atol=1e-8)
+    assert qp.solve(P=np.diag([4.0, 1.0]), q=q).x == pytest.approx([-0.25, 2.0])
+    assert qp.solve(P=P1, q=q).x == pytest.approx(np.linalg.solve(P1, -q), abs=1e-8)
+    one = {"P": 2.0 * np.eye(1), "C": np.ones((1, 1)), "l": np.array([-5.0]), "u": np.array([5.0])}
+    box = {"lb": -np.ones(1), "ub": np.ones(1)}
+    qp = DenseQP(1, 1, check=False)
+    qp.solve(q=np.zeros(1), **one, **box)
+    bad = qp.solve(q=np.array([-1.0]), C=np.array([[np.nan]]))
+    assert qp.n_free == 0 and not bad.found  # proxsuite, and the shield's backup, decide
+    checked = DenseQP(1, 1)
+    with pytest.raises(QPError, match="lb > ub"):
+        checked.solve(q=np.zeros(1), **one, lb=np.ones(1), ub=np.zeros(1))
+    with pytest.raises(QPError, match="l > u"):
+        checked.solve(q=np.zeros(1), **{**one, "l": np.array([6.0])}, **box)

@@ -117,8 +117,8 @@ def test_unknown_method_names_list_the_registry(worst_case_d0) -> None:
         (
             {},
             {"barrier": "headway", "margin": "certified"},
-            "margin 'certified' needs barrier='certified' on the ACC; the headway barrier "
-            "takes margin 'steady_state' or 'rigorous'",
+            "the headway barrier takes margin 'steady_state' or 'rigorous', not 'certified' "
+            r"\(margin 'certified' needs barrier='certified' on the ACC\)",
         ),
         ({}, {"margin": "exact"}, "unknown margin mode 'exact'"),
         ({"lead_speed_measured": False}, {"method": "nominal"}, "exogenous channel 'v_l'"),

@@ -66,8 +66,8 @@ class ARMethod(BarrierTermMethod):
         ad = self.adapter
         # The estimate of each channel's state equation; a measured channel is its output.
         d_hat = [
-            v_l if measured else float(dh[i])
-            for i, measured in zip(ad.channel_states, ad.measured_channels, strict=True)
+            float(dh[i]) if out is None else y[out]
+            for i, out in zip(ad.channel_states, ad.channel_outputs, strict=True)
         ]
         return x, d_hat, v_l
 

@@ -128,6 +128,9 @@ def check_problem(
     ):
         if np.any(arr == bad):
             raise QPInputError(f"{name} contains {bad}: that bound can never be met")
+    for lo_name, lo, hi_name, hi in (("l", l, "u", u), ("lb", lb, "ub", ub)):
+        if np.any(lo > hi):
+            raise QPInputError(f"{lo_name} > {hi_name}: that bound can never be met")
     if not np.allclose(P, np.swapaxes(P, -1, -2), rtol=1e-10, atol=1e-12):
         raise QPInputError("P must be symmetric")
     if require_pd:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -53,10 +54,12 @@ class DenseQP:
     multipliers are a poor warm start.
 
     Cost, for n <= 2 (measured on a 2-core x86 machine): proxsuite's ``update`` + ``solve``
-    take ~1-2 us per call plus ~2.5-3 us per iteration, and the shields' QPs need 2-5 of them
-    after a warm start, so ~10-20 us per step; with ``check=False`` this class adds ~4-6 us of
-    Python (the change test of each array passed, the copies of x and z, the result). With
-    ``check=True`` the validation of every call dominates (~40 us).
+    take ~1-2 us per call plus ~2.5-3.5 us per iteration, and the shields' QPs need 3-5 of them
+    at ``eps_abs`` 1e-9, warm or cold (its defaults, 1e-5 without the gap test, still take 1-3:
+    9-12 us), so ~15-20 us per step; with ``check=False`` this class adds ~2 us of Python (the
+    change test of each array passed, the copies of x and z, the result). A step the free check
+    answers costs ~6-9 us instead, all of it Python. With ``check=True`` the validation of every
+    call dominates (~40 us).
 
     Args:
         n: Number of variables.
@@ -211,11 +214,10 @@ class DenseQP:
                     new[k] = v
                     changed.append((k, b))
             k += 1
+        if given[0] != self._given[0]:  # a new P (against the last given, not proxsuite's)
+            self._set_pdiag(self._array_from(given[0], 0))
         self._given = given
-        if new[0] is not None:
-            self._set_pdiag(new[0])
         if self._pdiag is not None:
-            t0 = _clock()
             free = self._free(given)
             if free is not None:
                 return free
@@ -264,16 +266,25 @@ class DenseQP:
 
         In Python floats (the data read from its bytes without copies): for the shields'
         few variables and rows numpy's per-call overhead would cost more than the arithmetic.
+        Conservative: an empty box, a non-finite point or a row that is not provably met
+        (NaN data compares false) leave the problem to proxsuite.
         """
         t0 = _clock()
         q = memoryview(given[1]).cast("d")
         d = self._pdiag_list
-        x = [-qi / di for qi, di in zip(q, d, strict=True)]
+        free = [-qi / di for qi, di in zip(q, d, strict=True)]
+        x = free
         if self.box:
             lb, ub = memoryview(given[5]).cast("d"), memoryview(given[6]).cast("d")
             x = [
                 lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(x, lb, ub, strict=True)
             ]
+            for v, lo, hi in zip(x, lb, ub, strict=True):
+                if not lo <= v <= hi:  # lb > ub, or NaN
+                    return None
+        for v in x:
+            if not -math.inf < v < math.inf:
+                return None
         m, n = self.m, self.n
         if m:
             C = memoryview(given[2]).cast("d")
@@ -282,7 +293,7 @@ class DenseQP:
                 r = 0.0
                 for j in range(n):
                     r += C[i * n + j] * x[j]
-                if r < lo_r[i] or r > hi_r[i]:
+                if not lo_r[i] <= r <= hi_r[i]:
                     return None
         self.n_solves += 1
         self.n_free += 1
@@ -298,7 +309,10 @@ class DenseQP:
             _clock() - t0,
             QPStatus.SOLVED,
             np.zeros(m),
-            np.array([-v for v in g]) if self.box else None,
+            # stationarity P x + q + z_box = 0; exactly 0 on the coordinates left free
+            np.array([0.0 if v == f else -gi for v, f, gi in zip(x, free, g, strict=True)])
+            if self.box
+            else None,
         )
 
     def _solve_checked(
