@@ -176,6 +176,16 @@ class ESOMethod(ShieldMethod):
             )
             self.eso_schedules.append(sched)
             self.eso_tables.append(sched.table())
+        # What interval_bounds reads per ESO: its channel, its f entry, the ESO, its table.
+        self._interval_reads = [
+            (ch.channel, ch.r, eso, tab)
+            for ch, eso, tab in zip(
+                self.adapter.eso_channels, self.esos, self.eso_tables, strict=True
+            )
+        ]
+        n_ch = len(self.adapter.channel_names)
+        self._centres: list[Any] = [None] * n_ch  # refilled every step
+        self._errors: list[Any] = [None] * n_ch
 
     def channel_widths(self) -> list[float]:
         """Twice each ESO's steady error bound; a measured channel's noise band.
@@ -270,9 +280,8 @@ class ESOMethod(ShieldMethod):
         """From the outputs, their noise bounds and the ESO estimates with this step's error
         bounds, intersected with the declared ranges (the adapter's ``estimated_rows``)."""
         k = 0 if first else self.shield.n_steps
-        centres: list[Any] = [None] * len(self.adapter.channel_names)
-        errors: list[Any] = [None] * len(centres)
-        for ch, eso, tab in zip(self.channels, self.esos, self.eso_tables, strict=True):
-            centres[ch.channel] = eso.values()[ch.r]
-            errors[ch.channel] = tab[k if k < len(tab) else -1][ch.r]
+        centres, errors = self._centres, self._errors
+        for j, r, eso, tab in self._interval_reads:
+            centres[j] = eso.values()[r]
+            errors[j] = tab[k if k < len(tab) else -1][r]
         return self.adapter.estimated_rows(y, centres, errors)
