@@ -383,8 +383,8 @@ class ControlAffineModel:
         if abs(np.linalg.det(Jn)) < 1e-12:
             raise ModelError("the chain coordinates do not determine the state (singular map)")
         zero = {xi: 0 for xi in self.x}
-        offset = np.array([float(c.subs(zero)) for c in coords])
-        return np.linalg.inv(Jn), offset
+        offset = np.array([float(c.subs(zero)) for c in coords], dtype=np.float64)
+        return np.asarray(np.linalg.inv(Jn), dtype=np.float64), offset
 
     def _barrier(self, barrier: Barrier) -> BarrierChain:
         if not isinstance(barrier, Barrier):

@@ -53,7 +53,7 @@ class SB3VecEnv(VecEnv):
     def reset(self) -> VecEnvObs:
         seeds = self._seeds if any(s is not None for s in self._seeds) else None
         options = self._options[0] if self._options[0] else None
-        obs, info = self.venv.reset(seed=seeds, options=options)
+        obs, info = self.venv.reset(seed=seeds, options=options)  # type: ignore[arg-type]  # a seed per sub-env; gymnasium types one
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = self._split(info, self.info_keys)
@@ -87,7 +87,7 @@ class SB3VecEnv(VecEnv):
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
         """The vector env's attribute, once per requested sub-env (they share it)."""
-        return [getattr(self.venv.unwrapped, attr_name)] * len(self._get_indices(indices))
+        return [getattr(self.venv.unwrapped, attr_name)] * len(list(self._get_indices(indices)))
 
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
         setattr(self.venv.unwrapped, attr_name, value)
@@ -97,8 +97,8 @@ class SB3VecEnv(VecEnv):
     ) -> list[Any]:
         """Call the vector env's method once; its result is returned for each sub-env."""
         result = getattr(self.venv.unwrapped, method_name)(*method_args, **method_kwargs)
-        return [result] * len(self._get_indices(indices))
+        return [result] * len(list(self._get_indices(indices)))
 
     def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
         """No sub-env is a wrapped single env (SB3 asks this for ``Monitor``)."""
-        return [False] * len(self._get_indices(indices))
+        return [False] * len(list(self._get_indices(indices)))

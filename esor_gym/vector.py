@@ -148,7 +148,7 @@ class SignalBank:
 class _PlantVectorEnv(VectorEnv):
     """Shared machinery: seeding, autoreset, action checks, observation and info buffers."""
 
-    metadata: ClassVar[dict[str, Any]] = {
+    metadata: dict[str, Any] = {  # noqa: RUF012
         "autoreset_mode": AutoresetMode.SAME_STEP,
         "render_modes": [],
     }
@@ -204,7 +204,9 @@ class _PlantVectorEnv(VectorEnv):
         self._reward = np.zeros(N)
         self._terminated = np.zeros(N, dtype=bool)
         self._truncated = np.zeros(N, dtype=bool)
-        n_obs = self.single_observation_space.shape[0]
+        shape = self.single_observation_space.shape
+        assert shape is not None  # a Box of outputs
+        n_obs = shape[0]
         self._y = np.empty((N, n_obs))
         self._obs = np.empty((N, n_obs), dtype=np.float32)
         self._d = np.zeros((N, n))

@@ -609,7 +609,10 @@ class Shield:
 
     def solve_with_qpsolvers(self, record: dict[str, Any], **solver_options: Any) -> float:
         """Re-solve a recorded step's QP through qpsolvers (cross-check); returns u [N or V]."""
-        res = solve_with_qpsolvers(**self.record_matrices(record), **solver_options)
+        m = self.record_matrices(record)
+        res = solve_with_qpsolvers(
+            m["P"], m["q"], m["C"], m["l"], m["u"], m["lb"], m["ub"], **solver_options
+        )
         return float(res.x[0]) * self.u_max
 
     # -- helpers ---------------------------------------------------------------------------------

@@ -1070,7 +1070,11 @@ class SegwayAdapter(PlantAdapter):
             known = shield.eso_channels_known if tables else None
             rest = (0.0, 0.0, 0.0, 0.0)
             c_rest = self.barrier.alpha1 * self.barrier.alpha2 * PHI_SAFE_SQ
-            m_rest = self.certified_margin(rest, rows, known) if rows is not None else 0.0
+            m_rest = (
+                self.certified_margin(rest, rows, known)
+                if rows is not None and known is not None
+                else 0.0
+            )
             M_rest = float(self.sd_bound_at(rest, shield._omega_err))
             need = m_rest + 0.5 * M_rest * self.dt
             dt_rest = 2.0 * max(c_rest - m_rest, 0.0) / M_rest if M_rest > 0 else math.inf

@@ -391,6 +391,7 @@ class ModelSafetyShield(gym.Wrapper):
             action_to_input, input_to_action = _affine_maps(
                 env.action_space, model.input_low, model.input_high
             )
+        assert action_to_input is not None and input_to_action is not None
         self._to_input = action_to_input
         self._to_action = input_to_action
         self._true_state = true_state

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from functools import partial
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -89,7 +89,7 @@ def resolve_family(
 class PlantEnv(gym.Env[ObsType, ActType]):
     """Base class: one scalar input scaled from ``[-1, 1]`` and outputs-only observations."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 100}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}  # noqa: RUF012
 
     #: Names of the observation entries, set by subclasses.
     obs_names: tuple[str, ...] = ()

@@ -22,7 +22,7 @@ start           ``(-6, U(-1, 1))`` at rest; goal ``(6, 0)``; obstacle radius 1 m
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -107,7 +107,7 @@ class PointMassEnv(PlantEnv):
         max_episode_seconds: truncation time.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "render_fps": 50}
+    metadata: dict[str, Any] = {"render_modes": [], "render_fps": 50}  # noqa: RUF012
     obs_names = ("px", "py")
     initial_state = (START_X, 0.0, 0.0, 0.0)
 

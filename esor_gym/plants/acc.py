@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -110,6 +110,12 @@ class ACCModel:
         return f"ACCModel({self.params!r})"
 
     # -- the equations (written once) ----------------------------------------------------------
+    @overload
+    def drag(self, v: float) -> float: ...
+
+    @overload
+    def drag(self, v: FloatArray) -> FloatArray: ...
+
     def drag(self, v: ArrayLike) -> float | FloatArray:
         """Resistance force ``F_r(v) = f0 + f1 v + f2 v^2`` [N] for speed(s) ``v`` [m/s]."""
         if isinstance(v, float):

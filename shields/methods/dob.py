@@ -60,7 +60,7 @@ class DOBMethod(BarrierTermMethod):
         return sum((terms.bd0, terms.bd1)[i] * d_hat[i] for i in (0, 1) if measured[i])
 
     def effect(self, terms: Any, d_hat: list[float]) -> float:
-        return self.dob.dhat + self._measured_effect(terms, d_hat)
+        return float(self.dob.dhat) + self._measured_effect(terms, d_hat)
 
     def margin(self, x: tuple[float, ...], terms: Any) -> float:
         return self.bound + self.adapter.dob_hold_error_at(x)
