@@ -32,7 +32,7 @@ all-true ``_key`` mask (gymnasium's vector-info convention).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, TypeVar, cast
 
 import gymnasium as gym
 import numpy as np
@@ -50,6 +50,9 @@ from esor_gym.integrate import rk4
 __all__ = ["ACCVectorEnv", "SegwayVectorEnv", "SignalBank"]
 
 FloatArray = NDArray[np.float64]
+
+#: The single env a vector env is made of (its prototype's type).
+EnvT = TypeVar("EnvT", bound=PlantEnv)
 
 _KIND_SINE = 0  # ConstantSignal and Sinusoid: offset + amplitude sin(omega t + phase)
 _KIND_STOP_AND_GO = 1
@@ -145,7 +148,7 @@ class SignalBank:
         )
 
 
-class _PlantVectorEnv(VectorEnv):
+class _PlantVectorEnv(VectorEnv, Generic[EnvT]):
     """Shared machinery: seeding, autoreset, action checks, observation and info buffers."""
 
     metadata: dict[str, Any] = {  # noqa: RUF012
@@ -153,6 +156,7 @@ class _PlantVectorEnv(VectorEnv):
         "render_modes": [],
     }
     _single_cls: ClassVar[type[PlantEnv]]
+    prototype: EnvT
     n_state: ClassVar[int]
     #: Columns of ``info["disturbance"]`` that hold the signal sample ``d`` of the plant's
     #: right-hand side (ACC: ``(d0, v_l)``; Segway: ``(d1, d2)``).
@@ -179,7 +183,7 @@ class _PlantVectorEnv(VectorEnv):
             )
         # The single environment validates the arguments and holds the models, families and
         # time grid: one source for every setting. It is never stepped.
-        self.prototype: PlantEnv = self._single_cls(**env_kwargs)
+        self.prototype = cast(EnvT, self._single_cls(**env_kwargs))
         if max_episode_steps is None:  # the env's time limit (max_episode_seconds)
             max_episode_steps = self.prototype.max_episode_steps
         self.env_kwargs = dict(env_kwargs)
@@ -196,7 +200,7 @@ class _PlantVectorEnv(VectorEnv):
         N, n = num_envs, self.n_state
         self._rngs: list[np.random.Generator | None] = [None] * N
         self._x = np.empty((N, n))
-        self._x[:] = self.prototype.initial_state  # type: ignore[attr-defined]
+        self._x[:] = self.prototype.initial_state
         self._k = np.zeros(N, dtype=np.int64)
         self._t = np.zeros(N)
         self._a = np.zeros(N)
@@ -217,9 +221,9 @@ class _PlantVectorEnv(VectorEnv):
         self._noise_std = self.prototype.noise_std
         self._noisy = self.prototype._noisy
         self._ready = False
-        self.model = self.prototype.model  # type: ignore[attr-defined]
-        self.true_model = self.prototype.true_model  # type: ignore[attr-defined]
-        self.disturbance_bounds = self.prototype.disturbance_bounds  # type: ignore[attr-defined]
+        self.model = self.prototype.model
+        self.true_model = self.prototype.true_model
+        self.disturbance_bounds = self.prototype.disturbance_bounds
         self._rhs = self.true_model.rhs_function(batched=True)
         self._rhs_unread = self.true_model.rhs_unread
         self._setup(num_envs)
@@ -317,7 +321,7 @@ class _PlantVectorEnv(VectorEnv):
             rng = self._rngs[i]
             self._sample(i, rng)
             # The start after the signals, in the single environment's draw order.
-            self._x[i] = self.prototype.draw_start(rng) if x0 is None else x0[i]  # type: ignore[attr-defined]
+            self._x[i] = self.prototype.draw_start(rng) if x0 is None else x0[i]
         self._k[idx] = 0
         self._u[idx] = 0.0
 
@@ -420,7 +424,7 @@ class _PlantVectorEnv(VectorEnv):
         raise NotImplementedError
 
 
-class ACCVectorEnv(_PlantVectorEnv):
+class ACCVectorEnv(_PlantVectorEnv[ACCEnv]):
     """N ``esor_gym/ACC-v0`` environments stepped together (see the module docstring).
 
     Args:
@@ -438,13 +442,13 @@ class ACCVectorEnv(_PlantVectorEnv):
     _signal_columns = (0, 1)
 
     def _setup(self, num_envs: int) -> None:
-        env: ACCEnv = self.prototype  # type: ignore[assignment]
+        env = self.prototype
         self.lead_speed_measured = env.lead_speed_measured
         self._d0 = SignalBank(num_envs)
         self._vl = SignalBank(num_envs)
 
     def _sample(self, i: int, rng: np.random.Generator) -> None:
-        env: ACCEnv = self.prototype  # type: ignore[assignment]
+        env = self.prototype
         self._d0.set(i, env.d0_family.sample(rng))  # same draw order as ACCEnv.reset
         self._vl.set(i, env.lead_family.sample(rng))
 
@@ -453,7 +457,7 @@ class ACCVectorEnv(_PlantVectorEnv):
         return self._d0.value(t, np.empty(n)), self._vl.value(t, np.empty(n))
 
     def _write_reward(self, a: FloatArray) -> None:
-        env: ACCEnv = self.prototype  # type: ignore[assignment]
+        env = self.prototype
         self._reward[...] = env.reward(self._x[:, 0], a, self._terminated)
 
     def _write_plant_outputs(self) -> None:
@@ -464,7 +468,7 @@ class ACCVectorEnv(_PlantVectorEnv):
             self._y[:, 2] = self._d[:, 1]
 
 
-class SegwayVectorEnv(_PlantVectorEnv):
+class SegwayVectorEnv(_PlantVectorEnv[SegwayEnv]):
     """N ``esor_gym/Segway-v0`` environments stepped together (see the module docstring).
 
     Args:
@@ -486,7 +490,7 @@ class SegwayVectorEnv(_PlantVectorEnv):
         self._d2 = SignalBank(num_envs)
 
     def _sample(self, i: int, rng: np.random.Generator) -> None:
-        env: SegwayEnv = self.prototype  # type: ignore[assignment]
+        env = self.prototype
         d1, d2 = env.disturbance_pair.sample(rng)  # same draw order as SegwayEnv.reset
         self._d1.set(i, d1)
         self._d2.set(i, d2)
@@ -496,7 +500,7 @@ class SegwayVectorEnv(_PlantVectorEnv):
         return self._d1.value(t, np.empty(n)), self._d2.value(t, np.empty(n))
 
     def _write_reward(self, a: FloatArray) -> None:
-        env: SegwayEnv = self.prototype  # type: ignore[assignment]
+        env = self.prototype
         self._reward[...] = env.reward(self._x[:, 0], self._x[:, 1], a, self._terminated)
 
     def _write_plant_outputs(self) -> None:

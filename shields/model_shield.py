@@ -61,7 +61,7 @@ from scipy import ndimage
 from esor_gym.model import ControlAffineModel
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
 from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
-from shields.model_methods import MODEL_METHODS, ModelMethod, ModelShieldError
+from shields.model_methods import MODEL_METHODS, ESOMethod, ModelMethod, ModelShieldError
 from shields.observers.eso import DiscreteESO
 from shields.qp import DenseQP, solve_small_qp_batch
 
@@ -697,11 +697,16 @@ class BatchModelShield:
         self.certificate = shield.certificate
         self.method, self.privileged = shield.method, False
         method = shield._method
+        if not isinstance(method, ESOMethod):  # the batch runs the method's ESOs on columns
+            raise ModelShieldError(
+                f"method {shield.method!r} is flagged batched but is no ESOMethod (the batch runs "
+                "the method's ESOs on columns)"
+            )
         self._eso = [
             DiscreteESO(e.r, e.omega_c, e.T, discretization="zoh", batch_size=N)
-            for e in method.esos  # type: ignore[attr-defined]
+            for e in method.esos
         ]
-        self._method = method
+        self._method: ESOMethod = method
         x, m, p = model.x, model.m, model.p
         rows = shield._rows
         parts = [e for bc in model.barrier_chains for e in (bc.a, *bc.b, *bc.e)]
@@ -732,7 +737,7 @@ class BatchModelShield:
             state = eso.xhat  # (N, r + 1): a live view of the batched observer's estimates
             state[idx] = 0.0
             state[idx, 0] = Y[idx, j]
-            state[idx, eso.r] = self._method._f0[j]  # type: ignore[attr-defined]
+            state[idx, eso.r] = self._method._f0[j]
         self._k[idx] = 0
         for a in (self.n_steps, self.n_interventions, self.n_infeasible, self.n_nonfinite):
             a[idx] = 0
@@ -763,14 +768,14 @@ class BatchModelShield:
             return xhat, np.zeros((self.num_envs, 0))
         F = np.column_stack([eso.fhat for eso in self._eso])
         meth = self._method
-        if not meth._drift_free:  # type: ignore[attr-defined]
+        if not meth._drift_free:
             F = F - np.column_stack(
-                [np.broadcast_to(v, (self.num_envs,)) for v in meth._drift(*xhat.T)]  # type: ignore[attr-defined]
+                [np.broadcast_to(v, (self.num_envs,)) for v in meth._drift(*xhat.T)]
             )
-        elif meth._drift_offset is not None:  # type: ignore[attr-defined]
-            F = F - meth._drift_offset  # type: ignore[attr-defined]
+        elif meth._drift_offset is not None:
+            F = F - meth._drift_offset
         sh = self.single
-        return xhat, np.minimum(np.maximum(F @ meth._Rinv.T, sh.d_low), sh.d_high)  # type: ignore[attr-defined]
+        return xhat, np.minimum(np.maximum(F @ meth._Rinv.T, sh.d_low), sh.d_high)
 
     def filter(self, Y: ArrayLike, U_ref: ArrayLike) -> tuple[FloatArray, dict[str, Any]]:
         """The safe inputs ``(N, m)`` for the measurements ``(N, outputs)`` and references."""
@@ -816,10 +821,10 @@ class BatchModelShield:
         self.n_infeasible += ~found
         self.n_nonfinite += bad
         meth = self._method
-        if meth._gain_constant:  # type: ignore[attr-defined]
-            known = [U @ a for a in meth._a_rows]  # type: ignore[attr-defined]
+        if meth._gain_constant:
+            known = [U @ a for a in meth._a_rows]
         else:
-            gains = [np.broadcast_to(v, (N,)) for v in meth._gain(*xhat.T)]  # type: ignore[attr-defined]
+            gains = [np.broadcast_to(v, (N,)) for v in meth._gain(*xhat.T)]
             known = [
                 sum(gains[i * m + j] * U[:, j] for j in range(m)) for i in range(len(self._eso))
             ]

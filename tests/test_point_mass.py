@@ -559,8 +559,9 @@ def test_rows_that_fail_on_python_floats_are_evaluated_on_numpy_scalars(
     import dataclasses
 
     sh = shielded.shield
-    twin = ModelShield(
-        sh.model, dt=sh.dt, noise_bound=sh.noise_bound, start_at_rest=True, certify="off"
+    plain, twin = (
+        ModelShield(sh.model, dt=sh.dt, noise_bound=sh.noise_bound, start_at_rest=True)
+        for _ in range(2)
     )
     rows = sh._rows
     kinds: list[str] = []
@@ -573,13 +574,15 @@ def test_rows_that_fail_on_python_floats_are_evaluated_on_numpy_scalars(
         return rows.values(*x)
 
     twin._rows = dataclasses.replace(rows, values=picky)
-    obs, _ = shielded.reset(seed=4)
+    env = gym.make("esor_gym/PointMass-v0")
+    obs, _ = env.reset(seed=4)
+    plain.reset(obs)
     twin.reset(obs)
     for k in range(30):
         u_ref = np.array([0.8, -0.3 + 0.02 * k])
-        u, info = sh.filter(obs, u_ref)
+        u, info = plain.filter(obs, u_ref)
         u_twin, info_twin = twin.filter(obs, u_ref)
         assert np.array_equal(u, u_twin)
         assert np.array_equal(info["row_values"], info_twin["row_values"])
-        obs, *_ = shielded.env.step(u / sh.u_max)
+        obs, *_ = env.step(u / sh.u_max)
     assert kinds == ["float", "numpy"] * 30

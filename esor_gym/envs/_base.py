@@ -99,6 +99,16 @@ class PlantEnv(gym.Env[ObsType, ActType]):
     _rhs: Callable[..., tuple[Any, ...]]
     _rhs_unread: tuple[int, ...] = ()
     _signal: Callable[[float], Any]
+    #: Set by subclasses: the nominal model (what a shield is built on), the true one (what is
+    #: integrated), the declared bounds of each disturbance channel and the default start.
+    model: Any
+    true_model: Any
+    disturbance_bounds: Any
+    initial_state: tuple[float, ...]
+
+    def draw_start(self, rng: np.random.Generator) -> tuple[float, ...]:
+        """The state an episode starts from (the vector env draws it with its own ``rng``)."""
+        return self.initial_state
 
     def _init_common(
         self,

@@ -211,7 +211,7 @@ class PointMassEnv(PlantEnv):
         }
 
 
-class PointMassVectorEnv(_PlantVectorEnv):
+class PointMassVectorEnv(_PlantVectorEnv[PointMassEnv]):
     """N ``esor_gym/PointMass-v0`` environments stepped together (see :mod:`esor_gym.vector`):
     the same RK4 on columns, the same rule, the same seeding and draw order; actions of shape
     ``(N, 2)``, ``info["disturbance"]`` of shape ``(N, 2)`` (the wind), ``info["u"]`` (N, 2)."""
@@ -236,7 +236,7 @@ class PointMassVectorEnv(_PlantVectorEnv):
         return np.clip(arr, -1.0, 1.0, out=self._a)
 
     def _sample(self, i: int, rng: np.random.Generator) -> None:
-        w1, w2 = self.prototype.wind_family.sample(rng)  # type: ignore[attr-defined]
+        w1, w2 = self.prototype.wind_family.sample(rng)
         self._w1.set(i, w1)
         self._w2.set(i, w2)
 
@@ -245,7 +245,7 @@ class PointMassVectorEnv(_PlantVectorEnv):
         return self._w1.value(t, np.empty(n)), self._w2.value(t, np.empty(n))
 
     def _write_reward(self, a: NDArray[np.float64]) -> None:
-        env: PointMassEnv = self.prototype  # type: ignore[assignment]
+        env = self.prototype
         effort = np.einsum("ij,ij->i", a, a)
         self._reward[...] = env.reward(self._x[:, 0], self._x[:, 1], effort)
 
