@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 
@@ -162,6 +163,56 @@ class Disturbance(DisturbanceFamily):
         """Return ``self``: a fixed signal consumes no randomness."""
         return self
 
+    def columns(self) -> tuple[Callable[..., Any], tuple[float, ...]] | None:
+        """How a vector env evaluates this signal on arrays: ``(formula, params)`` with
+        ``formula(t, *params, out=out)`` the same arithmetic as :meth:`value` over columns,
+        written into ``out`` (``t``, ``out`` and each parameter an (N,) array, one entry per
+        sub-env holding a signal of this formula), or ``None`` (the default): the vector env
+        then calls :meth:`value` per sub-env."""
+        return None
+
+
+def _constant_columns(t: Any, c: Any, *, out: Any) -> Any:
+    """:meth:`ConstantSignal.value` over columns."""
+    out[...] = c
+    return out
+
+
+def _sine_columns(t: Any, offset: Any, amplitude: Any, omega: Any, phase: Any, *, out: Any) -> Any:
+    """:meth:`Sinusoid.value` over columns, ``offset + amplitude sin(omega t + phase)`` in
+    place (the vector envs evaluate it at every RK4 stage)."""
+    np.multiply(omega, t, out=out)
+    out += phase
+    np.sin(out, out=out)
+    out *= amplitude
+    out += offset
+    return out
+
+
+def _stop_and_go_columns(
+    t: Any,
+    v_high: Any,
+    v_low: Any,
+    dv: Any,
+    t_ramp: Any,
+    t1: Any,
+    t2: Any,
+    t3: Any,
+    period: Any,
+    t_off: Any,
+    *,
+    out: Any,
+) -> Any:
+    """:meth:`StopAndGo.value` over columns (the same segments and ramp formula)."""
+    s = np.mod(t + t_off, period)
+    into = np.where(s < t2, s - t1, s - t3)  # time into the current ramp (if on one)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a flat profile has no ramp
+        ramp = 0.5 * dv * (1.0 - np.cos(np.pi * into / t_ramp))
+    out[...] = np.where(
+        s < t1, v_high, np.where(s < t2, v_high - ramp, np.where(s < t3, v_low, v_low + ramp))
+    )
+    return out
+
 
 class ConstantSignal(Disturbance):
     """``d(t) = c``."""
@@ -197,6 +248,9 @@ class ConstantSignal(Disturbance):
 
     def derivative(self, t: float) -> float:
         return 0.0
+
+    def columns(self) -> tuple[Callable[..., Any], tuple[float, ...]]:
+        return _constant_columns, (self.c,)
 
 
 class Sinusoid(Disturbance):
@@ -243,6 +297,9 @@ class Sinusoid(Disturbance):
 
     def value(self, t: float) -> float:
         return self.offset + self.amplitude * math.sin(self._omega * t + self.phase)
+
+    def columns(self) -> tuple[Callable[..., Any], tuple[float, ...]]:
+        return _sine_columns, (self.offset, self.amplitude, self._omega, self.phase)
 
     def derivative(self, t: float) -> float:
         return self.amplitude * self._omega * math.cos(self._omega * t + self.phase)
@@ -393,6 +450,19 @@ class StopAndGo(Disturbance):
         if s < self._t3:
             return 2, s - self._t2
         return 3, s - self._t3
+
+    def columns(self) -> tuple[Callable[..., Any], tuple[float, ...]]:
+        return _stop_and_go_columns, (
+            self.v_high,
+            self.v_low,
+            self._dv,
+            self._t_ramp,
+            self._t1,
+            self._t2,
+            self._t3,
+            self.period,
+            self.t_offset,
+        )
 
     def value(self, t: float) -> float:
         seg, s = self._phase(t)

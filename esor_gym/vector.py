@@ -31,7 +31,7 @@ all-true ``_key`` mask (gymnasium's vector-info convention).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar, Generic, TypeVar, cast
 
 import gymnasium as gym
@@ -41,7 +41,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from esor_gym.disturbances import ConstantSignal, Disturbance, Sinusoid, StopAndGo
+from esor_gym.disturbances import Disturbance
 from esor_gym.envs._base import OBS_LIMIT, PlantEnv, truncated_normal
 from esor_gym.envs.acc import ACCEnv
 from esor_gym.envs.segway import SegwayEnv
@@ -54,98 +54,67 @@ FloatArray = NDArray[np.float64]
 #: The single env a vector env is made of (its prototype's type).
 EnvT = TypeVar("EnvT", bound=PlantEnv)
 
-_KIND_SINE = 0  # ConstantSignal and Sinusoid: offset + amplitude sin(omega t + phase)
-_KIND_STOP_AND_GO = 1
-_KIND_OTHER = 2  # any other Disturbance: evaluated per slot with its own value()
-
 
 class SignalBank:
     """The disturbance signals of N sub-environments, one per slot, evaluated on arrays.
 
-    Constant, sinusoidal and stop-and-go signals (every named family) are stored as parameter
-    arrays and evaluated with the same arithmetic as their ``value`` methods, in numpy. A signal
-    of another type is evaluated with its own ``value`` per slot, a slow path (a Python loop
-    over those slots) kept so that user-defined families still work.
+    Each signal says how it is evaluated over columns (:meth:`Disturbance.columns`: a formula
+    written next to its ``value``, and its parameters); the slots that share a formula are
+    evaluated in one numpy call on their parameter columns. A signal without one (a
+    user-defined family) is evaluated with its own ``value`` per slot, a slow path (a Python
+    loop over those slots) kept so that such families still work.
     """
 
     def __init__(self, n: int) -> None:
         self.n = n
-        self.kind = np.zeros(n, dtype=np.int8)
-        # Sinusoid parameters (a constant c is offset c, amplitude 0).
-        self.offset = np.zeros(n)
-        self.amplitude = np.zeros(n)
-        self.omega = np.zeros(n)
-        self.phase = np.zeros(n)
-        # Stop-and-go parameters, see esor_gym.disturbances.StopAndGo.
-        self._sg = np.zeros((9, n))
         self.signals: list[Disturbance | None] = [None] * n
-        self._sg_idx = np.zeros(0, dtype=np.intp)
-        self._other_idx = np.zeros(0, dtype=np.intp)
-        self._constant = True
+        self._forms: list[tuple[Callable[..., Any], tuple[float, ...]] | None] = [None] * n
+        # (formula, slots or None for all, parameter columns, buffer) per formula
+        self._groups: list[
+            tuple[Callable[..., Any], NDArray[np.intp] | None, FloatArray, FloatArray]
+        ] = []
+        self._other: list[int] = []
+        self._where: dict[int, tuple[int, int]] = {}  # slot -> (group, column)
 
     def set(self, i: int, signal: Disturbance) -> None:
         """Store ``signal`` in slot ``i``."""
         self.signals[i] = signal
-        self.offset[i] = self.amplitude[i] = self.omega[i] = self.phase[i] = 0.0
-        t = type(signal)
-        if t is ConstantSignal:
-            self.kind[i] = _KIND_SINE
-            self.offset[i] = signal.c  # type: ignore[attr-defined]
-        elif t is Sinusoid:
-            self.kind[i] = _KIND_SINE
-            s: Sinusoid = signal  # type: ignore[assignment]
-            self.offset[i], self.amplitude[i] = s.offset, s.amplitude
-            self.omega[i], self.phase[i] = s._omega, s.phase
-        elif t is StopAndGo:
-            self.kind[i] = _KIND_STOP_AND_GO
-            g: StopAndGo = signal  # type: ignore[assignment]
-            self._sg[:, i] = (
-                g.v_high,
-                g.v_low,
-                g._dv,
-                g._t_ramp,
-                g._t1,
-                g._t2,
-                g._t3,
-                g.period,
-                g.t_offset,
-            )
-        else:
-            self.kind[i] = _KIND_OTHER
-        self._sg_idx = np.flatnonzero(self.kind == _KIND_STOP_AND_GO)
-        self._other_idx = np.flatnonzero(self.kind == _KIND_OTHER)
-        # Constant signals everywhere (e.g. the paper's lead speed): no sine to evaluate.
-        self._constant = bool(
-            not self._sg_idx.size and not self._other_idx.size and not self.amplitude.any()
-        )
+        form = signal.columns()
+        old = self._forms[i]
+        self._forms[i] = form
+        where = self._where.get(i)
+        if where is not None and form is not None and old is not None and form[0] is old[0]:
+            g, pos = where  # the same formula (a new draw of the family): new parameters only
+            self._groups[g][2][:, pos] = form[1]
+        elif all(s is not None for s in self.signals):
+            self._regroup()
+
+    def _regroup(self) -> None:
+        by_formula: dict[Callable[..., Any], list[int]] = {}
+        self._other = []
+        for i, form in enumerate(self._forms):
+            if form is None:
+                self._other.append(i)
+            else:
+                by_formula.setdefault(form[0], []).append(i)
+        self._groups, self._where = [], {}
+        for g, (formula, slots) in enumerate(by_formula.items()):
+            params = np.array([self._forms[i][1] for i in slots], dtype=np.float64).T  # type: ignore[index]
+            idx = None if len(slots) == self.n else np.array(slots, dtype=np.intp)
+            self._groups.append((formula, idx, params, np.empty(len(slots))))
+            self._where.update((i, (g, pos)) for pos, i in enumerate(slots))
 
     def value(self, t: FloatArray, out: FloatArray) -> FloatArray:
         """Write ``d_i(t_i)`` of every slot into ``out`` (shape (N,)) and return it."""
-        if self._constant:
-            out[...] = self.offset
-            return out
-        np.multiply(self.omega, t, out=out)
-        out += self.phase
-        np.sin(out, out=out)
-        out *= self.amplitude
-        out += self.offset
-        if self._sg_idx.size:
-            out[self._sg_idx] = self._stop_and_go(t[self._sg_idx], self._sg[:, self._sg_idx])
-        for i in self._other_idx.tolist():
-            out[i] = self.signals[i].value(float(t[i]))  # type: ignore[union-attr]
+        for formula, idx, params, buf in self._groups:
+            if idx is None:
+                formula(t, *params, out=out)
+            else:
+                out[idx] = formula(t[idx], *params, out=buf)
+        signals = self.signals
+        for i in self._other:
+            out[i] = signals[i].value(float(t[i]))  # type: ignore[union-attr]
         return out
-
-    @staticmethod
-    def _stop_and_go(t: FloatArray, p: FloatArray) -> FloatArray:
-        """``StopAndGo.value`` on arrays (same segments and ramp formula)."""
-        v_high, v_low, dv, t_ramp, t1, t2, t3, period, t_off = p
-        s = np.mod(t + t_off, period)
-        into = np.where(s < t2, s - t1, s - t3)  # time into the current ramp (if on one)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ramp = 0.5 * dv * (1.0 - np.cos(np.pi * into / t_ramp))
-        return np.where(
-            s < t1, v_high, np.where(s < t2, v_high - ramp, np.where(s < t3, v_low, v_low + ramp))
-        )
 
 
 class _PlantVectorEnv(VectorEnv, Generic[EnvT]):

@@ -158,10 +158,25 @@ def test_signal_bank_matches_value_for_every_kind() -> None:
     for i, s in enumerate(signals):
         bank.set(i, s)
     out = np.empty(len(signals))
-    for t in np.linspace(0.0, 60.0, 301):
-        vals = bank.value(np.full(len(signals), t), out)
-        expected = [s.value(float(t)) for s in signals]
-        np.testing.assert_allclose(vals, expected, rtol=1e-12, atol=1e-12)
+
+    def check() -> None:
+        for t in np.linspace(0.0, 60.0, 301):
+            vals = bank.value(np.full(len(signals), t), out)
+            expected = [s.value(float(t)) for s in signals]
+            np.testing.assert_allclose(vals, expected, rtol=1e-12, atol=1e-12)
+
+    check()
+    # Autoresets: a new draw of the same family updates its parameters in place, another
+    # family or a user-defined signal moves the slot to another group.
+    for i, new in (
+        (1, esor_gym.disturbances.random_lead_speed().sample(rng)),
+        (0, esor_gym.disturbances.StopAndGo(v_low=2.0, v_high=9.0, t_offset=1.0)),
+        (3, Ramp()),
+        (4, Sinusoid(0.5, 3.0)),
+    ):
+        signals[i] = new
+        bank.set(i, new)
+        check()
 
 
 def test_sb3_ppo_trains_on_the_vector_env() -> None:
