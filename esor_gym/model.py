@@ -106,9 +106,11 @@ class OutputChain:
     """One measured output in chain form ``z_1 = y, ..., z_r = L_f^(r-1) y``.
 
     ``z_r' = b(x) + a(x) u + R d``: ``coords`` are the expressions of ``z_1 .. z_r``; ``b`` the
-    drift ``L_f^r y``; ``a`` the input gain row ``L_g L_f^(r-1) y`` (expressions, length m; the
-    relative degree makes it not identically zero); ``R`` the disturbance row (constants,
-    length p).
+    drift ``L_f^r y``; ``a`` the input gain row ``L_g L_f^(r-1) y`` (expressions, length m); ``R``
+    the disturbance row (constants, length p). The chain ends where the input or a disturbance
+    first enters: ``a`` is identically zero for an unactuated channel, one a disturbance drives
+    before the input reaches it (the ACC's gap, driven by the lead speed, whose ESO then
+    estimates that disturbance).
     """
 
     name: str
@@ -332,18 +334,17 @@ class ControlAffineModel:
         for level in range(self.n + 1):
             z = coords[-1]
             lg = self._lg(z)
-            if any(not _is_zero(v) for v in lg):
+            # The chain ends where the input or a disturbance first enters: an ESO's total
+            # disturbance sits at its top. A disturbance before the input makes an unactuated
+            # channel (input gain 0; the ACC's gap, driven by the lead speed).
+            if any(not _is_zero(v) for v in lg) or any(not _is_zero(v) for v in self._le(z)):
                 r = level + 1
                 break
-            if any(not _is_zero(v) for v in self._le(z)):
-                raise ModelError(
-                    f"output {name!r}: a disturbance enters at chain level {level + 1}, below "
-                    "the input; the ESO needs the disturbance matched with the input (at level r)"
-                )
             coords.append(self.lie(z, self.f_exprs))
         else:
             raise ModelError(
-                f"output {name!r} has no finite relative degree (the input never reaches it)"
+                f"output {name!r} has no finite relative degree (neither the input nor a "
+                "disturbance reaches it)"
             )
         if expected is not None and expected != r:
             raise ModelError(
@@ -369,9 +370,16 @@ class ControlAffineModel:
     def _chain_inverse(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         coords = [c for ch in self.chains for c in ch.coords]
         if len(coords) != self.n:
+            early = [ch.name for ch in self.chains if all(_is_zero(v) for v in ch.a)]
             raise ModelError(
                 f"the outputs' relative degrees sum to {len(coords)}, not to the {self.n} states: "
                 "the ESOs cannot reconstruct the whole state (measure other outputs)"
+                + (
+                    f"; in {', '.join(map(repr, early))} a disturbance enters below the input and "
+                    "ends the chain there"
+                    if early
+                    else ""
+                )
             )
         J = sp.Matrix(coords).jacobian(self.x)
         if J.free_symbols & set(self.x):

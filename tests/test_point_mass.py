@@ -12,7 +12,7 @@ import sympy as sp
 import esor_gym  # noqa: F401  (registers the envs)
 from esor_gym.envs.point_mass import GOAL, WIND_SCENARIOS, PointMassEnv, point_mass_model
 from esor_gym.model import Barrier, ControlAffineModel, Disturbance, ModelError
-from shields import SafetyShield, UncertifiedError
+from shields import SafetyShield, UncertifiedError, make_shield
 from shields.intervals import Interval
 from shields.model_shield import ModelShield, ModelShieldError, interval_function
 from shields.wrappers import ModelSafetyShield
@@ -487,6 +487,51 @@ def test_segway_through_the_model_api_is_refused_like_the_builtin() -> None:
         )
     with pytest.raises(UncertifiedError, match="not proven"):
         ModelShield(model, dt=0.01, start_at_rest=True, max_refinements=2)
+
+
+def test_acc_through_the_model_api_is_refused_like_the_builtin_headway_barrier() -> None:
+    """The ACC re-expressed through the public API (same f and g; the gap an unactuated chain
+    whose ESO estimates the lead speed; the paper's headway barrier). With a braking lead the
+    generic certificate refuses it where the built-in one refuses the headway barrier, near a
+    fast ego car at the barrier's boundary; behind a constant lead (the paper's episode) the
+    shield, run uncertified, keeps h >= 0 under full throttle."""
+    import warnings
+
+    def model_of(env: gym.Env) -> ControlAffineModel:
+        declared = env.unwrapped.disturbance_bounds
+        return env.unwrapped.model.as_control_affine(disturbance=(declared["d0"], declared["v_l"]))
+
+    env = gym.make("esor_gym/ACC-v0", lead_profile="stop_and_go")
+    model, acc = model_of(env), env.unwrapped.model
+    assert [(c.r, all(a == 0 for a in c.a)) for c in model.chains] == [(1, False), (1, True)]
+    rng = np.random.default_rng(3)
+    for _ in range(5):  # the same right-hand side as the built-in model
+        x = (float(rng.uniform(0, 30)), float(rng.uniform(0, 100)))
+        u, d = (
+            float(rng.uniform(-4000, 4000)),
+            (float(rng.uniform(-2, 2)), float(rng.uniform(0, 14))),
+        )
+        np.testing.assert_allclose(
+            model.rhs(x, (u,), d), acc.rhs_function()(*x, u, d), rtol=1e-12, atol=1e-12
+        )
+    with pytest.raises(UncertifiedError, match=r"not proven, e.g. near x = \((3\d|40)") as err:
+        ModelShield(model, dt=0.01, start_at_rest=True, max_refinements=2)
+    assert "every state of the safe set" in str(err.value)
+    builtin = make_shield(env, certify="off", barrier="headway")
+    assert not builtin.certificate.check("barrier").passed
+    paper = gym.make("esor_gym/ACC-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shielded = SafetyShield.from_model(paper, model_of(paper), certify="off")
+    shielded.reset(seed=0)
+    h_min, steps = math.inf, 0
+    while True:
+        *_, terminated, truncated, info = shielded.step(np.array([1.0], np.float32))
+        h_min, steps = min(h_min, info["h"]), steps + 1
+        if terminated or truncated:
+            break
+    assert steps == 2000 and 0.5 < h_min < 5.0  # measured 1.79 m
+    assert info["shield"]["interventions"] > 1500
 
 
 def test_batched_model_shield_makes_the_single_shields_decisions() -> None:

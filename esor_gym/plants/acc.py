@@ -128,6 +128,49 @@ class ACCModel:
         drag = self._f0 + (self._f1 + self._f2 * v_f) * v_f
         return -drag * self._inv_m, -v_f, self._inv_m
 
+    def as_control_affine(
+        self,
+        *,
+        disturbance: tuple[Any, Any],
+        gap_max: float = 200.0,
+        v_max: float = SPEED_LIMIT,
+        alpha: float = 0.25,
+    ) -> Any:
+        """This model through the public API (:class:`esor_gym.model.ControlAffineModel`):
+        the same ``f`` and ``g`` (:meth:`_fg` on SymPy symbols), outputs ``(v_f, D)``, the
+        disturbances ``d0`` on ``v_f'`` and the lead speed ``v_l`` on ``D'`` (the gap is an
+        unactuated channel: its ESO estimates ``v_l``) with the given :class:`Bound` pair, the
+        force bound, the paper's headway barrier ``D - tau_d v_f`` at rate ``alpha`` and the
+        box ``0 <= v_f <= v_max``, ``0 <= D <= gap_max``.
+
+        The generic model shield refuses it, as the built-in shield refuses the headway
+        barrier: once the lead may brake, no input keeps ``D - tau_d v_f`` where the ego car
+        is much faster than the lead (``tests/test_point_mass.py``).
+        """
+        from esor_gym.model import Barrier, ControlAffineModel, Disturbance
+
+        b0, bl = disturbance
+        u = self.params.u_max
+        return ControlAffineModel(
+            name="ACC",
+            states=("v_f", "D"),
+            inputs=("u",),
+            f=lambda x: list(self._fg(x[0])[:2]),
+            g=lambda x: [[self._fg(x[0])[2]], [0]],
+            outputs=lambda x: [x[0], x[1]],
+            output_names=("v_f", "D"),
+            relative_degrees=(1, 1),
+            disturbances=(
+                Disturbance.from_bound("d0", 0, b0),
+                Disturbance.from_bound("v_l", 1, bl),
+            ),
+            input_low=(-u,),
+            input_high=(u,),
+            state_low=(0.0, 0.0),
+            state_high=(v_max, gap_max),
+            barriers=(Barrier("headway", lambda x: x[1] - self._tau * x[0], (alpha,)),),
+        )
+
     def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any]]:
         """The right-hand side ``rhs(v_f, D, u, d) -> (dv_f/dt, dD/dt)`` [m/s^2, m/s] in the
         convention of :func:`esor_gym.integrate.rk4`, with ``d = (d0, v_l)``.
