@@ -97,7 +97,7 @@ class ACCBarrier:
 
     def value(self, v: Any, gap: Any, v_l: Any) -> Any:
         """Barrier value [m] (floats or arrays)."""
-        h = gap - self.tau * v
+        h = self.model.headway(v, gap)
         if self.kind == "braking":
             rel = np.maximum(v - v_l, 0.0) if isinstance(v, np.ndarray) else max(v - v_l, 0.0)
             h = h - rel * rel / (2.0 * self.c_d * self.model.params.g)
@@ -117,7 +117,7 @@ class ACCBarrier:
         """
         tau, inv_m, f0, f1, f2, alpha = self._c
         s = tau
-        h = gap - tau * v
+        h = self.model.headway(v, gap)
         if self.kind == "braking" and v > v_l:
             rel = v - v_l
             s += rel * self._braking_gain

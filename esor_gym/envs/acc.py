@@ -176,7 +176,6 @@ class ACCEnv(PlantEnv):
         self.model = ACCModel(nominal_params)
         self._rhs = self.true_model.rhs_function()
         self._rhs_unread = self.true_model.rhs_unread
-        self._tau = self.model.params.tau_d
         if not isinstance(lead_speed_measured, bool):
             raise TypeError(f"lead_speed_measured must be a bool, got {lead_speed_measured!r}")
         self.lead_speed_measured = lead_speed_measured
@@ -246,7 +245,7 @@ class ACCEnv(PlantEnv):
         """``(h, collided)`` at ``x = (v_f, D)``: ``h = D - tau_d v_f`` [m] and the collision
         ``D <= 0`` (floats or columns; the termination rule is :meth:`PlantEnv.outcome`)."""
         v_f, gap = x
-        return gap - self._tau * v_f, gap <= 0.0
+        return self.model.headway(v_f, gap), gap <= 0.0
 
     def reward(self, v_f: Any, a: Any, terminated: Any) -> Any:
         """The documented reward (floats, or arrays for the vector env): speed tracking

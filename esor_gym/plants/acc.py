@@ -168,7 +168,7 @@ class ACCModel:
             input_high=(u,),
             state_low=(0.0, 0.0),
             state_high=(v_max, gap_max),
-            barriers=(Barrier("headway", lambda x: x[1] - self._tau * x[0], (alpha,)),),
+            barriers=(Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,)),),
         )
 
     def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any]]:
@@ -213,10 +213,15 @@ class ACCModel:
         """Measured outputs ``y = (v_f, D)`` [m/s, m], shape like ``x``."""
         return as_states(x, 2).copy()
 
+    def headway(self, v_f: Any, gap: Any) -> Any:
+        """The headway barrier ``D - tau_d v_f`` [m], written once: plain arithmetic, so floats,
+        arrays and SymPy symbols all work (the env, the shields' barrier, the model API)."""
+        return gap - self._tau * v_f
+
     def h(self, x: ArrayLike) -> float | FloatArray:
         """Safety function ``h(x) = D - tau_d v_f`` [m]; safe iff ``h >= 0``."""
         x = as_states(x, 2)
-        return scalar_or_array(x[..., 1] - self._tau * x[..., 0])
+        return scalar_or_array(self.headway(x[..., 0], x[..., 1]))
 
     def grad_h(self, x: ArrayLike) -> FloatArray:
         """Gradient ``dh/dx = (-tau_d, 1)`` [s, 1], shape like ``x``."""
