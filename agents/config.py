@@ -94,6 +94,9 @@ class TrainConfig:
         env, shield, shield_kwargs, action_repeat, features, env_kwargs,
             intervention_penalty: the env
             (:class:`agents.envs.EnvConfig`).
+        shield_imitation: with ``algo=ppo`` behind a shield, the weight of a supervised step
+            of the policy's mean action towards the shield's corrections after each PPO update
+            (:class:`agents.imitation.ShieldImitationPPO`); 0 (default) is off.
         algo: ``ppo``, ``ppo_lagrangian`` (:class:`agents.lagrangian.PPOLagrangian`, the
             constrained-RL baseline: ``algo_kwargs.cost_budget`` etc.), ``sac`` or ``td3``.
         seed: seeds SB3 (torch, numpy, the envs).
@@ -126,6 +129,7 @@ class TrainConfig:
     features: str = "estimates"
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     intervention_penalty: float = 0.0
+    shield_imitation: float = 0.0
     seed: int = 0
     total_timesteps: int = 10_000
     n_envs: int = 1
@@ -169,6 +173,14 @@ class TrainConfig:
         for name in ("policy_kwargs", "algo_kwargs"):
             if not isinstance(getattr(self, name), Mapping):
                 raise ConfigError(f"{name} must be a mapping, got {getattr(self, name)!r}")
+        si = self.shield_imitation
+        if isinstance(si, bool) or not isinstance(si, int | float) or not 0 <= si < math.inf:
+            raise ConfigError(f"shield_imitation must be a finite number >= 0, got {si!r}")
+        if si > 0 and (self.algo != "ppo" or self.shield == "none"):
+            raise ConfigError(
+                "shield_imitation learns from the shield's corrections: it needs algo=ppo and a "
+                f"training shield, got algo={self.algo!r}, shield={self.shield!r}"
+            )
         self._check_algo_kwargs()
 
     @property

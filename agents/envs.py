@@ -364,7 +364,8 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
     returned ``info`` is the last period's, with the safety quantities of the whole decision:
     ``cost`` (number of periods with ``h < 0``), ``h_min``, ``periods``, and with a shield
     ``period_interventions`` and ``period_infeasible`` (and ``intervention_penalty``, summed,
-    with :class:`InterventionPenalty`).
+    with :class:`InterventionPenalty`), and after a decision the shield corrected,
+    ``u_safe_corrected``: the mean applied action over its corrected periods (normalised).
     """
 
     def __init__(self, env: gym.Env, repeat: int = 1) -> None:
@@ -381,6 +382,7 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
         cost = penalty = 0.0
         h_min = math.inf
         interventions = infeasible = periods = 0
+        corrected = 0.0
         for _ in range(self.repeat):
             obs, reward, terminated, truncated, info = self.env.step(action)
             total += float(reward)
@@ -392,6 +394,8 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if sh is not None:
                 interventions += bool(sh["intervened"])
                 infeasible += not bool(sh["feasible"])
+                if sh["intervened"]:
+                    corrected += float(sh["u_safe"])
             if terminated or truncated:
                 break
         info = dict(info)
@@ -400,6 +404,8 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
             info["intervention_penalty"] = penalty
         if "shield" in info:
             info.update(period_interventions=interventions, period_infeasible=infeasible)
+            if interventions:
+                info["u_safe_corrected"] = corrected / interventions
         return obs, total, terminated, truncated, info
 
 

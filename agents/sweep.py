@@ -52,10 +52,13 @@ _SHORT = {v: k for k, v in ENV_ALIASES.items()}
 
 
 def arm_name(config: TrainConfig) -> str:
-    """``ppo-esor``: algorithm and training shield, ``-ip<w>`` with an intervention penalty."""
+    """``ppo-esor``: algorithm and training shield, ``-ip<w>`` with an intervention penalty,
+    ``-si<c>`` with the shield-imitation step (``shield_imitation``)."""
     name = f"{config.algo}-{config.shield}"
     if config.intervention_penalty > 0:
         name += f"-ip{config.intervention_penalty:g}"
+    if config.shield_imitation > 0:
+        name += f"-si{config.shield_imitation:g}"
     return name
 
 

@@ -192,6 +192,10 @@ def train(
     env_cfg = config.env_config()
     validate(config)  # bad env, shield, evaluation or model settings fail here, not mid-run
     cls = algo_class(config.algo)
+    if config.shield_imitation > 0:
+        from agents.imitation import ShieldImitationPPO
+
+        cls = ShieldImitationPPO
 
     venv = DummyVecEnv([lambda: _training_env(env_cfg, config.reward_scale)] * config.n_envs)
     if start is not None:
@@ -212,6 +216,8 @@ def train(
             kwargs["action_noise"] = NormalActionNoise(
                 np.zeros(1), np.full(1, float(config.action_noise_std))
             )
+        if config.shield_imitation > 0:
+            kwargs["imitation_coef"] = float(config.shield_imitation)
         try:
             model = cls(
                 config.policy,

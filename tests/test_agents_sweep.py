@@ -144,12 +144,20 @@ def test_presets_name_their_arms_and_seeds(tmp_path: Path) -> None:
     cells = make_grid(envs=quick.envs, arms=quick.arms, seeds=quick.seeds, out=tmp_path,
                       overrides=quick.overrides, env_overrides=quick.env_overrides)  # fmt: skip
     arms = {arm_name(c) for c in cells}
-    assert arms == {"ppo-esor", "ppo-esor-ip0.1", "ppo-esor-ip1", "ppo-none", "ppo_lagrangian-none"}
-    # the penalty is 0.1 on the ACC and 1 on the Segway
+    assert arms == {
+        "ppo-esor", "ppo-esor-ip0.1", "ppo-esor-ip1-si0.3", "ppo-none", "ppo_lagrangian-none"
+    }  # fmt: skip
+    # the penalty is 0.1 on the ACC and 1 on the Segway, where the arm also imitates the shield
+    # with less action noise and no entropy bonus
     assert {(c.env, c.intervention_penalty) for c in cells if c.intervention_penalty} == {
         ("esor_gym/ACC-v0", 0.1),
         ("esor_gym/Segway-v0", 1.0),
     }
+    (seg,) = [c for c in cells if c.shield_imitation and c.seed == quick.seeds[0]]
+    assert (seg.env, seg.shield_imitation, seg.algo_kwargs["ent_coef"]) == (
+        "esor_gym/Segway-v0", 0.3, 0.0
+    )  # fmt: skip
+    assert dict(seg.policy_kwargs) == {"net_arch": [64, 64], "log_std_init": -1.0}
     assert len(quick.seeds) >= 3
     for name in ("penalty", "tiny", "paper"):
         p = load_preset(name)

@@ -166,3 +166,63 @@ def test_conclusion_explains_a_penalised_arm_differently() -> None:
     assert "learns to lean on the shield" in text and text.count("lean on the shield") == 1
     assert "Arm ppo-esor-ip1 violates more than unshielded PPO" in text
     assert "although its corrections were penalised (weight 1;" in text
+
+
+def test_action_repeat_reports_the_shields_corrected_action() -> None:
+    """``u_safe_corrected`` is the mean applied action over a decision's corrected periods (the
+    same periods stepped one by one), absent after a decision the shield left alone."""
+    held = make_env(EnvConfig(env="segway", shield="esor", action_repeat=5), monitor=False)
+    single = make_env(EnvConfig(env="segway", shield="esor", action_repeat=1), monitor=False)
+    held.reset(seed=3)
+    single.reset(seed=3)
+    a = np.array([-1.0], np.float32)  # full voltage: the HOCBF row binds once the body pitches
+    seen = 0
+    for _ in range(8):
+        _, _, _, _, info = held.step(a)
+        fixed = []
+        for _ in range(5):
+            _, _, _, _, one = single.step(a)
+            if one["shield"]["intervened"]:
+                fixed.append(one["shield"]["u_safe"])
+        assert info["period_interventions"] == len(fixed)
+        if fixed:
+            seen += 1
+            assert info["u_safe_corrected"] == pytest.approx(np.mean(fixed), abs=1e-12)
+            assert info["u_safe_corrected"] > -1.0  # the shield pushed back against the pitch
+        else:
+            assert "u_safe_corrected" not in info
+    assert 0 < seen < 8  # the first decision is left alone (no authority at phi = 0)
+
+
+def test_shield_imitation_pulls_the_mean_action_to_the_corrections(tmp_path: Path) -> None:
+    """One rollout behind the Segway shield: the supervised step cuts the loss on the corrected
+    decisions; a run with it trains at zero cost and its model loads as a plain PPO."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.config import TrainConfig
+    from agents.imitation import ShieldImitationPPO
+    from agents.training import train
+
+    cfg = EnvConfig(env="segway", shield="esor", action_repeat=5)
+    venv = DummyVecEnv([lambda: make_env(cfg, seed=0)])
+    model = ShieldImitationPPO(
+        "MlpPolicy", venv, seed=0, device="cpu", n_steps=128, batch_size=64, n_epochs=2,
+        policy_kwargs={"net_arch": [16]}, imitation_coef=1.0, imitation_epochs=20,
+    )  # fmt: skip
+    model.learn(128)
+    before, after = model.last_imitation_loss
+    assert before > 0.03  # the untrained policy's proposals were cut back
+    assert after < 0.6 * before
+    for bad in ({"shield": "none"}, {"algo": "sac"}, {"shield_imitation": -1.0}):
+        with pytest.raises(ConfigError, match="shield_imitation"):
+            TrainConfig(env="segway", **{"shield_imitation": 1.0, **bad})
+    run = TrainConfig(
+        env="segway", shield="esor", action_repeat=10, total_timesteps=256, eval_episodes=1,
+        shield_imitation=1.0, intervention_penalty=1.0, tensorboard=False,
+        checkpoint_freq=256, policy_kwargs={"net_arch": [16]},
+        algo_kwargs={"n_steps": 128, "batch_size": 64, "n_epochs": 1}, out=str(tmp_path / "r"),
+    )  # fmt: skip
+    result = train(run)
+    assert result.summary["training"]["total_cost"] == 0.0
+    assert isinstance(PPO.load(result.run_dir / "final_model.zip", device="cpu"), PPO)

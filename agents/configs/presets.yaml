@@ -3,11 +3,21 @@
 # env (decisions = policy steps), then the arm's own overrides, then the arm's env_overrides.
 # The intervention penalty is 0.1 on the ACC: at 1 the ACC policy learned to drive slowly to
 # avoid every correction (training return -614 against -111 without the penalty).
+# On the Segway the penalised arm also takes the shield-imitation step (`shield_imitation`, a
+# supervised pull of the policy's mean onto the shield's corrections) with action noise std
+# 0.37 (log_std_init -1) and no entropy bonus. With the penalty alone (weight 1) its policy
+# proposed 0.3-0.6 past the shield's bound through the start-up transient and, with the shield
+# removed, violated in 20 [3, 39] periods per episode (seeds 0-2: 3.4, 39.3, 16.6; seed 1 fell
+# in 4 of 10 episodes) against 1 [0, 3] for unshielded PPO. With both (120000 decisions, 10
+# episodes per setting): 0, 0, 0, returning -213, -218, -213 behind the shield (-236, -186, -227
+# before) and -212, -215, -212 without it; the final training return (stochastic actions) is
+# lower, -447, -377, -308 (-257, -243, -371 before). Imitation alone (0.3) left 0, 3.9, 2.2;
+# the low noise alone 1.4, 26.8, 9.9; imitation at 1 reached 0, 0, 0 at -392, -330, -279.
 quick:    # the README's main command: about 10 minutes on 2 cores
   envs: [acc, segway]
   arms:
     - {algo: ppo, shield: esor}
-    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}, env_overrides: {acc: {intervention_penalty: 0.1}}}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}, env_overrides: {acc: {intervention_penalty: 0.1}, segway: &segway_imitation {shield_imitation: 0.3, policy_kwargs: {log_std_init: -1.0}, algo_kwargs: {ent_coef: 0.0}}}}
     - {algo: ppo, shield: none}
     - {algo: ppo_lagrangian, shield: none}
   seeds: [0, 1, 2]
@@ -22,7 +32,7 @@ penalty:  # learning to be safe behind the shield: the intervention penalty on a
   envs: [acc, segway]
   arms:
     - {algo: ppo, shield: esor}
-    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}, env_overrides: {acc: {intervention_penalty: 0.1}}}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}, env_overrides: {acc: {intervention_penalty: 0.1}, segway: *segway_imitation}}
     - {algo: ppo, shield: none}
   seeds: [0, 1, 2]
   overrides:
