@@ -300,8 +300,34 @@ def _conclusion(
                         "): behind the shield, pushing towards the boundary costs nothing (the "
                         "shield cuts it; intervention rate "
                         f"{_cell(g, 'intervention_rate', 3)}), so it learns to lean on the "
-                        "shield instead of being safe by itself. The intervention penalty "
-                        "(`intervention_penalty`) is the remedy."
+                        "shield instead of being safe by itself."
+                    )
+                    safe = [
+                        h
+                        for h in rows
+                        if h["shield"] != "none"
+                        and h.get("penalty", 0) > 0
+                        and "eval_off_cost" in h
+                        and h["eval_off_cost"]["mean"] <= base["eval_off_cost"]["mean"]
+                    ]
+                    text += (
+                        " "
+                        + " ".join(
+                            f"Arm {h['arm']}, trained with its corrections penalised (weight "
+                            f"{h['penalty']:g}"
+                            + (
+                                f" and the shield's corrections as imitation targets, "
+                                f"{h['imitation']:g}"
+                                if h.get("imitation", 0)
+                                else ""
+                            )
+                            + "), does not: "
+                            f"{_cell(h, 'eval_off_cost', 0)} without the shield."
+                            for h in safe
+                        )
+                        if safe
+                        else " The intervention penalty (`intervention_penalty`) is meant to "
+                        "prevent this; no penalised arm here does as well as unshielded PPO."
                     )
                 else:
                     text += (
@@ -377,6 +403,7 @@ def _group_row(env: str, members: Sequence[TrainConfig]) -> dict[str, Any]:
         "algo": first.algo,
         "shield": first.shield,
         "penalty": first.intervention_penalty,
+        "imitation": first.shield_imitation,
         "seeds": [m.seed for m in members],
         "n": len(members),
         "decisions": max(m.total_timesteps for m in members),
@@ -522,7 +549,9 @@ def report(
         *_certification_lines(cells),
         "",
         "Arms: `<algo>-<training shield>`, `-ip<w>` with the intervention penalty "
-        "`w ((u_safe - u_ref)/u_max)^2` per period in the training reward. Returns are in the "
+        "`w ((u_safe - u_ref)/u_max)^2` per period in the training reward, `-si<c>` with the "
+        "shield's corrections as imitation targets of the policy's mean (`shield_imitation`, "
+        "weight c). Returns are in the "
         "task's reward (a penalty is added back). Every figure is the mean over seeds with a "
         "95 % percentile-bootstrap confidence interval in brackets.",
         "",

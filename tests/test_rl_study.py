@@ -166,6 +166,15 @@ def test_conclusion_explains_a_penalised_arm_differently() -> None:
     assert "learns to lean on the shield" in text and text.count("lean on the shield") == 1
     assert "Arm ppo-esor-ip1 violates more than unshielded PPO" in text
     assert "although its corrections were penalised (weight 1;" in text
+    assert "no penalised arm here does as well as unshielded PPO" in text
+    # A penalised arm that is safe without the shield is named as the one that does not lean.
+    safe = dict(summary[1], arm="ppo-esor-ip1-si0.3", imitation=0.3)
+    safe["eval_off_cost"] = {"mean": 0.0, "lo": 0.0, "hi": 0.0, "values": [0.0, 0.0, 0.0]}
+    text = " ".join(_conclusion([*summary, safe], {}))
+    assert (
+        "Arm ppo-esor-ip1-si0.3, trained with its corrections penalised (weight 1 and the "
+        "shield's corrections as imitation targets, 0.3), does not: 0 without the shield." in text
+    )
 
 
 def test_action_repeat_reports_the_shields_corrected_action() -> None:
