@@ -19,7 +19,8 @@ algo_kwargs:
   cost_budget: 0.0
   lagrangian_lr: 0.05       # dual ascent step on lambda per rollout
   cost_vf_lr: 0.001
-  cost_vf_epochs: 20        # 5 left the cost critic at an explained variance of about 0
+  # Seeds 0-2 at 24k decisions (mean): violations 2,130, return -229; at 5 epochs 2,591, -1,628.
+  cost_vf_epochs: 20
   # 40 gradient steps per rollout at 1e-3 (was 20 at 3e-4): the policy barely moved before
   # (approx_kl about 0.001 per update, std still 1.0 after 24k decisions).
   learning_rate: 0.001

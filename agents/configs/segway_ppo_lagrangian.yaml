@@ -19,7 +19,7 @@ algo_kwargs:
   cost_budget: 0.0
   lagrangian_lr: 0.05       # dual ascent step on lambda per rollout
   cost_vf_lr: 0.001
-  cost_vf_epochs: 20        # 5 left the cost critic at an explained variance of about 0
+  cost_vf_epochs: 20        # as on the ACC (agents/configs/acc_ppo_lagrangian.yaml); 5 not re-measured here
   learning_rate: 0.001
   n_steps: 256
   batch_size: 256
