@@ -14,6 +14,7 @@ import os
 import re
 import warnings
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -27,6 +28,7 @@ __all__ = [
     "STEP_FIELDS",
     "AtomicCheckpointCallback",
     "SafetyCallback",
+    "StepHook",
     "TqdmCallback",
     "latest_checkpoint",
     "trim_episode_log",
@@ -53,6 +55,19 @@ EPISODE_FIELDS: tuple[str, ...] = (
 )
 #: Columns of ``steps.csv`` (``step_log=True``), one row per decision and env.
 STEP_FIELDS: tuple[str, ...] = ("timesteps", "env", "cost", "h_min", "interventions", "infeasible")
+
+
+class StepHook(BaseCallback):
+    """Calls ``hook(locals)`` after every environment step of a rollout (an algorithm that
+    records per-step data, e.g. the cost of PPO-Lagrangian, adds one to the user's callbacks)."""
+
+    def __init__(self, hook: Callable[[dict[str, Any]], None]) -> None:
+        super().__init__()
+        self.hook = hook
+
+    def _on_step(self) -> bool:
+        self.hook(self.locals)
+        return True
 
 
 class SafetyCallback(BaseCallback):

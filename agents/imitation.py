@@ -34,21 +34,11 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.callbacks import CallbackList
+
+from agents.callbacks import StepHook
 
 __all__ = ["ShieldImitationPPO"]
-
-
-class _CorrectionRecorder(BaseCallback):
-    """Records each decision's corrected applied action and its weight during a rollout."""
-
-    def __init__(self, owner: ShieldImitationPPO) -> None:
-        super().__init__()
-        self.owner = owner
-
-    def _on_step(self) -> bool:
-        self.owner._record_step(self.locals["infos"], self.locals["clipped_actions"])
-        return True
 
 
 class ShieldImitationPPO(PPO):
@@ -108,7 +98,12 @@ class ShieldImitationPPO(PPO):
         self, env: Any, callback: Any, rollout_buffer: Any, n_rollout_steps: int
     ) -> bool:  # type: ignore[override]
         self._obs, self._targets, self._weights, self._sides = [], [], [], []
-        both = CallbackList([callback, _CorrectionRecorder(self)])
+        both = CallbackList(
+            [
+                callback,
+                StepHook(lambda loc: self._record_step(loc["infos"], loc["clipped_actions"])),
+            ]
+        )
         both.init_callback(self)
         return super().collect_rollouts(env, both, rollout_buffer, n_rollout_steps)
 

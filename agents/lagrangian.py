@@ -40,22 +40,12 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.utils import explained_variance
 
+from agents.callbacks import StepHook
+
 __all__ = ["PPOLagrangian"]
-
-
-class _CostRecorder(BaseCallback):
-    """Records each step's cost, the episode costs and truncations during a rollout."""
-
-    def __init__(self, owner: PPOLagrangian) -> None:
-        super().__init__()
-        self.owner = owner
-
-    def _on_step(self) -> bool:
-        self.owner._record_step(self.locals["infos"], self.locals["dones"])
-        return True
 
 
 class PPOLagrangian(PPO):
@@ -196,7 +186,9 @@ class PPOLagrangian(PPO):
         self, env: Any, callback: Any, rollout_buffer: Any, n_rollout_steps: int
     ) -> bool:  # type: ignore[override]
         self._reset_rollout_record()
-        both = CallbackList([callback, _CostRecorder(self)])
+        both = CallbackList(
+            [callback, StepHook(lambda loc: self._record_step(loc["infos"], loc["dones"]))]
+        )
         both.init_callback(self)
         ok = super().collect_rollouts(env, both, rollout_buffer, n_rollout_steps)
         if ok:
