@@ -9,6 +9,12 @@ The stack built by :func:`make_env`, innermost first::
     ActionRepeat(action_repeat)          # one decision per action_repeat control periods
     Monitor                              # SB3's episode return and length (optional)
 
+On a plant defined through the public model API (``esor_gym/PointMass-v0``, a user's
+:class:`esor_gym.model.ControlAffineModel` env) the shield is
+:meth:`shields.SafetyShield.from_model` of the env's model, with the env's documented
+``info["state"]`` and ``info["disturbance"]`` as the privileged baselines' truth, and the
+observation's scales come from the model's state box and disturbance ranges.
+
 The shield sits below the action repeat on purpose: it must filter every control period ``dt``
 (its sampled-data margin is for one period), while the policy decides every
 ``action_repeat * dt`` seconds. Both arms of a comparison see the same observation: without a
@@ -29,7 +35,11 @@ from gymnasium import spaces
 import esor_gym
 from agents.errors import ConfigError
 from esor_gym import disturbances as dist
+from esor_gym.model import ControlAffineModel
 from shields import METHODS, SafetyShield, Shield, UncertifiedError, make_shield
+from shields.model_methods import MODEL_METHODS
+from shields.model_shield import ModelShield
+from shields.wrappers import ModelSafetyShield
 
 __all__ = [
     "ENV_ALIASES",
@@ -47,11 +57,16 @@ __all__ = [
 ]
 
 #: Registered environment ids this package trains on.
-ENV_IDS: tuple[str, ...] = ("esor_gym/ACC-v0", "esor_gym/Segway-v0")
+ENV_IDS: tuple[str, ...] = ("esor_gym/ACC-v0", "esor_gym/Segway-v0", "esor_gym/PointMass-v0")
 #: Short names accepted wherever an env id is.
-ENV_ALIASES: dict[str, str] = {"acc": "esor_gym/ACC-v0", "segway": "esor_gym/Segway-v0"}
-#: ``shield=`` choices: no shield, or one of the shield methods.
-SHIELD_CHOICES: tuple[str, ...] = ("none", *METHODS)
+ENV_ALIASES: dict[str, str] = {
+    "acc": "esor_gym/ACC-v0",
+    "segway": "esor_gym/Segway-v0",
+    "point_mass": "esor_gym/PointMass-v0",
+}
+#: ``shield=`` choices: no shield, or one of the shield methods (a plant of the model API takes
+#: the model shield's methods, :data:`shields.model_methods.MODEL_METHODS`).
+SHIELD_CHOICES: tuple[str, ...] = ("none", *dict.fromkeys((*METHODS, *MODEL_METHODS)))
 #: ``features=`` choices: the measured outputs only, or outputs plus the ESO estimates.
 FEATURES: tuple[str, ...] = ("outputs", "estimates")
 
@@ -124,8 +139,56 @@ def _resolve_value(key: str, value: Any) -> Any:
 
 #: Shield settings the experiments add per env unless the config sets them: the Segway's
 #: shield is not certified (its HOCBF set is not control invariant, see
-#: ``shields.plants.SegwayAdapter.certificate_checks``), so its runs state ``certify="warn"``.
-UNCERTIFIED_DEFAULTS: dict[str, dict[str, Any]] = {"esor_gym/Segway-v0": {"certify": "warn"}}
+#: ``shields.plants.SegwayAdapter.certificate_checks``), so its runs state ``certify="warn"``;
+#: the point mass's episodes start at rest (``PointMassEnv.draw_start``), which its certificate
+#: needs (a start anywhere in the speed box widens the ESOs' start-up transient too much).
+ENV_SHIELD_DEFAULTS: dict[str, dict[str, Any]] = {
+    "esor_gym/Segway-v0": {"certify": "warn"},
+    "esor_gym/PointMass-v0": {"start_at_rest": True},
+}
+
+
+def plant_model(env: gym.Env) -> ControlAffineModel | None:
+    """The env's :class:`~esor_gym.model.ControlAffineModel` if its plant is defined through the
+    public model API (the point mass, a user's plant), else ``None`` (the ACC and the Segway)."""
+    model = getattr(env.unwrapped, "model", None)
+    return model if isinstance(model, ControlAffineModel) else None
+
+
+def _info_state(env: gym.Env, info: dict[str, Any]) -> Any:
+    """The true state an ``esor_gym`` env documents in ``info["state"]`` (privileged only)."""
+    return info["state"]
+
+
+def _info_disturbance(env: gym.Env, info: dict[str, Any]) -> Any:
+    """The true disturbance an ``esor_gym`` env documents in ``info["disturbance"]``."""
+    return info["disturbance"]
+
+
+def shield_env(env: gym.Env, method: str, **settings: Any) -> SafetyShield | ModelSafetyShield:
+    """``env`` behind the ``method`` shield: :class:`~shields.SafetyShield` for the ACC and the
+    Segway, :meth:`~shields.SafetyShield.from_model` of the env's model for a model-API plant."""
+    model = plant_model(env)
+    if model is None:
+        if method not in METHODS:
+            raise ConfigError(
+                f"unknown shield method {method!r} for {type(env.unwrapped).__name__}; "
+                f"valid: {', '.join(METHODS)}"
+            )
+        return SafetyShield(env, method=method, **settings)
+    if method not in MODEL_METHODS:
+        raise ConfigError(
+            f"shield method {method!r} is not available for a plant of the model API "
+            f"({model.name}); valid: {', '.join(MODEL_METHODS)}"
+        )
+    return SafetyShield.from_model(
+        env,
+        model,
+        method=method,
+        true_state=_info_state,
+        true_disturbance=_info_disturbance,
+        **settings,
+    )
 
 
 @dataclass(frozen=True)
@@ -205,9 +268,9 @@ def make_env(
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad env_kwargs for {config.env}: {exc}") from None
     if config.shield != "none":
-        settings = {**UNCERTIFIED_DEFAULTS.get(config.env, {}), **dict(config.shield_kwargs)}
+        settings = {**ENV_SHIELD_DEFAULTS.get(config.env, {}), **dict(config.shield_kwargs)}
         try:
-            env = SafetyShield(env, method=config.shield, **settings)
+            env = shield_env(env, config.shield, **settings)
         except UncertifiedError as exc:
             first = exc.certificate.reasons[0] if exc.certificate.reasons else str(exc)
             raise ConfigError(
@@ -231,11 +294,43 @@ def make_env(
     return env
 
 
-def find_safety_shield(env: gym.Env) -> SafetyShield | None:
-    """The :class:`~shields.SafetyShield` inside ``env``'s wrapper chain, if any."""
+def _model_entries(
+    model: ControlAffineModel, output_names: Sequence[str]
+) -> tuple[dict[str, tuple[float, float, float, float]], tuple[str, ...], tuple[str, ...]]:
+    """Observation entries of a model-API plant, scaled by what the model declares.
+
+    A state is centred on its box and scaled by the box's half-width; a disturbance on its
+    declared range and scaled by its half-width (at least its magnitude); the clip range is
+    five scales either side. An output takes the entry of the state it equals, else its own
+    unit scale.
+    """
+    table: dict[str, tuple[float, float, float, float]] = {}
+    for name, lo, hi in zip(model.state_names, model.state_low, model.state_high, strict=True):
+        table[name] = _entry(float(lo), float(hi))
+    dist_names = tuple(d.name for d in model.disturbances)
+    for d in model.disturbances:
+        lo, hi = d.range
+        half = max(0.5 * (hi - lo), d.magnitude, 1e-12)
+        mid = 0.5 * (lo + hi)
+        table[d.name] = _entry(mid - half, mid + half)
+    for name, expr in zip(output_names, model.output_exprs, strict=True):
+        if name not in table:
+            states = [i for i, xi in enumerate(model.x) if expr == xi]
+            table[name] = table[model.state_names[states[0]]] if states else (0.0, 1.0, -1e6, 1e6)
+    return table, tuple(model.state_names), dist_names
+
+
+def _entry(lo: float, hi: float) -> tuple[float, float, float, float]:
+    centre, scale = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-12)
+    return centre, scale, centre - 5.0 * scale, centre + 5.0 * scale
+
+
+def find_safety_shield(env: gym.Env) -> SafetyShield | ModelSafetyShield | None:
+    """The shield wrapper (:class:`~shields.SafetyShield` or, on a model-API plant,
+    :class:`~shields.wrappers.ModelSafetyShield`) inside ``env``'s wrapper chain, if any."""
     e: Any = env
     while isinstance(e, gym.Wrapper):
-        if isinstance(e, SafetyShield):
+        if isinstance(e, SafetyShield | ModelSafetyShield):
             return e
         e = e.env
     return None
@@ -263,6 +358,7 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ConfigError(f"unknown features {features!r}; valid: {', '.join(FEATURES)}")
         self.features = features
         base = env.unwrapped
+        model = plant_model(env)
         if isinstance(base, esor_gym.ACCEnv):
             table, state_names, dist_names = _ACC_ENTRIES, ("v_f", "D"), ("d0", "v_l")
         elif isinstance(base, esor_gym.SegwayEnv):
@@ -271,20 +367,32 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 ("p", "phi", "v", "omega"),
                 ("d1", "d2"),
             )
+        elif model is not None:
+            table, state_names, dist_names = _model_entries(model, base.obs_names)
         else:
             raise ConfigError(
                 f"EstimateObservation needs an esor_gym env, got {type(base).__name__}"
             )
         names = [f"y.{n}" for n in base.obs_names]
         keys = list(base.obs_names)
-        self.observer: Shield | None = None
+        self.observer: Shield | ModelShield | None = None
         self._observer_only = False
+        self._vector_input = model is not None
         if features == "estimates":
             wrapper = find_safety_shield(env)
-            if wrapper is not None and wrapper.shield.method == "esor":
+            if wrapper is not None and wrapper.method == "esor":
                 self.observer = wrapper.shield
-            else:
+            elif model is not None:
                 # An observer only (it filters nothing): its certificate does not apply.
+                self.observer = ModelShield(
+                    model,
+                    dt=float(base.dt),
+                    noise_bound=base.noise_bound,
+                    certify="off",
+                    **ENV_SHIELD_DEFAULTS.get(base.spec.id if base.spec else "", {}),
+                )
+                self._observer_only = True
+            else:
                 self.observer = make_shield(env, "esor", certify="off")
                 self._observer_only = True
             names += [f"x_hat.{n}" for n in state_names] + [f"d_hat.{n}" for n in dist_names]
@@ -316,13 +424,17 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             assert self.observer is not None
             # The observer absorbs the measurement it would have filtered with and the input
             # that was actually applied over the period (after clipping by the env).
-            self.observer.observe(self._y, float(info["u"]))
+            u = info["u"]
+            self.observer.observe(self._y, u if self._vector_input else float(u))
         self._y = y
         return self._features(y), reward, terminated, truncated, info
 
     def _features(self, y: Any) -> np.ndarray:
         values = [float(v) for v in y]
-        if self.observer is not None:
+        if isinstance(self.observer, ModelShield):
+            x_hat, d_hat = self.observer.estimate()
+            values += [*x_hat.tolist(), *d_hat.tolist()]
+        elif self.observer is not None:
             x_hat, d_hat = self.observer.estimate(y)
             values += [*x_hat, *d_hat]
         arr = (np.asarray(values, dtype=np.float64) - self._centre) / self._scale
@@ -341,7 +453,7 @@ class InterventionPenalty(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, weight: float) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, weight=weight)
         gym.Wrapper.__init__(self, env)
-        if not isinstance(env, SafetyShield):
+        if not isinstance(env, SafetyShield | ModelSafetyShield):
             raise ConfigError(
                 f"InterventionPenalty must wrap a SafetyShield directly, got {type(env).__name__}"
             )
@@ -352,7 +464,12 @@ class InterventionPenalty(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         sh = info["shield"]
-        penalty = self.weight * (float(sh["u_safe"]) - float(sh["u_ref"])) ** 2
+        u_safe, u_ref = sh["u_safe"], sh["u_ref"]
+        if isinstance(u_safe, float):
+            penalty = self.weight * (u_safe - float(u_ref)) ** 2
+        else:  # several inputs: the squared distance
+            diff = np.asarray(u_safe, dtype=np.float64) - np.asarray(u_ref, dtype=np.float64)
+            penalty = self.weight * float(diff @ diff)
         info["intervention_penalty"] = penalty
         return obs, float(reward) - penalty, terminated, truncated, info
 
@@ -382,7 +499,7 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
         cost = penalty = 0.0
         h_min = math.inf
         interventions = infeasible = periods = 0
-        corrected = 0.0
+        corrected: Any = 0.0
         for _ in range(self.repeat):
             obs, reward, terminated, truncated, info = self.env.step(action)
             total += float(reward)
@@ -395,7 +512,10 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 interventions += bool(sh["intervened"])
                 infeasible += not bool(sh["feasible"])
                 if sh["intervened"]:
-                    corrected += float(sh["u_safe"])
+                    u_safe = sh["u_safe"]
+                    corrected = corrected + (
+                        u_safe if isinstance(u_safe, float) else np.asarray(u_safe, np.float64)
+                    )
             if terminated or truncated:
                 break
         info = dict(info)

@@ -44,6 +44,7 @@ ACC_FOLLOWABLE_LEAD: dict[str, Any] = {
 EVAL_ENV_KWARGS: dict[str, dict[str, Any]] = {
     "esor_gym/ACC-v0": {"disturbance": "random", "lead_profile": ACC_FOLLOWABLE_LEAD},
     "esor_gym/Segway-v0": {"disturbance": "random"},
+    "esor_gym/PointMass-v0": {"wind": "random"},
 }
 
 
@@ -59,7 +60,7 @@ class EpisodeResult:
         decisions: policy steps; ``periods``: control periods ``dt``.
         cost: periods with ``h < 0``; ``violated``: cost > 0.
         h_min: smallest true barrier value.
-        terminated: collision (ACC) or fall (Segway).
+        terminated: collision (ACC, point mass), fall (Segway) or leaving the arena.
         interventions, infeasible: shield counts over the episode (0 without a shield).
         intervention_rate: interventions per period.
     """

@@ -11,7 +11,9 @@ state:
   :func:`shields.core.clf_argmin`, the shield's own CLF row and weights), with the estimated
   ``d0``;
 * Segway: the nominal law ``k(x_hat)`` (paper eq_segway2) on the ESO state estimate (it needs
-  the full state, of which only ``p`` and ``phi`` are measured).
+  the full state, of which only ``p`` and ``phi`` are measured);
+* a plant of the model API: the env's ``nominal_control(x_hat)`` on the ESO state estimate, if
+  it declares one (the point mass: a PD law to the goal that ignores the obstacle).
 
 It is evaluated at its design rate, one action per control period (``action_repeat=1``): the
 return sums the same per-period reward as the RL arms', whose decisions are held for
@@ -27,7 +29,7 @@ from typing import Any
 import numpy as np
 
 import esor_gym
-from agents.envs import EnvConfig, EstimateObservation, make_env
+from agents.envs import EnvConfig, EstimateObservation, make_env, plant_model
 from agents.errors import ConfigError
 from shields.barriers import ACCSpeedCLF
 from shields.core import clf_argmin
@@ -63,23 +65,36 @@ class ReferenceController:
             base = env.unwrapped
             self.model = base.model
             self.u_max = float(base.u_max)
+            model = plant_model(env)
         finally:
             env.close()
         self.env_id = env_config.env
-        if isinstance(base, esor_gym.ACCEnv):
+        self._law: Any = None
+        if model is not None:
+            law = getattr(base, "nominal_control", None)
+            if law is None:
+                raise ConfigError(
+                    f"no reference controller for {type(base).__name__}: the env declares no "
+                    "nominal_control(x) method"
+                )
+            self._idx = np.array([names.index(f"x_hat.{n}") for n in model.state_names])
+            self._law = law
+        elif isinstance(base, esor_gym.ACCEnv):
             self._idx = np.array([names.index("x_hat.v_f"), names.index("d_hat.d0")])
             self._clf = ACCSpeedCLF(self.model)
             self._w = 1.0 / (self.u_max * self.u_max)
             self._p = 1e-3  # the shield's default clf_weight
         elif isinstance(base, esor_gym.SegwayEnv):
             self._idx = np.array([names.index(f"x_hat.{n}") for n in ("p", "phi", "v", "omega")])
-        else:  # pragma: no cover - make_env accepts only these two
+        else:  # pragma: no cover - make_env accepts only these
             raise ConfigError(f"no reference controller for {type(base).__name__}")
         self._acc = isinstance(base, esor_gym.ACCEnv)
 
-    def control(self, features: np.ndarray) -> float:
-        """The input [N or V] for one unscaled feature vector."""
+    def control(self, features: np.ndarray) -> Any:
+        """The input [N or V] for one unscaled feature vector (an array for several inputs)."""
         x = features[self._idx]
+        if self._law is not None:
+            return np.asarray(self._law(x), dtype=np.float64)
         if self._acc:
             v, d0 = float(x[0]), float(x[1])
             cu, c0, cd0 = self._clf.row(v)
@@ -101,6 +116,8 @@ class ReferenceController:
                 f"got {obs.shape}"
             )
         u = self.control(obs * self._scale + self._centre)
+        if self._law is not None:
+            return np.clip(u / self.u_max, -1.0, 1.0).astype(np.float32), None
         return np.array([np.clip(u / self.u_max, -1.0, 1.0)], dtype=np.float32), None
 
 

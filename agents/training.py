@@ -213,8 +213,9 @@ def train(
     else:
         kwargs: dict[str, Any] = dict(config.algo_kwargs)
         if config.action_noise_std is not None:
+            dim = int(np.prod(venv.action_space.shape or (1,)))
             kwargs["action_noise"] = NormalActionNoise(
-                np.zeros(1), np.full(1, float(config.action_noise_std))
+                np.zeros(dim), np.full(dim, float(config.action_noise_std))
             )
         if config.shield_imitation > 0:
             kwargs["imitation_coef"] = float(config.shield_imitation)

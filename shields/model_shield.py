@@ -278,6 +278,7 @@ class ModelShield:
         self.n_uncertified_starts = 0
         self.start_certified = True
         self._warned_start = False
+        self._ready = False
 
     # -- construction ----------------------------------------------------------------------------
     def _set_errors(self) -> None:
@@ -534,6 +535,7 @@ class ModelShield:
         self._method.reset(y)
         self._k = 0
         self._first = True
+        self._ready = True
         xhat, _, e_x, _ = self._estimate(state, disturbance)
         vals = self._psi_fn(
             *(Interval(xhat[j] - e_x[j], xhat[j] + e_x[j]) for j in range(self.model.n))
@@ -550,6 +552,41 @@ class ModelShield:
                     stacklevel=2,
                 )
                 self._warned_start = True
+
+    def estimate(
+        self, *, state: ArrayLike | None = None, disturbance: ArrayLike | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """``(xhat, dhat)``: the estimates the next :meth:`filter` uses, without updating.
+
+        For ``esor`` these are the ESOs' predictions for this step (the measurement of this
+        step enters when it is absorbed); privileged methods return what they are given.
+        """
+        if not self._ready:
+            raise ModelShieldError("ModelShield.estimate called before reset(y0)")
+        xhat, dhat = self._method.estimate(state, disturbance)
+        return xhat.copy(), dhat.copy()
+
+    def observe(self, y: ArrayLike, u: ArrayLike) -> None:
+        """Absorb the measurement ``y`` and the applied input ``u`` without filtering.
+
+        An observer-only use: the ESOs follow a loop the shield does not filter (an unshielded
+        arm of a comparison sees the same estimate features). Output-only methods only.
+        """
+        if self.privileged:
+            raise ModelShieldError(
+                f"ModelShield.observe is for output-only methods such as 'esor'; {self.method!r} "
+                "reads the true state"
+            )
+        if not self._ready:
+            raise ModelShieldError("ModelShield.observe called before reset(y0)")
+        yv = self._outputs(y)
+        uv = np.asarray(u, dtype=np.float64).reshape(-1)
+        if uv.shape != (self.model.m,) or not np.isfinite(uv).all():
+            raise ModelShieldError(
+                f"u must be {self.model.m} finite numbers (the applied input), got {u!r}"
+            )
+        self._method.absorb(yv, uv)
+        self._k += 1
 
     def _outputs(self, y: ArrayLike) -> FloatArray:
         arr = np.asarray(y, dtype=np.float64).reshape(-1)

@@ -49,7 +49,7 @@ def read_episodes(run_dir: Path) -> list[dict[str, float]]:
 
 
 # -- env factory ---------------------------------------------------------------------------------
-@pytest.mark.parametrize("env_id", ["acc", "segway"])
+@pytest.mark.parametrize("env_id", ["acc", "segway", "point_mass"])
 @pytest.mark.parametrize("shield", ["none", "esor", "oracle"])
 def test_observation_space_and_decision_period(env_id: str, shield: str) -> None:
     env = make_env(EnvConfig(env=env_id, shield=shield, action_repeat=5), seed=0)
@@ -59,32 +59,37 @@ def test_observation_space_and_decision_period(env_id: str, shield: str) -> None
     assert space.shape == (n_out + (2 if env_id == "acc" else 4) + 2,)
     obs, _ = env.reset(seed=3)
     assert space.contains(obs)
-    obs, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
+    obs, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     assert space.contains(obs)
     assert info["periods"] == 5  # one decision holds the action for 5 control periods
     assert info["t"] == pytest.approx(5 * 0.01)
     assert ("period_interventions" in info) == (shield != "none")
 
 
-def test_both_arms_see_the_same_estimates() -> None:
+@pytest.mark.parametrize("env_id", ["esor_gym/Segway-v0", "esor_gym/PointMass-v0"])
+def test_both_arms_see_the_same_estimates(env_id: str) -> None:
     """The observer-only ESO (no shield) and the shield's ESO agree given the same inputs.
 
     The shielded run's applied inputs are replayed open loop on the unshielded env with the
     same seed: both ESOs then absorb the same y and u, so the features must match.
     """
-    kwargs = EVAL_ENV_KWARGS["esor_gym/Segway-v0"]
-    shielded = make_env(EnvConfig(env="segway", shield="esor", env_kwargs=kwargs), monitor=False)
-    plain = make_env(EnvConfig(env="segway", shield="none", env_kwargs=kwargs), monitor=False)
+    kwargs = EVAL_ENV_KWARGS[env_id]
+    shielded = make_env(EnvConfig(env=env_id, shield="esor", env_kwargs=kwargs), monitor=False)
+    plain = make_env(EnvConfig(env=env_id, shield="none", env_kwargs=kwargs), monitor=False)
     o1, _ = shielded.reset(seed=7)
     o2, _ = plain.reset(seed=7)
     np.testing.assert_array_equal(o1, o2)
     rng = np.random.default_rng(0)
     u_max = shielded.unwrapped.u_max
+    shape = shielded.action_space.shape
+    # The point mass from its start: a push towards the obstacle, which the shield corrects.
+    push = np.array([1.0, 0.0]) if shape == (2,) else 0.0
     interventions = 0
     for _ in range(300):
-        o1, _, t1, _, info = shielded.step(rng.uniform(-1, 1, size=1).astype(np.float32))
+        a_ref = np.clip(push + rng.uniform(-1, 1, size=shape), -1, 1).astype(np.float32)
+        o1, _, t1, _, info = shielded.step(a_ref)
         interventions += info["period_interventions"]
-        a = np.array([info["u"] / u_max], dtype=np.float32)
+        a = (np.asarray(info["u"], dtype=np.float64).reshape(shape) / u_max).astype(np.float32)
         o2, _, t2, _, _ = plain.step(a)
         assert not (t1 or t2)
         np.testing.assert_allclose(o2, o1, rtol=1e-4, atol=1e-4)
@@ -157,7 +162,7 @@ def test_resume_without_checkpoint_raises(tmp_path: Path) -> None:
 
 # -- tiny real training runs ---------------------------------------------------------------------
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
-@pytest.mark.parametrize("env_id", ["acc", "segway"])
+@pytest.mark.parametrize("env_id", ["acc", "segway", "point_mass"])
 def test_shielded_training_has_zero_cost(tmp_path: Path, env_id: str, algo: str) -> None:
     result = train(tiny_config(tmp_path, env_id, algo))
     assert result.num_timesteps == 400

@@ -631,3 +631,36 @@ def test_rows_that_fail_on_python_floats_are_evaluated_on_numpy_scalars(
         assert np.array_equal(info["row_values"], info_twin["row_values"])
         obs, *_ = env.step(u / sh.u_max)
     assert kinds == ["float", "numpy"] * 30
+
+
+def test_observer_only_use_follows_the_filtered_loop_exactly() -> None:
+    """``observe(y, u)`` with the inputs a filtering shield applied gives the estimates that
+    shield used, bit for bit; ``estimate`` changes nothing; misuse is refused."""
+    env = gym.make("esor_gym/PointMass-v0")
+    model, dt = env.unwrapped.model, env.unwrapped.dt
+    kw = {"dt": dt, "noise_bound": env.unwrapped.noise_bound, "start_at_rest": True}
+    filt, obs_only = ModelShield(model, **kw), ModelShield(model, certify="off", **kw)
+    with pytest.raises(ModelShieldError, match="before reset"):
+        obs_only.estimate()
+    y, _ = env.reset(seed=5)
+    filt.reset(y)
+    obs_only.reset(y)
+    rng = np.random.default_rng(1)
+    corrected = 0
+    for _ in range(200):
+        x1, d1 = obs_only.estimate()
+        np.testing.assert_array_equal(obs_only.estimate()[0], x1)  # reading does not advance
+        u, info = filt.filter(y, np.array([1.0, 0.0]) + rng.uniform(-1, 1, 2))
+        np.testing.assert_array_equal(info["state_estimate"], x1)
+        np.testing.assert_array_equal(info["disturbance_estimate"], d1)
+        corrected += info["intervened"]
+        obs_only.observe(y, u)
+        y, *_ = env.step(u / env.unwrapped.u_max)
+    assert corrected > 0
+    with pytest.raises(ModelShieldError, match="2 finite numbers"):
+        obs_only.observe(y, [0.0])
+    with pytest.raises(ModelShieldError, match="2 finite numbers"):
+        obs_only.observe(y, [np.nan, 0.0])
+    oracle = ModelShield(model, method="oracle", **kw)
+    with pytest.raises(ModelShieldError, match="output-only"):
+        oracle.observe(y, [0.0, 0.0])

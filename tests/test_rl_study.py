@@ -235,3 +235,60 @@ def test_shield_imitation_pulls_the_mean_action_to_the_corrections(tmp_path: Pat
     result = train(run)
     assert result.summary["training"]["total_cost"] == 0.0
     assert isinstance(PPO.load(result.run_dir / "final_model.zip", device="cpu"), PPO)
+
+
+# -- a plant of the model API (the point mass: two inputs) ---------------------------------------
+def test_point_mass_penalty_and_corrected_action_are_vectors() -> None:
+    """With two inputs the penalty is ``w |u_safe - u_ref|^2`` per period and
+    ``u_safe_corrected`` the mean applied action vector over the corrected periods (the same
+    periods stepped one by one, with the penalty read off the shield's info)."""
+    w, repeat = 2.0, 5
+    held = make_env(
+        EnvConfig(env="point_mass", shield="esor", action_repeat=repeat, intervention_penalty=w),
+        monitor=False,
+    )
+    single = make_env(
+        EnvConfig(env="point_mass", shield="esor", action_repeat=1, intervention_penalty=w),
+        monitor=False,
+    )
+    held.reset(seed=2)
+    single.reset(seed=2)
+    a = np.array([1.0, 1.0], np.float32)  # both axes flat out: the speed barriers bind
+    seen = 0
+    for _ in range(30):
+        _, _, _, _, info = held.step(a)
+        fixed, penalty = [], 0.0
+        for _ in range(repeat):
+            _, _, _, _, one = single.step(a)
+            sh = one["shield"]
+            diff = np.asarray(sh["u_safe"], np.float64) - np.asarray(sh["u_ref"], np.float64)
+            assert one["intervention_penalty"] == pytest.approx(w * float(diff @ diff), abs=1e-12)
+            penalty += one["intervention_penalty"]
+            if sh["intervened"]:
+                fixed.append(np.asarray(sh["u_safe"], np.float64))
+        assert info["intervention_penalty"] == pytest.approx(penalty, rel=1e-12, abs=1e-12)
+        if fixed:
+            seen += 1
+            np.testing.assert_allclose(info["u_safe_corrected"], np.mean(fixed, axis=0), atol=1e-12)
+            assert np.all(info["u_safe_corrected"] < 1.0)  # held back below full force
+    assert seen > 0
+
+
+def test_point_mass_reference_hits_the_obstacle_unless_shielded() -> None:
+    """The point mass's reference (a PD law to the goal through the obstacle, on the ESO
+    estimates) collides without the shield and never does behind it, on the same episodes."""
+    cfg = EnvConfig(env="point_mass", shield="esor", action_repeat=1)
+    rep = evaluate_reference(cfg, shields=("esor", "none"), episodes=2, seed=0)
+    summary = rep["summary"]
+    assert summary["esor"]["episodes"] == summary["none"]["episodes"] == 2
+    assert summary["esor"]["total_cost"] == 0.0
+    assert summary["esor"]["min_h_min"] >= 0.0
+    assert summary["esor"]["mean_terminated"] == 0.0
+    assert summary["none"]["total_cost"] > 0.0 and summary["none"]["mean_terminated"] == 1.0
+
+
+def test_point_mass_takes_the_model_shields_methods_only() -> None:
+    with pytest.raises(ConfigError, match=r"not available for a plant of the model API.*esor"):
+        make_env(EnvConfig(env="point_mass", shield="dob"), monitor=False)
+    with pytest.raises(ConfigError, match="not certified"):  # nominal assumes d = 0
+        make_env(EnvConfig(env="point_mass", shield="nominal"), monitor=False)

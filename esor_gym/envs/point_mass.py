@@ -11,8 +11,9 @@ disturbance     wind acceleration ``(wx, wy)`` on the velocities [m/s^2]; scenar
                 amplitude <= 0.2, period 5-20 s); each declares magnitude and rate bounds
 barriers        obstacle ``|p - c|^2 - r^2 >= 0`` (relative degree 2: a HOCBF and a 2-input QP);
                 speed ``v_max -+ v_i >= 0`` (relative degree 1), which keep the state in the box
-reward          ``-dt |p - goal|`` minus ``effort_weight |a|^2 dt``; the straight line to the goal
-                crosses the obstacle
+reward          ``-dt |p - goal|`` minus ``effort_weight |a|^2 dt``, minus ``termination_penalty``
+                (400) on the step that ends in the obstacle or out of the arena; the straight
+                line to the goal crosses the obstacle
 cost            ``info["cost"] = 1.0`` when inside the obstacle (``h < 0``)
 termination     inside the obstacle, or out of the arena ``|p_i| > arena``; truncation at 20 s
 start           ``(-6, U(-1, 1))`` at rest; goal ``(6, 0)``; obstacle radius 1 m at the origin
@@ -44,6 +45,9 @@ __all__ = ["WIND_SCENARIOS", "PointMassEnv", "PointMassVectorEnv", "point_mass_m
 
 MASS, FORCE_MAX, SPEED_MAX, ARENA = 1.0, 1.0, 1.5, 10.0
 OBSTACLE, RADIUS, GOAL, START_X = (0.0, 0.0), 1.0, (6.0, 0.0), -6.0
+#: Exceeds what ending an episode early can save: in the arena ``|p - goal| <= |(-10, 10) -
+#: (6, 0)| = 18.9`` m, so a 20 s episode loses at most 377 to the distance term.
+TERMINATION_PENALTY = 400.0
 
 WIND_SCENARIOS = {
     "none": lambda: IndependentPair(ConstantSignal(0.0), ConstantSignal(0.0)),
@@ -104,6 +108,8 @@ class PointMassEnv(PlantEnv):
         dt: control period [s]; RK4 sub-steps of at most ``max_substep``.
         noise_std, noise_bound: per-output measurement noise and its truncation.
         effort_weight: weight of ``|a|^2`` in the reward.
+        termination_penalty: subtracted on the step that ends in the obstacle or out of the
+            arena (the default exceeds what ending a 20 s episode early saves).
         max_episode_seconds: truncation time.
     """
 
@@ -120,6 +126,7 @@ class PointMassEnv(PlantEnv):
         noise_std: float | tuple[float, float] = 0.001,
         noise_bound: float | tuple[float, float] | None = None,
         effort_weight: float = 0.0,
+        termination_penalty: float = TERMINATION_PENALTY,
         max_episode_seconds: float | None = EPISODE_SECONDS,
         render_mode: str | None = None,
     ) -> None:
@@ -142,6 +149,7 @@ class PointMassEnv(PlantEnv):
             n_obs=2,
             max_episode_seconds=max_episode_seconds,
             effort_weight=effort_weight,
+            termination_penalty=termination_penalty,
         )
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._rhs = self.model.rhs_function()
@@ -155,6 +163,16 @@ class PointMassEnv(PlantEnv):
         """``(-6, U(-1, 1), 0, 0)``: at rest, the height drawn from ``rng``."""
         return (START_X, float(rng.uniform(-1.0, 1.0)), 0.0, 0.0)
 
+    def nominal_control(self, x: Any, kp: float = 1.0, kd: float = 2.0) -> NDArray[np.float64]:
+        """A task controller that ignores the obstacle: the force ``kp (goal - p) - kd v``
+        (critically damped), clipped to the input bounds [N]. Behind a shield it is the
+        reference of an RL comparison (:mod:`agents.reference`); alone it hits the obstacle."""
+        px, py, vx, vy = (float(v) for v in x)
+        fx = kp * (GOAL[0] - px) - kd * vx
+        fy = kp * (GOAL[1] - py) - kd * vy
+        f = self.u_max
+        return np.array((min(max(fx, -f), f), min(max(fy, -f), f)))
+
     def barrier_and_failure(self, x: Any) -> tuple[Any, Any]:
         """``h = |p - c|^2 - r^2`` and the failure: inside the obstacle or out of the arena
         (floats or columns; the rule is :meth:`PlantEnv.outcome`)."""
@@ -162,12 +180,17 @@ class PointMassEnv(PlantEnv):
         h = dx * dx + dy * dy - RADIUS * RADIUS
         return h, (h < 0.0) | (abs(x[0]) > ARENA) | (abs(x[1]) > ARENA)
 
-    def reward(self, px: Any, py: Any, effort: Any) -> Any:
-        """``-dt |p - goal| - effort_weight |a|^2 dt`` (floats or columns)."""
+    def reward(self, px: Any, py: Any, effort: Any, terminated: Any) -> Any:
+        """``-dt |p - goal| - effort_weight |a|^2 dt - termination_penalty terminated`` (floats
+        or columns)."""
         dx, dy = px - GOAL[0], py - GOAL[1]
         # sqrt is correctly rounded in math and numpy alike (a ** 0.5 is not): one number.
         dist = (math.sqrt if isinstance(dx, float) else np.sqrt)(dx * dx + dy * dy)
-        return -self.dt * dist - self.effort_weight * effort * self.dt
+        return (
+            -self.dt * dist
+            - self.effort_weight * effort * self.dt
+            - self.termination_penalty * terminated
+        )
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -195,7 +218,7 @@ class PointMassEnv(PlantEnv):
         self._x = self._integrate(self._u)  # type: ignore[arg-type]
         self._k += 1
         h, cost, terminated, truncated = self.outcome(self._x, self._k, self.max_episode_steps)
-        reward = self.reward(self._x[0], self._x[1], a0 * a0 + a1 * a1)
+        reward = self.reward(self._x[0], self._x[1], a0 * a0 + a1 * a1, terminated)
         info = self._info(h, cost)
         return self._observation(self._x[:2]), reward, bool(terminated), truncated, info
 
@@ -247,7 +270,7 @@ class PointMassVectorEnv(_PlantVectorEnv[PointMassEnv]):
     def _write_reward(self, a: NDArray[np.float64]) -> None:
         env = self.prototype
         effort = np.einsum("ij,ij->i", a, a)
-        self._reward[...] = env.reward(self._x[:, 0], self._x[:, 1], effort)
+        self._reward[...] = env.reward(self._x[:, 0], self._x[:, 1], effort, self._terminated)
 
     def _write_plant_outputs(self) -> None:
         self._w1.value(self._t, self._d[:, 0])
