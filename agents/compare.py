@@ -26,7 +26,7 @@ import yaml
 
 from agents._io import atomic_write_json, atomic_write_text, read_csv
 from agents.config import CONFIG_DIR, TrainConfig, deep_merge
-from agents.errors import ConfigError
+from agents.errors import ConfigError, NoReferenceController
 from agents.sweep import arm_name, make_grid, run_grid
 
 __all__ = ["PRESETS", "Preset", "bootstrap_ci", "load_preset", "report", "run_compare"]
@@ -373,13 +373,16 @@ def _reference_rows(cells: Sequence[TrainConfig], out: Path) -> dict[str, dict[s
         env_cfg = c.env_config(shield="none", shield_kwargs={}, intervention_penalty=0.0)
         with warnings.catch_warnings():  # the Segway shield runs uncertified (certify="warn")
             warnings.filterwarnings("ignore", message=".*not certified.*")
-            rep = evaluate_reference(
-                env_cfg,
-                shields=("esor", "none"),
-                episodes=max(x.eval_episodes for x in cells if x.env == env),
-                seed=c.eval_seed,
-                env_kwargs=c.eval_env_kwargs,
-            )
+            try:
+                rep = evaluate_reference(
+                    env_cfg,
+                    shields=("esor", "none"),
+                    episodes=max(x.eval_episodes for x in cells if x.env == env),
+                    seed=c.eval_seed,
+                    env_kwargs=c.eval_env_kwargs,
+                )
+            except NoReferenceController:  # a user's env without nominal_control: no row
+                continue
         atomic_write_json(out / f"reference_{env.split('/')[-1]}.json", rep)
         per_ep = rep["episodes"]
         row: dict[str, Any] = {"env": env}

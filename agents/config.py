@@ -291,12 +291,14 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
     return out
 
 
-def default_config_path(env: str, algo: str) -> Path:
-    """``agents/configs/<acc|segway>_<algo>.yaml``."""
-    short = {v: k for k, v in ENV_ALIASES.items()}[resolve_env_id(env)]
+def default_config_path(env: str, algo: str) -> Path | None:
+    """``agents/configs/<acc|segway|point_mass>_<algo>.yaml``; ``None`` for a user's env (it
+    has no packaged defaults: :data:`BASE_DEFAULTS` and the user's settings apply)."""
+    full = resolve_env_id(env)
     if algo not in ALGOS:
         raise ConfigError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
-    return CONFIG_DIR / f"{short}_{algo}.yaml"
+    short = {v: k for k, v in ENV_ALIASES.items()}.get(full)
+    return None if short is None else CONFIG_DIR / f"{short}_{algo}.yaml"
 
 
 #: Values used where neither the packaged defaults nor the user say anything.
@@ -315,6 +317,7 @@ def load_config(
     user = _read_yaml(path) if path is not None else {}
     extra = as_overrides(overrides)
     probe = {**BASE_DEFAULTS, **user, **extra}
-    defaults = _read_yaml(default_config_path(probe["env"], probe["algo"]))
+    default_path = default_config_path(probe["env"], probe["algo"])
+    defaults = _read_yaml(default_path) if default_path is not None else {}
     merged = deep_merge(deep_merge(deep_merge(BASE_DEFAULTS, defaults), user), extra)
     return TrainConfig.from_dict(merged)

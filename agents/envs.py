@@ -90,15 +90,50 @@ _SEGWAY_ENTRIES: dict[str, tuple[float, float, float, float]] = {
 
 
 def resolve_env_id(env_id: str) -> str:
-    """The registered id for ``env_id`` or an alias; :class:`ConfigError` if unknown."""
+    """The registered id for ``env_id`` or an alias; :class:`ConfigError` if unknown.
+
+    Besides the packaged envs, any id registered with Gymnasium is accepted here: a user's env
+    whose plant is a :class:`~esor_gym.model.ControlAffineModel` (``make_env`` checks that,
+    see :data:`USER_ENV_CONTRACT`).
+    """
     if not isinstance(env_id, str):
         raise ConfigError(f"env must be a string, got {env_id!r}")
     full = ENV_ALIASES.get(env_id.lower(), env_id)
-    if full not in ENV_IDS:
+    if full not in ENV_IDS and full not in gym.registry:
         raise ConfigError(
-            f"unknown env id {env_id!r}; valid: {', '.join(ENV_IDS)} (or {', '.join(ENV_ALIASES)})"
+            f"unknown env id {env_id!r}; valid: {', '.join(ENV_IDS)} (or {', '.join(ENV_ALIASES)}),"
+            " or the id of a registered Gymnasium env whose plant is an "
+            "esor_gym.model.ControlAffineModel"
         )
     return full
+
+
+#: What a user's env (not one of :data:`ENV_IDS`) must provide to be trained here.
+USER_ENV_CONTRACT = (
+    "env.unwrapped.model (the plant, an esor_gym.model.ControlAffineModel), dt [s] and "
+    "noise_bound (per output); the observation is the model's outputs; step's info holds "
+    "'h' (the true barrier value), 'cost' (1.0 on a period with h < 0) and 'u' (the applied "
+    "physical input), and, for the privileged shields, 'state' and 'disturbance'"
+)
+
+
+def _check_user_env(env: gym.Env, env_id: str) -> None:
+    """A user's env has what :func:`make_env` reads (:data:`USER_ENV_CONTRACT`)."""
+    base = env.unwrapped
+    missing = [
+        name
+        for name, ok in (
+            ("model (a ControlAffineModel)", plant_model(env) is not None),
+            ("dt", isinstance(getattr(base, "dt", None), int | float)),
+            ("noise_bound", getattr(base, "noise_bound", None) is not None),
+        )
+        if not ok
+    ]
+    if missing:
+        raise ConfigError(
+            f"env {env_id!r} lacks {', '.join(missing)}; agents trains the packaged envs and "
+            f"envs that provide {USER_ENV_CONTRACT}"
+        )
 
 
 def resolve_env_kwargs(env_kwargs: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -146,6 +181,19 @@ ENV_SHIELD_DEFAULTS: dict[str, dict[str, Any]] = {
     "esor_gym/Segway-v0": {"certify": "warn"},
     "esor_gym/PointMass-v0": {"start_at_rest": True},
 }
+
+
+def shield_defaults(env_id: str, env: gym.Env) -> dict[str, Any]:
+    """The shield settings an env's runs get unless the config sets them:
+    :data:`ENV_SHIELD_DEFAULTS` for a packaged env, else the env's own ``shield_defaults``
+    mapping if it declares one (a user's env whose episodes start at rest declares
+    ``{"start_at_rest": True}``)."""
+    if env_id in ENV_SHIELD_DEFAULTS:
+        return dict(ENV_SHIELD_DEFAULTS[env_id])
+    own = getattr(env.unwrapped, "shield_defaults", None) or {}
+    if not isinstance(own, Mapping):
+        raise ConfigError(f"env {env_id!r}: shield_defaults must be a mapping, got {own!r}")
+    return dict(own)
 
 
 def plant_model(env: gym.Env) -> ControlAffineModel | None:
@@ -267,8 +315,10 @@ def make_env(
         env: gym.Env = gym.make(config.env, disable_env_checker=True, **kwargs)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad env_kwargs for {config.env}: {exc}") from None
+    if config.env not in ENV_IDS:
+        _check_user_env(env, config.env)
     if config.shield != "none":
-        settings = {**ENV_SHIELD_DEFAULTS.get(config.env, {}), **dict(config.shield_kwargs)}
+        settings = {**shield_defaults(config.env, env), **dict(config.shield_kwargs)}
         try:
             env = shield_env(env, config.shield, **settings)
         except UncertifiedError as exc:
@@ -320,6 +370,19 @@ def _model_entries(
     return table, tuple(model.state_names), dist_names
 
 
+def _observer_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """Of a shield's settings, those an observer-only model shield takes (no ``certify``)."""
+    return {k: v for k, v in settings.items() if k in ("start_at_rest", "omega_c", "cells")}
+
+
+def _obs_names(base: Any, model: ControlAffineModel | None) -> tuple[str, ...]:
+    """The env's ``obs_names``, or a model-API plant's output names."""
+    names = getattr(base, "obs_names", None)
+    if names is None and model is not None:
+        return tuple(model.output_names)
+    return tuple(names)
+
+
 def _entry(lo: float, hi: float) -> tuple[float, float, float, float]:
     centre, scale = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-12)
     return centre, scale, centre - 5.0 * scale, centre + 5.0 * scale
@@ -368,13 +431,14 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 ("d1", "d2"),
             )
         elif model is not None:
-            table, state_names, dist_names = _model_entries(model, base.obs_names)
+            table, state_names, dist_names = _model_entries(model, _obs_names(base, model))
         else:
             raise ConfigError(
                 f"EstimateObservation needs an esor_gym env, got {type(base).__name__}"
             )
-        names = [f"y.{n}" for n in base.obs_names]
-        keys = list(base.obs_names)
+        obs_names = _obs_names(base, model)
+        names = [f"y.{n}" for n in obs_names]
+        keys = list(obs_names)
         self.observer: Shield | ModelShield | None = None
         self._observer_only = False
         self._vector_input = model is not None
@@ -389,7 +453,7 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                     dt=float(base.dt),
                     noise_bound=base.noise_bound,
                     certify="off",
-                    **ENV_SHIELD_DEFAULTS.get(base.spec.id if base.spec else "", {}),
+                    **_observer_settings(shield_defaults(base.spec.id if base.spec else "", env)),
                 )
                 self._observer_only = True
             else:
@@ -424,7 +488,13 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             assert self.observer is not None
             # The observer absorbs the measurement it would have filtered with and the input
             # that was actually applied over the period (after clipping by the env).
-            u = info["u"]
+            try:
+                u = info["u"]
+            except KeyError:
+                raise ConfigError(
+                    "features='estimates' without a shield needs the applied input in the "
+                    f"step's info['u'] (the envs need {USER_ENV_CONTRACT})"
+                ) from None
             self.observer.observe(self._y, u if self._vector_input else float(u))
         self._y = y
         return self._features(y), reward, terminated, truncated, info
@@ -503,9 +573,14 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
         for _ in range(self.repeat):
             obs, reward, terminated, truncated, info = self.env.step(action)
             total += float(reward)
-            cost += float(info["cost"])
+            try:
+                cost += float(info["cost"])
+                h_min = min(h_min, float(info["h"]))
+            except KeyError:
+                raise ConfigError(
+                    f"the env's step info lacks 'cost' or 'h' (the envs need {USER_ENV_CONTRACT})"
+                ) from None
             penalty += float(info.get("intervention_penalty", 0.0))
-            h_min = min(h_min, float(info["h"]))
             periods += 1
             sh = info.get("shield")
             if sh is not None:

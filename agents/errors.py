@@ -7,6 +7,7 @@ __all__ = [
     "AgentsWarning",
     "CheckpointNotFoundError",
     "ConfigError",
+    "NoReferenceController",
     "TrainingInterrupted",
 ]
 
@@ -17,6 +18,11 @@ class AgentsError(ValueError):
 
 class ConfigError(AgentsError):
     """An unknown key, algorithm, environment id, shield method or a value of the wrong type."""
+
+
+class NoReferenceController(ConfigError):
+    """The env declares no nominal controller for :mod:`agents.reference` (a user's env without
+    ``nominal_control``); a comparison then reports no reference row."""
 
 
 class CheckpointNotFoundError(AgentsError, FileNotFoundError):

@@ -196,7 +196,7 @@ def evaluation_configs(
     """The env config of each test-time shield setting: the training env with the evaluation's
     env kwargs (default :data:`EVAL_ENV_KWARGS`), the training shield's kwargs for the same
     method and none for the others."""
-    extra = EVAL_ENV_KWARGS[env_config.env] if env_kwargs is None else dict(env_kwargs)
+    extra = EVAL_ENV_KWARGS.get(env_config.env, {}) if env_kwargs is None else dict(env_kwargs)
     kwargs = {**dict(env_config.env_kwargs), **extra}
     return [
         (

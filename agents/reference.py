@@ -30,7 +30,7 @@ import numpy as np
 
 import esor_gym
 from agents.envs import EnvConfig, EstimateObservation, make_env, plant_model
-from agents.errors import ConfigError
+from agents.errors import ConfigError, NoReferenceController
 from shields.barriers import ACCSpeedCLF
 from shields.core import clf_argmin
 
@@ -73,7 +73,7 @@ class ReferenceController:
         if model is not None:
             law = getattr(base, "nominal_control", None)
             if law is None:
-                raise ConfigError(
+                raise NoReferenceController(
                     f"no reference controller for {type(base).__name__}: the env declares no "
                     "nominal_control(x) method"
                 )

@@ -64,7 +64,8 @@ def arm_name(config: TrainConfig) -> str:
 
 def cell_name(config: TrainConfig) -> str:
     """``acc-ppo-esor-s0``: env, arm (:func:`arm_name`), seed."""
-    return f"{_SHORT[config.env]}-{arm_name(config)}-s{config.seed}"
+    short = _SHORT.get(config.env) or config.env.replace("/", "_")  # a user's env: its id
+    return f"{short}-{arm_name(config)}-s{config.seed}"
 
 
 _ARM_KEYS = frozenset({"algo", "shield", "overrides", "env_overrides"})

@@ -95,9 +95,6 @@ class BatchShield:
         self._half_dt = shield._half_dt
         self._omega_err = shield._omega_err
         self._interval = shield._interval
-        self.clf = shield.clf
-        self.sampled_data = shield.sampled_data
-        self.timing = shield.timing
         self._lead_accel_term = False  # refused above (the braking barrier)
         self.certificate = shield.certificate
         self.start_certified = np.ones(N, dtype=bool)
@@ -115,6 +112,23 @@ class BatchShield:
         self._n_outputs = ad.n_outputs
         self.reset_counters()
         self._method: BatchMethod = batch_cls(self, shield._method)
+
+    # The configuration is the single shield's, read through (a change to it reaches the batch).
+    @property
+    def clf(self) -> bool:
+        return self.single.clf
+
+    @property
+    def sampled_data(self) -> bool:
+        return self.single.sampled_data
+
+    @property
+    def timing(self) -> bool:
+        return self.single.timing
+
+    @timing.setter
+    def timing(self, value: bool) -> None:
+        self.single.timing = bool(value)
 
     # -- episodes ------------------------------------------------------------------------------
     def reset_counters(self, mask: BoolArray | None = None) -> None:

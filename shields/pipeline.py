@@ -36,11 +36,15 @@ class Shell(Protocol):
     adapter: PlantAdapter
     _method: Any
     _interval: bool
-    clf: bool
-    sampled_data: bool
     _half_dt: float
     _omega_err: float
     _lead_accel_term: bool
+
+    @property
+    def clf(self) -> bool: ...
+
+    @property
+    def sampled_data(self) -> bool: ...
 
     def _solve(self, a: Any, b: Any, r: Any, clf_row: Any) -> tuple[Any, Any, Any]: ...
 

@@ -6,6 +6,7 @@ import csv
 import json
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -129,7 +130,7 @@ def test_action_repeat_sums_reward_and_cost() -> None:
         ({"learning_rat": 1e-3}, "unknown config key"),
         ({"algo": "dqn"}, "unknown algorithm"),
         ({"shield": "magic"}, "unknown shield method"),
-        ({"env": "CartPole-v1"}, "unknown env id"),
+        ({"env": "NoSuchEnv-v9"}, "unknown env id"),
         ({"features": "pixels"}, "unknown features"),
         ({"action_repeat": 0}, "action_repeat"),
         ({"algo_kwargs": {"n_step": 64}}, "unknown or reserved algo_kwargs"),
@@ -252,3 +253,55 @@ def test_evaluate_settings_same_seeds(tmp_path: Path) -> None:
     assert s["esor"]["total_cost"] == 0.0 and s["esor"]["mean_interventions"] > 0
     assert [e["seed"] for e in rep["episodes"]] == [5, 6, 5, 6]
     assert (tmp_path / "eval.csv").read_text().count("\n") == 5
+
+
+# -- a user's env ----------------------------------------------------------------------------------
+class _NoModelEnv(gym.Env):
+    dt = 0.01
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+class _NoCostEnv(gym.Env):
+    """The packaged point mass's plant, but a step info without ``cost`` and ``h``."""
+
+    def __init__(self) -> None:
+        from esor_gym.envs.point_mass import PointMassEnv
+
+        self._inner = PointMassEnv()
+        self.model, self.dt = self._inner.model, self._inner.dt
+        self.noise_bound = self._inner.noise_bound
+        self.observation_space = self._inner.observation_space
+        self.action_space = self._inner.action_space
+
+    def reset(self, *, seed=None, options=None):  # type: ignore[no-untyped-def]
+        obs, _ = self._inner.reset(seed=seed)
+        return obs, {}
+
+    def step(self, action):  # type: ignore[no-untyped-def]
+        obs, r, te, tr, info = self._inner.step(action)
+        return obs, r, te, tr, {"u": info["u"]}
+
+
+def test_user_envs_are_checked_against_the_contract() -> None:
+    with pytest.raises(ConfigError, match="registered Gymnasium env whose plant"):
+        EnvConfig(env="nobody/Nothing-v0")
+    gym.register("test/NoModel-v0", entry_point=_NoModelEnv)
+    gym.register("test/NoCost-v0", entry_point=_NoCostEnv, max_episode_steps=100)
+    try:
+        with pytest.raises(ConfigError, match=r"lacks model \(a ControlAffineModel\), noise_bound"):
+            make_env(EnvConfig(env="test/NoModel-v0", shield="none"), monitor=False)
+        with pytest.raises(ConfigError, match="lacks model"):  # registered, but no plant model
+            make_env(EnvConfig(env="CartPole-v1", shield="none"), monitor=False)
+        env = make_env(
+            EnvConfig(env="test/NoCost-v0", shield="none", action_repeat=2), monitor=False
+        )
+        env.reset(seed=0)
+        with pytest.raises(ConfigError, match="lacks 'cost' or 'h'"):
+            env.step(np.zeros(2, np.float32))
+        # no packaged defaults for a user's env: the base defaults and the user's settings
+        cfg = load_config(overrides={"env": "test/NoCost-v0", "algo": "ppo", "shield": "none"})
+        assert cfg.env == "test/NoCost-v0" and cfg.action_repeat == 1
+    finally:
+        gym.registry.pop("test/NoModel-v0", None)
+        gym.registry.pop("test/NoCost-v0", None)

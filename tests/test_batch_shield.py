@@ -177,3 +177,18 @@ def test_batch_timing_reports_each_sub_envs_share_on_both_paths(barrier: str) ->
     quiet = make_batch_shield(env, 4, **{**settings, "timing": False})
     quiet.reset(y)
     assert "solve_time" not in quiet.filter(y, np.zeros(4))[1]
+
+
+def test_batch_reads_its_single_shields_configuration_through() -> None:
+    """A change to the single shield's ``timing`` reaches its batch (and the batch's setter
+    writes through): one configuration, not a copy taken at construction."""
+    env = gym.make(ACC, initial_state=(20.0, 60.0))
+    batch = make_batch_shield(env, 2)
+    y = np.tile(np.array([20.0, 60.0]), (2, 1))
+    batch.reset(y)
+    assert "solve_time" not in batch.filter(y, np.zeros(2))[1]
+    batch.single.timing = True
+    assert batch.timing and "solve_time" in batch.filter(y, np.zeros(2))[1]
+    batch.timing = False
+    assert not batch.single.timing and "solve_time" not in batch.filter(y, np.zeros(2))[1]
+    assert batch.clf == batch.single.clf and batch.sampled_data == batch.single.sampled_data

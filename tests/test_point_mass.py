@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -281,21 +282,33 @@ def test_shield_input_checks(shielded: ModelSafetyShield) -> None:
         ModelShield(point_mass_model(), dt=0.01, method="magic")
 
 
-def test_own_system_guide_runs_as_written(capsys: pytest.CaptureFixture[str]) -> None:
-    """``docs/own-system.md``: its blocks, run in order in one namespace, shield a user env."""
+def test_own_system_guide_runs_as_written(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``docs/own-system.md``: its blocks, run in order in one namespace, shield a user env and
+    train agents on it with and without the shield (in a scratch directory)."""
     import re
-    from pathlib import Path
 
     doc = Path(__file__).resolve().parents[1] / "docs" / "own-system.md"
     blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), flags=re.S)
-    assert len(blocks) == 3
+    assert len(blocks) == 4
+    monkeypatch.chdir(tmp_path)
     ns: dict[str, object] = {"__name__": "__guide__"}
-    for k, block in enumerate(blocks):
-        exec(compile(block, f"{doc}:block{k}", "exec"), ns)
+    try:
+        for k, block in enumerate(blocks):
+            exec(compile(block, f"{doc}:block{k}", "exec"), ns)
+    finally:
+        gym.registry.pop("my/PointMass-v0", None)
     out = capsys.readouterr().out
     assert "certified" in out and "closest h" in out
     assert ns["h_min"] >= 0.0  # type: ignore[operator]
     assert not isinstance(ns["env"], type) and ns["env"].certificate.certified  # type: ignore[attr-defined]
+    results = ns["results"]
+    assert {k: r.num_timesteps for k, r in results.items()} == {"esor": 512, "none": 512}  # type: ignore[attr-defined]
+    shielded = results["esor"].summary  # type: ignore[index]
+    assert shielded["training"]["interventions"] > 0  # the shield did work in training
+    assert shielded["evaluation"]["esor"]["total_cost"] == 0.0
+    assert (tmp_path / "runs" / "my-point-mass-none" / "episodes.csv").is_file()
 
 
 def test_vector_env_equals_single_envs_across_autoresets() -> None:
