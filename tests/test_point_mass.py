@@ -677,3 +677,47 @@ def test_observer_only_use_follows_the_filtered_loop_exactly() -> None:
     oracle = ModelShield(model, method="oracle", **kw)
     with pytest.raises(ModelShieldError, match="output-only"):
         oracle.observe(y, [0.0, 0.0])
+
+
+def test_builtin_barrier_rows_are_the_public_derivation() -> None:
+    """The built-in shields' hand-written barrier rows (``shields.barriers``: the ACC headway
+    CBF, the Segway pitch HOCBF) are the rows the public model API derives symbolically from
+    the same plant: ``a(x) = c_psi + kappa``, ``b(x)`` the input coefficient, ``e(x)`` the
+    disturbance coefficients, on random states of the box, to 1e-12."""
+    from esor_gym.disturbances import paper_segway_disturbances
+    from esor_gym.plants.acc import ACCModel
+    from esor_gym.plants.segway import SegwayModel
+    from shields.barriers import ACCBarrier, SegwayHOCBF
+
+    rng = np.random.default_rng(11)
+    acc = ACCModel()
+    env = gym.make("esor_gym/ACC-v0")
+    bounds = env.unwrapped.disturbance_bounds
+    for alpha in (0.25, 1.0):
+        model = acc.as_control_affine(disturbance=(bounds["d0"], bounds["v_l"]), alpha=alpha)
+        chain = model.barrier_chains[0]
+        row = sp.lambdify(model.x, [chain.a, *chain.b, *chain.e], "math")
+        hand = ACCBarrier(acc, alpha=alpha, kind="headway")
+        for _ in range(20):
+            v, gap = float(rng.uniform(0, 40)), float(rng.uniform(0, 150))
+            t = hand.terms(v, gap, 0.0)
+            np.testing.assert_allclose(
+                row(v, gap), [t.c_psi + t.kappa, t.a, t.bd0, t.bd1], rtol=1e-12, atol=1e-12
+            )
+    seg = SegwayModel()
+    for a1, a2 in ((5.0, 5.0), (1.0, 3.0)):
+        model = seg.as_control_affine(
+            disturbance=paper_segway_disturbances().bounds, alphas=(a1, a2)
+        )
+        chain = model.barrier_chains[0]
+        row = sp.lambdify(model.x, [chain.a, *chain.b, *chain.e], "math")
+        hand = SegwayHOCBF(seg, alpha1=a1, alpha2=a2)
+        for _ in range(20):
+            phi, v, w = rng.uniform(-0.6, 0.6), rng.uniform(-2, 2), rng.uniform(-3, 3)
+            t = hand.terms(float(phi), float(v), float(w))
+            np.testing.assert_allclose(
+                row(0.0, phi, v, w),
+                [t.c_psi + t.kappa, t.a, t.bd0, t.bd1],
+                rtol=1e-12,
+                atol=1e-12,
+            )

@@ -74,3 +74,16 @@ paper:    # the study: 5 seeds, PPO and SAC; hours on 2 cores, run it on more (-
   env_overrides:
     acc: {total_timesteps: 200000}
     segway: {total_timesteps: 400000}
+point_mass:  # the study on a plant of the public model API (esor_gym/PointMass-v0): minutes
+  envs: [point_mass]
+  arms:
+    - {algo: ppo, shield: esor}
+    - {algo: ppo, shield: esor, overrides: {intervention_penalty: 1.0}}
+    - {algo: ppo, shield: none}
+    - {algo: ppo_lagrangian, shield: none}
+  seeds: [0, 1, 2]
+  overrides:
+    total_timesteps: 30000
+    eval_episodes: 10
+    checkpoint_freq: 10000
+    tensorboard: false
