@@ -365,7 +365,7 @@ def latest_checkpoint(
     found = sorted(
         ((int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT.match(p.name))), reverse=True
     )
-    skipped = []
+    skipped: list[str] = []
     for steps, path in found:
         why = _invalid(path, d / f"replay_{steps}.pkl", off_policy) if check else None
         if why is None:

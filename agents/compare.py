@@ -237,7 +237,8 @@ def _settings(cells: Sequence[TrainConfig], preset: str | None) -> list[str]:
 
         from agents.envs import resolve_env_kwargs
 
-        dt = float(gym.make(env, **resolve_env_kwargs(c.env_kwargs)).unwrapped.dt)
+        base: Any = gym.make(env, **resolve_env_kwargs(c.env_kwargs)).unwrapped
+        dt = float(base.dt)
         out.append(
             f"- {env}: a *decision* is one policy action, held for {c.action_repeat} control "
             f"periods of {dt * 1000:g} ms ({c.action_repeat * dt:g} s); the shield filters "

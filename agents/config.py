@@ -57,7 +57,7 @@ RESUMABLE_KEYS: frozenset[str] = frozenset(
 )
 
 
-def algo_class(algo: str) -> type:
+def algo_class(algo: str) -> Any:
     """The SB3 class for ``algo`` (imported lazily: SB3 and torch are the ``rl`` extra)."""
     if algo not in ALGOS:
         raise ConfigError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")

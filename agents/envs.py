@@ -378,7 +378,9 @@ def _observer_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
 def _obs_names(base: Any, model: ControlAffineModel | None) -> tuple[str, ...]:
     """The env's ``obs_names``, or a model-API plant's output names."""
     names = getattr(base, "obs_names", None)
-    if names is None and model is not None:
+    if names is None:
+        if model is None:
+            raise ConfigError(f"{type(base).__name__} declares no obs_names")
         return tuple(model.output_names)
     return tuple(names)
 
@@ -420,8 +422,10 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if features not in FEATURES:
             raise ConfigError(f"unknown features {features!r}; valid: {', '.join(FEATURES)}")
         self.features = features
-        base = env.unwrapped
+        base: Any = env.unwrapped
         model = plant_model(env)
+        state_names: tuple[str, ...]
+        dist_names: tuple[str, ...]
         if isinstance(base, esor_gym.ACCEnv):
             table, state_names, dist_names = _ACC_ENTRIES, ("v_f", "D"), ("d0", "v_l")
         elif isinstance(base, esor_gym.SegwayEnv):
@@ -502,8 +506,8 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _features(self, y: Any) -> np.ndarray:
         values = [float(v) for v in y]
         if isinstance(self.observer, ModelShield):
-            x_hat, d_hat = self.observer.estimate()
-            values += [*x_hat.tolist(), *d_hat.tolist()]
+            x_arr, d_arr = self.observer.estimate()
+            values += [*x_arr.tolist(), *d_arr.tolist()]
         elif self.observer is not None:
             x_hat, d_hat = self.observer.estimate(y)
             values += [*x_hat, *d_hat]

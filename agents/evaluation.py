@@ -228,7 +228,7 @@ def evaluate_run(
     from agents.errors import CheckpointNotFoundError
     from agents.training import load_run_config
 
-    cfg = load_run_config(run_dir)
+    cfg = load_run_config(Path(run_dir))
     path = Path(model_path) if model_path is not None else Path(run_dir) / "final_model.zip"
     if not path.is_file():
         raise CheckpointNotFoundError(f"model file {str(path)!r} not found")

@@ -96,7 +96,7 @@ class ShieldImitationPPO(PPO):
 
     def collect_rollouts(
         self, env: Any, callback: Any, rollout_buffer: Any, n_rollout_steps: int
-    ) -> bool:  # type: ignore[override]
+    ) -> bool:
         self._obs, self._targets, self._weights, self._sides = [], [], [], []
         both = CallbackList(
             [
@@ -126,11 +126,13 @@ class ShieldImitationPPO(PPO):
         tgt_t = th.as_tensor(target[idx], dtype=th.float32, device=self.device)
         w_t = th.as_tensor(weight[idx], dtype=th.float32, device=self.device)
         side_t = th.as_tensor(side[idx], dtype=th.float32, device=self.device)
-        low = th.as_tensor(self.action_space.low, dtype=th.float32, device=self.device)
-        high = th.as_tensor(self.action_space.high, dtype=th.float32, device=self.device)
+        box: Any = self.action_space  # a Box (checked at construction)
+        low = th.as_tensor(box.low, dtype=th.float32, device=self.device)
+        high = th.as_tensor(box.high, dtype=th.float32, device=self.device)
 
         def loss_of(sel: np.ndarray) -> th.Tensor:
-            mu = self.policy.get_distribution(obs_t[sel]).distribution.mean[:, 0]
+            dist: Any = self.policy.get_distribution(obs_t[sel]).distribution
+            mu = dist.mean[:, 0]
             mu = th.clamp(mu, low[0], high[0])
             w = w_t[sel]
             # One-sided: only a mean on the side the shield cut the proposal from is pulled back.

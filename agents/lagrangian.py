@@ -184,7 +184,7 @@ class PPOLagrangian(PPO):
 
     def collect_rollouts(
         self, env: Any, callback: Any, rollout_buffer: Any, n_rollout_steps: int
-    ) -> bool:  # type: ignore[override]
+    ) -> bool:
         self._reset_rollout_record()
         both = CallbackList(
             [callback, StepHook(lambda loc: self._record_step(loc["infos"], loc["dones"]))]
@@ -213,6 +213,7 @@ class PPOLagrangian(PPO):
         last = self._cost_value(np.asarray(self._last_obs).reshape(m, -1))
         adv = np.zeros((n, m))
         gae = np.zeros(m)
+        assert self._last_episode_starts is not None  # set by SB3 before the first rollout
         for step in reversed(range(n)):
             if step == n - 1:
                 non_terminal = 1.0 - self._last_episode_starts.astype(np.float64)

@@ -62,7 +62,7 @@ class ReferenceController:
             names = list(e.obs_names)
             self._centre = np.array(e._centre, dtype=np.float64)
             self._scale = np.array(e._scale, dtype=np.float64)
-            base = env.unwrapped
+            base: Any = env.unwrapped
             self.model = base.model
             self.u_max = float(base.u_max)
             model = plant_model(env)

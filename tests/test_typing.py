@@ -1,5 +1,6 @@
-"""The library packages type-check: the plant-adapter, method and model contracts are stated
-in types, and mypy holds the code to them (configuration in pyproject.toml, ``[tool.mypy]``)."""
+"""The library packages and agents type-check: the plant-adapter, method and model contracts are
+stated in types, and mypy holds the code to them (configuration in pyproject.toml,
+``[tool.mypy]``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ pytest.importorskip("mypy")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_shields_and_esor_gym_type_check() -> None:
+def test_shields_esor_gym_and_agents_type_check() -> None:
     run = subprocess.run(
         [sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True, text=True, timeout=600
     )
