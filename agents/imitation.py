@@ -12,19 +12,23 @@ without the shield those proposals tip the body over the pitch limit.
 :class:`ShieldImitationPPO` adds the same objective with its pathwise gradient: after each PPO
 update, ``imitation_epochs`` passes of minibatch gradient steps on
 
-    imitation_coef * sum_i w_i max(0, s_i (u_safe_i - clip(mu(o_i))))^2 / sum_i w_i
+    imitation_coef * sum_i w_i max(0, c_i . (clip(mu(o_i)) - u_safe_i))^2 / sum_i w_i
 
 over the rollout's decisions that the shield corrected, with ``mu`` the policy's mean action
 (clipped to the action box), ``u_safe_i`` the mean applied action over the decision's corrected
-periods (``info["u_safe_corrected"]`` from :class:`agents.envs.ActionRepeat`), ``s_i`` the side
-the shield cut the sampled proposal from (the sign of ``u_safe_i - u_ref_i``) and ``w_i`` the
-fraction of the decision's periods that were corrected. The loss is one-sided: a sample that the
+periods (``info["u_safe_corrected"]`` from :class:`agents.envs.ActionRepeat`), ``c_i`` the unit
+vector from ``u_safe_i`` towards the sampled proposal (the direction the shield cut it from;
+for a 1-D action the sign of ``u_ref_i - u_safe_i``) and ``w_i`` the fraction of the decision's
+periods that were corrected. The loss is one-sided: only the mean's part past the correction,
+along the cut, is pulled back; a sample that the
 exploration noise carried past the bound says nothing against a mean inside it (a two-sided
 target pulled such means onto the boundary, and with ``imitation_coef = 1`` the Segway seeds
 fell in 7 and 10 of 10 episodes without the shield). Where the bound binds this is the
 intervention penalty of the mean action; it is zero for a policy that needs no correction, and
 it leaves the uncorrected decisions to PPO. Logged: ``imitation/loss`` (before the update) and
-``imitation/fraction`` (share of the rollout's decisions corrected). The action must be 1-D.
+``imitation/fraction`` (share of the rollout's decisions corrected). With several inputs (the
+point mass) the cut is the normal of the constraints the shield met, and motion of the mean
+along them is left to PPO.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 
@@ -69,35 +74,42 @@ class ShieldImitationPPO(PPO):
         self._obs: list[np.ndarray] = []
         self._targets: list[np.ndarray] = []
         self._weights: list[np.ndarray] = []
-        self._sides: list[np.ndarray] = []
+        self._dirs: list[np.ndarray] = []
         super().__init__(*args, **kwargs)
-        if self.action_space.shape != (1,):
-            raise ValueError(f"ShieldImitationPPO needs a 1-D action, got {self.action_space}")
+        shape = getattr(self.action_space, "shape", None)
+        if not isinstance(self.action_space, spaces.Box) or shape is None or len(shape) != 1:
+            raise ValueError(
+                f"ShieldImitationPPO needs a Box action of one dimension, got {self.action_space}"
+            )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_obs", "_targets", "_weights", "_sides"]
+        return [*super()._excluded_save_params(), "_obs", "_targets", "_weights", "_dirs"]
 
     def _record_step(self, infos: list[dict[str, Any]], actions: np.ndarray) -> None:
-        target = np.zeros(len(infos))
-        weight = np.zeros(len(infos))
-        side = np.zeros(len(infos))
-        proposal = np.asarray(actions, dtype=np.float64).reshape(len(infos), -1)[:, 0]
+        n_act = len(infos)
+        proposal = np.asarray(actions, dtype=np.float64).reshape(n_act, -1)
+        target = np.zeros_like(proposal)
+        direction = np.zeros_like(proposal)
+        weight = np.zeros(n_act)
         for k, info in enumerate(infos):
             n = float(info.get("period_interventions", 0))
             if n > 0 and "u_safe_corrected" in info:
-                target[k] = float(info["u_safe_corrected"])
+                target[k] = np.asarray(info["u_safe_corrected"], dtype=np.float64).reshape(-1)
                 weight[k] = n / max(float(info.get("periods", 1)), 1.0)
-                side[k] = np.sign(target[k] - proposal[k])
+                cut = proposal[k] - target[k]
+                norm = float(np.sqrt(cut @ cut))
+                if norm > 0.0:
+                    direction[k] = cut / norm
         # Called before SB3 stores the step: ``_last_obs`` is the decision's observation.
         self._obs.append(np.array(self._last_obs, dtype=np.float32, copy=True))
         self._targets.append(target)
         self._weights.append(weight)
-        self._sides.append(side)
+        self._dirs.append(direction)
 
     def collect_rollouts(
         self, env: Any, callback: Any, rollout_buffer: Any, n_rollout_steps: int
     ) -> bool:
-        self._obs, self._targets, self._weights, self._sides = [], [], [], []
+        self._obs, self._targets, self._weights, self._dirs = [], [], [], []
         both = CallbackList(
             [
                 callback,
@@ -115,9 +127,10 @@ class ShieldImitationPPO(PPO):
         if not self._targets:
             return
         obs = np.concatenate(self._obs).reshape(-1, int(np.prod(self._obs[0].shape[1:])))
-        target = np.stack(self._targets).reshape(-1)
+        n_dim = self._targets[0].shape[1]
+        target = np.stack(self._targets).reshape(-1, n_dim)
         weight = np.stack(self._weights).reshape(-1)
-        side = np.stack(self._sides).reshape(-1)
+        direction = np.stack(self._dirs).reshape(-1, n_dim)
         idx = np.flatnonzero(weight > 0)
         self.logger.record("imitation/fraction", idx.size / max(weight.size, 1))
         if idx.size == 0:
@@ -125,18 +138,17 @@ class ShieldImitationPPO(PPO):
         obs_t = th.as_tensor(obs[idx], dtype=th.float32, device=self.device)
         tgt_t = th.as_tensor(target[idx], dtype=th.float32, device=self.device)
         w_t = th.as_tensor(weight[idx], dtype=th.float32, device=self.device)
-        side_t = th.as_tensor(side[idx], dtype=th.float32, device=self.device)
+        dir_t = th.as_tensor(direction[idx], dtype=th.float32, device=self.device)
         box: Any = self.action_space  # a Box (checked at construction)
         low = th.as_tensor(box.low, dtype=th.float32, device=self.device)
         high = th.as_tensor(box.high, dtype=th.float32, device=self.device)
 
         def loss_of(sel: np.ndarray) -> th.Tensor:
             dist: Any = self.policy.get_distribution(obs_t[sel]).distribution
-            mu = dist.mean[:, 0]
-            mu = th.clamp(mu, low[0], high[0])
+            mu = th.clamp(dist.mean, low, high)
             w = w_t[sel]
-            # One-sided: only a mean on the side the shield cut the proposal from is pulled back.
-            gap = th.relu(side_t[sel] * (tgt_t[sel] - mu))
+            # One-sided: only the mean's part past the correction, along the cut, is pulled back.
+            gap = th.relu(((mu - tgt_t[sel]) * dir_t[sel]).sum(dim=1))
             return self.imitation_coef * (w * gap**2).sum() / w.sum()
 
         self.policy.set_training_mode(True)

@@ -292,3 +292,55 @@ def test_point_mass_takes_the_model_shields_methods_only() -> None:
         make_env(EnvConfig(env="point_mass", shield="dob"), monitor=False)
     with pytest.raises(ConfigError, match="not certified"):  # nominal assumes d = 0
         make_env(EnvConfig(env="point_mass", shield="nominal"), monitor=False)
+
+
+def test_shield_imitation_with_two_inputs_pulls_along_the_cut_only() -> None:
+    """Two inputs: a decision's target direction is the unit vector from the corrected action
+    to the proposal; the loss is the squared part of the mean past the target along it (0.09
+    for a mean 0.3 past every target, whatever the offset along the constraint), and the
+    supervised step cuts it."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.imitation import ShieldImitationPPO
+
+    cfg = EnvConfig(env="point_mass", shield="esor", action_repeat=5)
+    venv = DummyVecEnv([lambda: make_env(cfg, seed=0)])
+    model = ShieldImitationPPO(
+        "MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=32, n_epochs=1,
+        learning_rate=3e-3, policy_kwargs={"net_arch": [16]}, imitation_coef=1.0,
+        imitation_epochs=50,
+    )  # fmt: skip
+    # _record_step: direction and weight of a corrected decision, nothing for the others
+    model._last_obs = np.zeros((2, 8), np.float32)
+    infos = [
+        {"period_interventions": 2, "periods": 5, "u_safe_corrected": np.array([0.2, -0.1])},
+        {"period_interventions": 0, "periods": 5},
+    ]
+    model._record_step(infos, np.array([[0.8, 0.7], [0.1, 0.1]]))
+    np.testing.assert_allclose(model._dirs[0][0], [0.6, 0.8], atol=1e-12)  # (0.6, 0.8) / 1
+    np.testing.assert_array_equal(model._dirs[0][1], [0.0, 0.0])
+    np.testing.assert_allclose(model._weights[0], [0.4, 0.0])
+    # a batch whose means are 0.3 past every target along random cuts, shifted along them
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-0.5, 0.5, (64, 8)).astype(np.float32)
+    import torch as th
+
+    with th.no_grad():
+        mu = model.policy.get_distribution(th.as_tensor(obs)).distribution.mean.numpy()
+    mu = np.clip(mu.astype(np.float64), -1.0, 1.0)
+    ang = rng.uniform(0.0, 0.5, 64)  # cuts within 30 degrees, as by one active constraint
+    cut = np.column_stack([np.cos(ang), np.sin(ang)])
+    along = np.column_stack([-np.sin(ang), np.cos(ang)]) * rng.uniform(-0.5, 0.5, (64, 1))
+    target = mu - 0.3 * cut + along
+    # one decision per step of one env, as _record_step stores them
+    model._obs = [obs[i : i + 1] for i in range(64)]
+    model._targets = [target[i : i + 1] for i in range(64)]
+    model._weights = [np.ones(1) for _ in range(64)]
+    model._dirs = [cut[i : i + 1] for i in range(64)]
+    from stable_baselines3.common.logger import configure
+
+    model.set_logger(configure(None, []))
+    model._imitation_step()
+    before, after = model.last_imitation_loss
+    assert before == pytest.approx(0.09, rel=1e-5)  # float32 network, exact geometry
+    assert after < 0.6 * before
