@@ -90,8 +90,12 @@ def run_compare(
     ray_address: str | None = None,
     overrides: Mapping[str, Any] | None = None,
     progress_bar: bool = True,
+    fresh: bool = False,
 ) -> dict[str, Any]:
-    """Train the preset's grid into ``out`` and write the report; returns ``summary.json``."""
+    """Train the preset's grid into ``out`` and write the report; returns ``summary.json``.
+
+    Cells already finished in ``out`` with the same config are reused unless ``fresh``
+    (:func:`agents.sweep.run_grid`)."""
     p = load_preset(preset) if isinstance(preset, str) else preset
     p_name = preset if isinstance(preset, str) else None
     cells = make_grid(
@@ -104,7 +108,9 @@ def run_compare(
         overrides=deep_merge(dict(p.overrides), dict(overrides or {})),
         env_overrides=p.env_overrides,
     )
-    wall = run_grid(cells, workers=workers, ray_address=ray_address, progress_bar=progress_bar)
+    wall = run_grid(
+        cells, workers=workers, ray_address=ray_address, progress_bar=progress_bar, fresh=fresh
+    )
     summary = report(cells, out, preset=p_name, reference=p.reference)
     atomic_write_json(Path(out) / "timing.json", {"wall_s": wall, "cells": len(cells)})
     return summary
@@ -344,13 +350,13 @@ def _certification_lines(cells: Sequence[TrainConfig]) -> list[str]:
     """One line per env: is the training shield certified (SPEC section 7), and if not, why."""
     import gymnasium as gym
 
-    from agents.envs import resolve_env_kwargs
-    from shields import make_shield
+    from agents.envs import resolve_env_kwargs, shield_defaults, shield_env
 
     out = []
     for c in {c.env: c for c in cells if c.shield != "none"}.values():
         env = gym.make(c.env, **resolve_env_kwargs(c.env_kwargs))
-        cert = make_shield(env, c.shield, certify="off").certificate
+        settings = {**shield_defaults(c.env, env), **dict(c.shield_kwargs), "certify": "off"}
+        cert = shield_env(env, c.shield, **settings).shield.certificate
         if cert.certified:
             out.append(f"- {c.env}: the `{c.shield}` shield is certified for this env.")
         else:
@@ -568,7 +574,9 @@ def report(
         "Deterministic policy on randomised admissible disturbances, the same episode seeds with "
         "the ESOR shield on and off at test time; violations count control periods with h < 0. "
         "The *reference controller* is the paper's nominal controller on the ESO's estimates "
-        "(ACC: the speed-tracking CLF-QP; Segway: the nominal law on the estimated state), one "
+        "(ACC: the speed-tracking CLF-QP; Segway: the nominal law on the estimated state; a plant "
+        "of the model API: its env's `nominal_control`, the point mass's a PD law to the goal "
+        "that ignores the obstacle), one "
         "action per period, on the same episodes; its interval is over the episodes.",
         "",
         *_evaluation_table(groups, references),

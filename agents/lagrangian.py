@@ -14,9 +14,11 @@ budget per episode (``cost_budget``, default 0). Its Lagrangian relaxation
   ``I <- max(0, I + e)``, ``lambda = max(0, Kp e + Ki I + Kd max(0, J_c - J_c_prev))``,
   ``e = J_c - d``.
 
-A termination (a fall, a collision) ends the episode in a state that stays unsafe: with
-``absorbing_failure=True`` (default) every remaining period up to the time limit counts as
-cost, in the measured episode cost (undiscounted) and in the cost returns (discounted). Without
+A termination in violation (a fall, a collision: ``info["cost"] > 0`` on the decision that
+ends the episode) leaves a state that stays unsafe: with ``absorbing_failure=True`` (default)
+every remaining period up to the time limit counts as cost, in the measured episode cost
+(undiscounted) and in the cost returns (discounted). A termination without a violation (the
+point mass leaving its arena) adds nothing: it is a task failure, which the reward prices. Without
 it, ending the episode early is the cheapest way to stop violating, and the Lagrangian learns to
 fall. This needs ``info["t"]`` and the env attributes ``max_episode_seconds`` and
 ``decision_period`` (:func:`agents.envs.make_env` has them); elsewhere a termination adds
@@ -171,7 +173,8 @@ class PPOLagrangian(PPO):
         for k, (info, done) in enumerate(zip(infos, dones, strict=True)):
             if done:
                 truncated = bool(info.get("TimeLimit.truncated", False))
-                if not truncated:  # an absorbing failure: the rest of the episode is unsafe
+                if not truncated and float(info.get("cost", 0.0)) > 0.0:
+                    # an absorbing failure: the rest of the episode is unsafe
                     extra, extra_disc = self._failure_cost(info)
                     self._ep_cost[k] += extra
                     cost[k] += extra_disc

@@ -15,11 +15,14 @@ from __future__ import annotations
 import itertools
 import json
 import multiprocessing as mp
+import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
+
+import yaml
 
 from agents._io import atomic_write_text
 from agents.callbacks import PHASES
@@ -254,6 +257,19 @@ def read_progress(cells: Iterable[TrainConfig]) -> tuple[int, dict[str, int]]:
     return total, phases
 
 
+def finished(config: TrainConfig) -> bool:
+    """``config.out`` holds a finished run of exactly ``config``: its ``result.json`` and final
+    model exist and its saved ``config.yaml`` is this config's (the text training writes)."""
+    out = Path(config.out)
+    saved = out / "config.yaml"
+    if not ((out / "result.json").is_file() and (out / "final_model.zip").is_file()):
+        return False
+    try:
+        return saved.read_text(encoding="utf-8") == yaml.safe_dump(config.to_dict(), sort_keys=True)
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
 def run_grid(
     cells: Sequence[TrainConfig],
     *,
@@ -261,8 +277,24 @@ def run_grid(
     ray_address: str | None = None,
     use_ray: bool = False,
     progress_bar: bool = True,
+    fresh: bool = False,
 ) -> float:
-    """Run ``cells`` locally or on Ray with a tqdm bar over all decisions; returns wall seconds."""
+    """Run ``cells`` locally or on Ray with a tqdm bar over all decisions; returns wall seconds.
+
+    A cell whose directory already holds a finished run of the same config (:func:`finished`)
+    is reused, not retrained, unless ``fresh``: a grid interrupted (or a report that failed)
+    picks up where it stopped. The runs are deterministic given the config, so a reused cell
+    is the cell a rerun would produce with the same code.
+    """
+    reused = [] if fresh else [c for c in cells if finished(c)]
+    if reused:
+        print(
+            f"reusing {len(reused)} of {len(cells)} finished cells (same config; fresh=True or "
+            "--fresh retrains them)",
+            file=sys.stderr,
+        )
+    keep = {id(c) for c in reused}
+    cells = [c for c in cells if id(c) not in keep]
     for c in cells:  # start clean: progress files of an old run would mislead the bar
         for name in ("progress.json", "result.json"):
             (Path(c.out) / name).unlink(missing_ok=True)

@@ -30,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ray-address", help="run the grid on this Ray cluster instead")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--fresh", action="store_true", help="retrain cells already finished in --out")
     args = ap.parse_args(argv)
     try:
         run_compare(
@@ -39,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
             ray_address=args.ray_address,
             overrides=parse_overrides(args.set),
             progress_bar=not args.no_progress,
+            fresh=args.fresh,
         )
     except AgentsError as exc:
         print(f"error: {exc}", file=sys.stderr)

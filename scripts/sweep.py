@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ray-address", help="run on this Ray cluster (e.g. auto)")
     ap.add_argument("--report", action="store_true", help="write the comparison report too")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--fresh", action="store_true", help="retrain cells already finished in --out")
     args = ap.parse_args(argv)
     try:
         cells = make_grid(
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers,
             ray_address=args.ray_address,
             progress_bar=not args.no_progress,
+            fresh=args.fresh,
         )
         if args.report:
             report(cells, args.out)

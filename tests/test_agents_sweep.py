@@ -43,6 +43,25 @@ def local_runs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def test_finished_cells_are_reused_not_retrained(
+    local_runs: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A second run of the same grid reuses its finished cells (the files stay untouched); a
+    cell whose config changed is not finished; ``fresh`` would retrain."""
+    from dataclasses import replace
+
+    from agents.sweep import finished
+
+    cells = grid(local_runs)
+    assert all(finished(c) for c in cells)
+    stamps = {c.out: (Path(c.out) / "result.json").stat().st_mtime_ns for c in cells}
+    run_grid(cells, workers=1, progress_bar=False)
+    assert "reusing 2 of 2 finished cells" in capsys.readouterr().err
+    assert {c.out: (Path(c.out) / "result.json").stat().st_mtime_ns for c in cells} == stamps
+    changed = replace(cells[0], total_timesteps=cells[0].total_timesteps + 100)
+    assert not finished(changed)  # same directory, another config: trained again, not reused
+
+
 def test_local_sweep_and_report(local_runs: Path) -> None:
     cells = grid(local_runs)
     assert [Path(c.out).name for c in cells] == ["acc-ppo-esor-s0", "acc-ppo-none-s0"]

@@ -238,3 +238,24 @@ def test_cost_critic_fits_each_env_of_a_vectorised_rollout() -> None:
     model.learn(384)
     v = model._cost_value(np.array([[1.0], [-1.0]], np.float32))
     assert v[0] == pytest.approx(1.0, abs=0.1) and v[1] == pytest.approx(0.0, abs=0.1), v
+
+
+def test_only_a_termination_in_violation_is_absorbing() -> None:
+    """The point mass ends an episode by a collision (cost) or by leaving the arena (no cost):
+    only the first counts the decisions cut off as violations (10 periods each)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.envs import EnvConfig, make_env
+
+    cfg = EnvConfig(env="point_mass", shield="none", action_repeat=10)
+    venv = DummyVecEnv([lambda: make_env(cfg, seed=0)])
+    model = PPOLagrangian(
+        "MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=32,
+        policy_kwargs={"net_arch": [16]},
+    )  # fmt: skip
+    model._reset_rollout_record()
+    done = np.array([True])
+    model._record_step([{"cost": 0.0, "t": 5.0}], done)  # out of the arena at 5 s
+    model._record_step([{"cost": 1.0, "t": 5.0}], done)  # into the obstacle at 5 s
+    # 15 s left at 0.1 s per decision: 150 decisions of 10 periods
+    assert model._finished_costs == [0.0, 1.0 + 1500.0]
