@@ -27,7 +27,7 @@ import yaml
 from agents._io import atomic_write_json, atomic_write_text, read_csv
 from agents.config import CONFIG_DIR, TrainConfig, deep_merge
 from agents.errors import ConfigError, NoReferenceController
-from agents.sweep import arm_name, make_grid, run_grid
+from agents.sweep import arm_name, finished, make_grid, run_grid
 
 __all__ = ["PRESETS", "Preset", "bootstrap_ci", "load_preset", "report", "run_compare"]
 
@@ -108,11 +108,15 @@ def run_compare(
         overrides=deep_merge(dict(p.overrides), dict(overrides or {})),
         env_overrides=p.env_overrides,
     )
+    reused = 0 if fresh else sum(finished(c) for c in cells)
     wall = run_grid(
         cells, workers=workers, ray_address=ray_address, progress_bar=progress_bar, fresh=fresh
     )
     summary = report(cells, out, preset=p_name, reference=p.reference)
-    atomic_write_json(Path(out) / "timing.json", {"wall_s": wall, "cells": len(cells)})
+    # wall_s covers the cells trained in this call (the reused ones were trained before)
+    atomic_write_json(
+        Path(out) / "timing.json", {"wall_s": wall, "cells": len(cells), "reused": reused}
+    )
     return summary
 
 
