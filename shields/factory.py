@@ -100,8 +100,17 @@ def make_shield(
     elif isinstance(base, SegwayEnv):
         plant_defaults = SEGWAY_DEFAULTS
     else:
+        from esor_gym.model import ControlAffineModel
+
+        hint = (
+            "; its plant is a ControlAffineModel: use SafetyShield.from_model(env, "
+            "env.unwrapped.model, ...) or shields.model_shield.ModelShield"
+            if isinstance(getattr(base, "model", None), ControlAffineModel)
+            else ""
+        )
         raise TypeError(
-            f"make_shield needs an esor_gym ACC or Segway environment, got {type(base).__name__}"
+            f"make_shield needs an esor_gym ACC or Segway environment, got "
+            f"{type(base).__name__}{hint}"
         )
     valid = {**SHIELD_DEFAULTS, **plant_defaults, "bounds": None, "dt": None}
     unknown = sorted(set(settings) - set(valid))

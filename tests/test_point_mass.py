@@ -721,3 +721,11 @@ def test_builtin_barrier_rows_are_the_public_derivation() -> None:
                 rtol=1e-12,
                 atol=1e-12,
             )
+
+
+def test_builtin_factory_points_a_model_api_env_to_from_model() -> None:
+    env = gym.make("esor_gym/PointMass-v0")
+    with pytest.raises(TypeError, match=r"ControlAffineModel: use SafetyShield\.from_model"):
+        SafetyShield(env)
+    with pytest.raises(TypeError, match=r"ACC or Segway environment, got CartPoleEnv$"):
+        make_shield(gym.make("CartPole-v1"))
