@@ -175,7 +175,11 @@ class SegwayHOCBF:
 
     def terms(self, phi: Any, v: Any, w: Any) -> Terms:
         """Constraint pieces at pitch ``phi``, wheel speed ``v``, pitch rate ``w`` [SI units]."""
-        _, f_w, _, g_w = self.fg(phi, v, w)
+        return self.terms_fg(phi, w, self.fg(phi, v, w))
+
+    def terms_fg(self, phi: Any, w: Any, fg: tuple[Any, Any, Any, Any]) -> Terms:
+        """:meth:`terms` from ``fg = self.fg(phi, v, w)`` already evaluated."""
+        _, f_w, _, g_w = fg
         h = PHI_SAFE_SQ - phi * phi
         psi = -2.0 * phi * w
         a1, a2 = self.alpha1, self.alpha2

@@ -720,6 +720,7 @@ class SegwayAdapter(PlantAdapter):
         self.model = model
         self.channel_states = (2, 3)  # d1, d2 act on v' and omega'
         self.barrier = SegwayHOCBF(model, alpha1=alpha1, alpha2=alpha2)
+        self._fg_at: tuple[Any, Any] = ((), ())  # (x, fg) of the last terms() call
         self.omega_max = check.positive("omega_max", omega_max)
         self.v_max = check.positive("v_max", v_max)
         self.phi_max = math.sqrt(PHI_SAFE_SQ) + check.nonnegative("phi_slack", phi_slack)
@@ -975,7 +976,14 @@ class SegwayAdapter(PlantAdapter):
         return self._ae_table[iw][ip] * self.dt / 2.0
 
     def terms(self, x: tuple[Any, ...], v_l: Any = 0.0) -> Terms:
-        return self.barrier.terms(x[1], x[2], x[3])
+        phi, v, w = x[1], x[2], x[3]
+        if isinstance(w, np.ndarray):
+            return self.barrier.terms(phi, v, w)
+        # The dynamics at the estimate, kept for known_parts, which needs them at the same x
+        # (the estimate this step's input is chosen at) in the same step.
+        fg = self.barrier.fg(phi, v, w)
+        self._fg_at = (x, fg)
+        return self.barrier.terms_fg(phi, w, fg)
 
     def ar_constants(self) -> tuple[float, float]:
         """Numerical Lipschitz constant of ``f + g u`` over the box and ``phi = max ||x'||``
@@ -1219,7 +1227,11 @@ class SegwayAdapter(PlantAdapter):
         would leak into the total disturbance as a step that Assumption 2 does not allow.
         """
         phi, v, w = y[1], xhat[2], xhat[3]
-        f_v, f_w, g_v, g_w = self.barrier.fg(phi, v, w)
+        at = self._fg_at
+        if at[0] is xhat and phi == xhat[1]:  # terms() evaluated them at this estimate
+            f_v, f_w, g_v, g_w = at[1]
+        else:
+            f_v, f_w, g_v, g_w = self.barrier.fg(phi, v, w)
         h = 0.5 * self.dt
         vdot = f_v + g_v * u + fhat[0]
         wdot = f_w + g_w * u + fhat[1]
