@@ -203,3 +203,29 @@ def test_segway_open_loop_is_unstable(segway: SegwayModel) -> None:
     jac = _jacobian(lambda x: segway.dynamics(x, 0.0), np.zeros(4))
     lam = np.linalg.eigvals(jac)
     assert lam.real.max() == pytest.approx(4.2, abs=0.1)
+
+
+def test_every_plant_model_meets_the_environment_contract() -> None:
+    """The ACC and Segway models and a ControlAffineModel are PlantModels (what an env
+    integrates); their right-hand sides have the rk4 convention and skip what they declare."""
+    import gymnasium as gym
+
+    import esor_gym  # noqa: F401
+    from esor_gym.plants import PlantModel
+
+    for env_id in ("esor_gym/ACC-v0", "esor_gym/Segway-v0", "esor_gym/PointMass-v0"):
+        base = gym.make(env_id).unwrapped
+        for model in (base.model, base.true_model):
+            assert isinstance(model, PlantModel), env_id
+            n = len(base.initial_state)
+            x = np.linspace(0.5, 1.5, n)
+            m = base.action_space.shape[0]
+            u = 0.3 if m == 1 else (0.3,) * m
+            rhs = model.rhs_function()
+            out = rhs(*x, u, (0.1, 0.2))
+            assert len(out) == n and all(math.isfinite(v) for v in out)
+            for j in model.rhs_unread:  # a state the right-hand side never reads
+                x2 = x.copy()
+                x2[j] += 7.0
+                assert rhs(*x2, u, (0.1, 0.2)) == out
+    assert not isinstance(object(), PlantModel)

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from esor_gym import validation as check
 from esor_gym.disturbances import Disturbance, DisturbanceFamily
 from esor_gym.integrate import rk4
+from esor_gym.plants._common import PlantModel
 
 ObsType = NDArray[np.float32]
 ActType = NDArray[np.float32]
@@ -101,8 +102,8 @@ class PlantEnv(gym.Env[ObsType, ActType]):
     _signal: Callable[[float], Any]
     #: Set by subclasses: the nominal model (what a shield is built on), the true one (what is
     #: integrated), the declared bounds of each disturbance channel and the default start.
-    model: Any
-    true_model: Any
+    model: PlantModel
+    true_model: PlantModel
     disturbance_bounds: Any
     initial_state: tuple[float, ...]
 

@@ -154,6 +154,9 @@ class ACCEnv(PlantEnv):
     * v0: Initial version.
     """
 
+    model: ACCModel
+    true_model: ACCModel
+
     def __init__(
         self,
         render_mode: str | None = None,

@@ -114,6 +114,8 @@ class PointMassEnv(PlantEnv):
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "render_fps": 50}  # noqa: RUF012
+    model: ControlAffineModel
+    true_model: ControlAffineModel
     obs_names = ("px", "py")
     initial_state = (START_X, 0.0, 0.0, 0.0)
 

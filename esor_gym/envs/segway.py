@@ -132,6 +132,9 @@ class SegwayEnv(PlantEnv):
     * v0: Initial version.
     """
 
+    model: SegwayModel
+    true_model: SegwayModel
+
     def __init__(
         self,
         render_mode: str | None = None,

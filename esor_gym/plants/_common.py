@@ -6,7 +6,8 @@ matching shape; these helpers do the conversion once so the equations are writte
 
 from __future__ import annotations
 
-from typing import Any, TypeVar
+from collections.abc import Callable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -14,6 +15,23 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 #: A float or an array of floats: the plant equations are plain arithmetic valid for both.
 Num = TypeVar("Num", float, NDArray[np.float64])
+
+
+@runtime_checkable
+class PlantModel(Protocol):
+    """What an environment integrates: the one description of a plant's equations.
+
+    The built-in :class:`~esor_gym.plants.ACCModel` and :class:`~esor_gym.plants.SegwayModel`
+    and any :class:`esor_gym.model.ControlAffineModel` satisfy it. ``rhs_function(batched)``
+    returns ``rhs(*x, u, d) -> x'`` in the convention of :func:`esor_gym.integrate.rk4` (floats,
+    or ``(N,)`` columns with ``batched=True``); ``rhs_unread`` lists the state indices it never
+    reads (the compiled RK4 skips their stage offsets).
+    """
+
+    @property
+    def rhs_unread(self) -> tuple[int, ...]: ...
+
+    def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, ...]]: ...
 
 
 def as_states(x: ArrayLike, n: int, name: str = "x") -> FloatArray:
