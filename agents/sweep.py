@@ -49,6 +49,7 @@ RESULT_FILES: tuple[str, ...] = (
     "eval.json",
     "eval.csv",
     "result.json",
+    "code.json",
 )
 
 _SHORT = {v: k for k, v in ENV_ALIASES.items()}
@@ -258,15 +259,21 @@ def read_progress(cells: Iterable[TrainConfig]) -> tuple[int, dict[str, int]]:
 
 
 def finished(config: TrainConfig) -> bool:
-    """``config.out`` holds a finished run of exactly ``config``: its ``result.json`` and final
-    model exist and its saved ``config.yaml`` is this config's (the text training writes)."""
+    """``config.out`` holds a finished run of exactly ``config`` trained by this code: its
+    ``result.json`` exists, its saved ``config.yaml`` is this config's (the text training
+    writes) and its ``code.json`` is :func:`agents.training.code_version` (the same sources and
+    library versions)."""
+    from agents.training import code_version
+
     out = Path(config.out)
-    saved = out / "config.yaml"
-    if not ((out / "result.json").is_file() and (out / "final_model.zip").is_file()):
-        return False
     try:
-        return saved.read_text(encoding="utf-8") == yaml.safe_dump(config.to_dict(), sort_keys=True)
-    except (OSError, UnicodeDecodeError):
+        if not (out / "result.json").is_file():
+            return False
+        saved = (out / "config.yaml").read_text(encoding="utf-8")
+        if saved != yaml.safe_dump(config.to_dict(), sort_keys=True):
+            return False
+        return bool(json.loads((out / "code.json").read_text(encoding="utf-8")) == code_version())
+    except (OSError, UnicodeDecodeError, ValueError):
         return False
 
 
@@ -281,16 +288,16 @@ def run_grid(
 ) -> float:
     """Run ``cells`` locally or on Ray with a tqdm bar over all decisions; returns wall seconds.
 
-    A cell whose directory already holds a finished run of the same config (:func:`finished`)
-    is reused, not retrained, unless ``fresh``: a grid interrupted (or a report that failed)
-    picks up where it stopped. The runs are deterministic given the config, so a reused cell
-    is the cell a rerun would produce with the same code.
+    A cell whose directory already holds a finished run of the same config and code
+    (:func:`finished`) is reused, not retrained, unless ``fresh``: a grid interrupted (or a
+    report that failed) picks up where it stopped. The runs are deterministic given the config
+    and the code, so a reused cell is the cell a rerun would produce.
     """
     reused = [] if fresh else [c for c in cells if finished(c)]
     if reused:
         print(
-            f"reusing {len(reused)} of {len(cells)} finished cells (same config; fresh=True or "
-            "--fresh retrains them)",
+            f"reusing {len(reused)} of {len(cells)} finished cells (same config and code; "
+            "fresh=True or --fresh retrains them)",
             file=sys.stderr,
         )
     keep = {id(c) for c in reused}

@@ -10,11 +10,15 @@ A run directory holds::
     eval.json, eval.csv  final evaluation with and without the shield (eval_episodes > 0)
     result.json          summary of training and evaluation (deterministic: no wall times)
     timing.json          wall time (kept apart so result files compare equal across runs)
+    code.json            what trained it: a hash of the packages' sources and the versions of
+                         the libraries the numbers depend on (a grid reuses a finished cell
+                         only for the same config and the same code)
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.util
 import shutil
 import signal
@@ -296,10 +300,38 @@ def train(
         eval_time = time.perf_counter() - t1
     else:
         eval_time = 0.0
+    atomic_write_json(run_dir / "code.json", code_version())
     atomic_write_json(run_dir / "result.json", summary)
     atomic_write_json(run_dir / "timing.json", {"train_s": train_time, "eval_s": eval_time})
     write_progress(run_dir, "done", int(model.num_timesteps))
     return TrainResult(run_dir, model, int(model.num_timesteps), summary)
+
+
+#: Libraries whose version can change a run's numbers.
+_VERSIONED = ("numpy", "scipy", "sympy", "torch", "stable_baselines3", "gymnasium", "proxsuite")
+
+
+@functools.cache
+def code_version() -> dict[str, Any]:
+    """``{"sources": sha256 of every .py file of agents, shields and esor_gym (paths and bytes,
+    sorted), "packages": {name: version}}``: what a run's numbers depend on besides its
+    config."""
+    import hashlib
+    from importlib import metadata
+
+    root = Path(__file__).resolve().parents[1]
+    digest = hashlib.sha256()
+    for package in ("agents", "shields", "esor_gym"):
+        for path in sorted((root / package).rglob("*.py")):
+            digest.update(path.relative_to(root).as_posix().encode())
+            digest.update(path.read_bytes())
+    versions: dict[str, str | None] = {}
+    for name in _VERSIONED:
+        try:
+            versions[name] = metadata.version(name.replace("_", "-"))
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {"sources": digest.hexdigest(), "packages": versions}
 
 
 class _StopOnSignal(BaseCallback):

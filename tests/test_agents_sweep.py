@@ -47,7 +47,7 @@ def test_finished_cells_are_reused_not_retrained(
     local_runs: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """A second run of the same grid reuses its finished cells (the files stay untouched); a
-    cell whose config changed is not finished; ``fresh`` would retrain."""
+    cell whose config changed, or that other code trained, is not finished."""
     from dataclasses import replace
 
     from agents.sweep import finished
@@ -60,6 +60,18 @@ def test_finished_cells_are_reused_not_retrained(
     assert {c.out: (Path(c.out) / "result.json").stat().st_mtime_ns for c in cells} == stamps
     changed = replace(cells[0], total_timesteps=cells[0].total_timesteps + 100)
     assert not finished(changed)  # same directory, another config: trained again, not reused
+    # the same config trained by other code (another source hash) is not reused either
+    import json
+
+    code = Path(cells[1].out) / "code.json"
+    saved = code.read_text()
+    try:
+        other = {**json.loads(saved), "sources": "0" * 64}
+        code.write_text(json.dumps(other))
+        assert finished(cells[0]) and not finished(cells[1])
+    finally:
+        code.write_text(saved)
+    assert finished(cells[1])
 
 
 def test_local_sweep_and_report(local_runs: Path) -> None:
