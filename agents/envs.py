@@ -174,26 +174,20 @@ def _resolve_value(key: str, value: Any) -> Any:
 
 #: Shield settings the experiments add per env unless the config sets them: the Segway's
 #: shield is not certified (its HOCBF set is not control invariant, see
-#: ``shields.plants.SegwayAdapter.certificate_checks``), so its runs state ``certify="warn"``;
-#: the point mass's episodes start at rest (``PointMassEnv.draw_start``), which its certificate
-#: needs (a start anywhere in the speed box widens the ESOs' start-up transient too much).
-ENV_SHIELD_DEFAULTS: dict[str, dict[str, Any]] = {
-    "esor_gym/Segway-v0": {"certify": "warn"},
-    "esor_gym/PointMass-v0": {"start_at_rest": True},
-}
+#: ``shields.plants.SegwayAdapter.certificate_checks``), so its runs state ``certify="warn"``.
+#: An env's own ``shield_defaults`` come first (the point mass declares that its episodes start
+#: at rest, which its certificate needs).
+ENV_SHIELD_DEFAULTS: dict[str, dict[str, Any]] = {"esor_gym/Segway-v0": {"certify": "warn"}}
 
 
 def shield_defaults(env_id: str, env: gym.Env) -> dict[str, Any]:
-    """The shield settings an env's runs get unless the config sets them:
-    :data:`ENV_SHIELD_DEFAULTS` for a packaged env, else the env's own ``shield_defaults``
-    mapping if it declares one (a user's env whose episodes start at rest declares
-    ``{"start_at_rest": True}``)."""
-    if env_id in ENV_SHIELD_DEFAULTS:
-        return dict(ENV_SHIELD_DEFAULTS[env_id])
+    """The shield settings an env's runs get unless the config sets them: the env's own
+    ``shield_defaults`` mapping if it declares one (an env whose episodes start at rest
+    declares ``{"start_at_rest": True}``), then :data:`ENV_SHIELD_DEFAULTS` for its id."""
     own = getattr(env.unwrapped, "shield_defaults", None) or {}
     if not isinstance(own, Mapping):
         raise ConfigError(f"env {env_id!r}: shield_defaults must be a mapping, got {own!r}")
-    return dict(own)
+    return {**own, **ENV_SHIELD_DEFAULTS.get(env_id, {})}
 
 
 def plant_model(env: gym.Env) -> ControlAffineModel | None:

@@ -118,6 +118,10 @@ class PointMassEnv(PlantEnv):
     true_model: ControlAffineModel
     obs_names = ("px", "py")
     initial_state = (START_X, 0.0, 0.0, 0.0)
+    #: For a shield built by ``agents``: every drawn start is at rest (:meth:`draw_start`),
+    #: which the certificate needs (a start anywhere in the speed box widens the ESOs'
+    #: start-up transient too much). A start given in ``reset(options=...)`` must be at rest.
+    shield_defaults: dict[str, Any] = {"start_at_rest": True}  # noqa: RUF012
 
     def __init__(
         self,
