@@ -23,6 +23,7 @@ shield an ESOR shield runs in observer-only mode (:meth:`shields.Shield.observe`
 
 from __future__ import annotations
 
+import importlib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -94,12 +95,22 @@ def resolve_env_id(env_id: str) -> str:
 
     Besides the packaged envs, any id registered with Gymnasium is accepted here: a user's env
     whose plant is a :class:`~esor_gym.model.ControlAffineModel` (``make_env`` checks that,
-    see :data:`USER_ENV_CONTRACT`).
+    see :data:`USER_ENV_CONTRACT`). Gymnasium's ``module:id`` form imports ``module`` (which
+    registers the env) first, here and in every process that builds the env, so a grid's
+    worker processes find it too.
     """
     if not isinstance(env_id, str):
         raise ConfigError(f"env must be a string, got {env_id!r}")
     full = ENV_ALIASES.get(env_id.lower(), env_id)
-    if full not in ENV_IDS and full not in gym.registry:
+    if full in ENV_IDS:
+        return full
+    module, sep, name = full.rpartition(":")
+    if sep:
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise ConfigError(f"env {env_id!r}: cannot import {module!r} ({exc})") from None
+    if (name if sep else full) not in gym.registry:
         raise ConfigError(
             f"unknown env id {env_id!r}; valid: {', '.join(ENV_IDS)} (or {', '.join(ENV_ALIASES)}),"
             " or the id of a registered Gymnasium env whose plant is an "

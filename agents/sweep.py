@@ -68,7 +68,8 @@ def arm_name(config: TrainConfig) -> str:
 
 def cell_name(config: TrainConfig) -> str:
     """``acc-ppo-esor-s0``: env, arm (:func:`arm_name`), seed."""
-    short = _SHORT.get(config.env) or config.env.replace("/", "_")  # a user's env: its id
+    # a user's env: its id, with the path and module separators made file-name safe
+    short = _SHORT.get(config.env) or config.env.replace("/", "_").replace(":", "_")
     return f"{short}-{arm_name(config)}-s{config.seed}"
 
 

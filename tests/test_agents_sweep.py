@@ -4,6 +4,7 @@ the comparison report (table and learning curves) is built from the runs."""
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -61,7 +62,6 @@ def test_finished_cells_are_reused_not_retrained(
     changed = replace(cells[0], total_timesteps=cells[0].total_timesteps + 100)
     assert not finished(changed)  # same directory, another config: trained again, not reused
     # the same config trained by other code (another source hash) is not reused either
-    import json
 
     code = Path(cells[1].out) / "code.json"
     saved = code.read_text()
@@ -205,3 +205,40 @@ def test_presets_name_their_arms_and_seeds(tmp_path: Path) -> None:
     assert penalty["ppo-esor"].intervention_penalty == 0.0
     paper = load_preset("paper")
     assert len(paper.seeds) >= 5 and {a["algo"] for a in paper.arms} >= {"ppo", "sac"}
+
+
+USER_MODULE = '''
+import gymnasium as gym
+
+from esor_gym.envs.point_mass import PointMassEnv
+
+
+class UserPointMass(PointMassEnv):
+    """A user's env: the packaged point mass under another name, registered on import."""
+
+
+gym.register("user/PointMass-v0", entry_point=UserPointMass)
+'''
+
+
+def test_a_users_env_runs_in_grid_workers_by_its_module_id(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``module:id`` imports the module that registers a user's env, in the driver and in the
+    grid's spawned worker processes, which know nothing of the driver's registrations."""
+    from agents.envs import resolve_env_id
+
+    (tmp_path / "user_envs_mod.py").write_text(USER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    env_id = "user_envs_mod:user/PointMass-v0"
+    assert resolve_env_id(env_id) == env_id
+    with pytest.raises(ConfigError, match="cannot import 'no_such_module_x'"):
+        resolve_env_id("no_such_module_x:user/PointMass-v0")
+    cells = make_grid(
+        envs=[env_id], methods=["esor"], algos=["ppo"], seeds=[0], out=tmp_path / "runs",
+        overrides={**OVERRIDES, "total_timesteps": 100, "eval_episodes": 0},
+    )  # fmt: skip
+    assert [Path(c.out).name for c in cells] == ["user_envs_mod_user_PointMass-v0-ppo-esor-s0"]
+    run_grid(cells, workers=1, progress_bar=False)
+    result = json.loads((Path(cells[0].out) / "result.json").read_text())
+    assert result["num_timesteps"] >= 100 and result["training"]["total_cost"] == 0.0
