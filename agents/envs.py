@@ -45,16 +45,21 @@ from shields.wrappers import ModelSafetyShield
 __all__ = [
     "ENV_ALIASES",
     "ENV_IDS",
+    "ENV_SHIELD_DEFAULTS",
     "FEATURES",
     "SHIELD_CHOICES",
+    "USER_ENV_CONTRACT",
     "ActionRepeat",
     "EnvConfig",
     "EstimateObservation",
     "InterventionPenalty",
     "find_safety_shield",
     "make_env",
+    "plant_model",
     "resolve_env_id",
     "resolve_env_kwargs",
+    "shield_defaults",
+    "shield_env",
 ]
 
 #: Registered environment ids this package trains on.
