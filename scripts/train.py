@@ -21,9 +21,11 @@ from agents.training import resume_config, train
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--config", help="YAML config (merged over agents/configs/<env>_<algo>.yaml)")
-    ap.add_argument("--env", help="acc, segway or point_mass (or an esor_gym/... id)")
+    ap.add_argument(
+        "--env", help="acc, segway, point_mass, an env id, or module:id for a user's env"
+    )
     ap.add_argument("--algo", help="ppo, ppo_lagrangian, sac or td3")
-    ap.add_argument("--shield", help="none, esor, nominal, oracle, dob or ar (not on point_mass)")
+    ap.add_argument("--shield", help="none, esor, nominal, oracle; dob, ar (ACC and Segway only)")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--steps", type=int, help="total_timesteps (decisions)")
     ap.add_argument("--out", help="run directory")
