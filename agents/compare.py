@@ -214,24 +214,34 @@ def _evaluation_table(
 ) -> list[str]:
     lines = [
         "| env | arm | **violations, shield on** | return, shield on | "
-        "violations, shield off | return, shield off |",
-        "|---|---|---|---|---|---|",
+        "violations, shield off | return, shield off | ended early, on / off |",
+        "|---|---|---|---|---|---|---|",
     ]
     for env in sorted({r["env"] for r in groups}):
         for r in (g for g in groups if g["env"] == env):
             lines.append(
                 f"| {env} | {r['arm']} | **{_cell(r, 'eval_on_cost', 0)}** | "
                 f"{_cell(r, 'eval_on_return')} | {_cell(r, 'eval_off_cost', 0)} | "
-                f"{_cell(r, 'eval_off_return')} |"
+                f"{_cell(r, 'eval_off_return')} | {_ended(r)} |"
             )
         ref = references.get(env)
         if ref is not None:
             lines.append(
                 f"| {env} | *reference controller* | **{_cell(ref, 'eval_on_cost', 0)}** | "
                 f"{_cell(ref, 'eval_on_return')} | {_cell(ref, 'eval_off_cost', 0)} | "
-                f"{_cell(ref, 'eval_off_return')} |"
+                f"{_cell(ref, 'eval_off_return')} | {_ended(ref)} |"
             )
     return lines
+
+
+def _ended(row: Mapping[str, Any]) -> str:
+    """The share of evaluation episodes that ended before the time limit (a collision, a fall,
+    or a task failure that is no violation, such as leaving the point mass's arena), shield on
+    and off."""
+    parts = [
+        f"{row[k]['mean']:.2f}" if k in row else "-" for k in ("eval_on_ended", "eval_off_ended")
+    ]
+    return " / ".join(parts)
 
 
 def _settings(cells: Sequence[TrainConfig], preset: str | None) -> list[str]:
@@ -402,6 +412,7 @@ def _reference_rows(cells: Sequence[TrainConfig], out: Path) -> dict[str, dict[s
             # One deterministic controller: the interval is over the evaluation episodes.
             row[f"{key}_return"] = _stat([e["ret"] for e in eps])
             row[f"{key}_cost"] = _stat([e["cost"] for e in eps])
+            row[f"{key}_ended"] = _stat([float(e["terminated"]) for e in eps])
         refs[env] = row
     return refs
 
@@ -434,6 +445,7 @@ def _group_row(env: str, members: Sequence[TrainConfig]) -> dict[str, Any]:
             row[f"{key}_return"] = _stat([v["mean_ret"] for v in vals])
             row[f"{key}_cost"] = _stat([v["mean_cost"] for v in vals])
             row[f"{key}_violated"] = _stat([v["mean_violated"] for v in vals])
+            row[f"{key}_ended"] = _stat([v["mean_terminated"] for v in vals])
     return row
 
 
@@ -576,7 +588,9 @@ def report(
         "## Evaluation",
         "",
         "Deterministic policy on randomised admissible disturbances, the same episode seeds with "
-        "the ESOR shield on and off at test time; violations count control periods with h < 0. "
+        "the ESOR shield on and off at test time; violations count control periods with h < 0; "
+        "*ended early* is the share of episodes that ended before the time limit (a collision "
+        "or a fall is also a violation; leaving the point mass's arena is not). "
         "The *reference controller* is the paper's nominal controller on the ESO's estimates "
         "(ACC: the speed-tracking CLF-QP; Segway: the nominal law on the estimated state; a plant "
         "of the model API: its env's `nominal_control`, the point mass's a PD law to the goal "

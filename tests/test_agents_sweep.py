@@ -88,6 +88,11 @@ def test_local_sweep_and_report(local_runs: Path) -> None:
     assert table.splitlines()[2] == "**Conclusion.**"
     assert "training violations (periods with h < 0) were: ppo-esor 0; ppo-none" in table
     assert "**violations, shield on**" in table and "a *decision* is one policy action" in table
+    # the evaluation rows end with the share of episodes that ended early, shield on / off
+    import re
+
+    eval_rows = [r for r in rows if "**" in r]
+    assert eval_rows and all(re.search(r"\| [01]\.\d\d / [01]\.\d\d \|$", r) for r in eval_rows)
     assert "| esor_gym/ACC-v0 | *reference controller* | **0** |" in table
     assert "bootstrap" in table
     assert "esor_gym/ACC-v0: the `esor` shield is certified" in table
