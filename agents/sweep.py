@@ -22,8 +22,6 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from agents._io import atomic_write_text
 from agents.callbacks import PHASES
 from agents.config import TrainConfig, deep_merge, load_config
@@ -264,14 +262,13 @@ def finished(config: TrainConfig) -> bool:
     ``result.json`` exists, its saved ``config.yaml`` is this config's (the text training
     writes) and its ``code.json`` is :func:`agents.training.code_version` (the same sources and
     library versions)."""
-    from agents.training import code_version
+    from agents.training import code_version, config_text
 
     out = Path(config.out)
     try:
         if not (out / "result.json").is_file():
             return False
-        saved = (out / "config.yaml").read_text(encoding="utf-8")
-        if saved != yaml.safe_dump(config.to_dict(), sort_keys=True):
+        if (out / "config.yaml").read_text(encoding="utf-8") != config_text(config):
             return False
         return bool(json.loads((out / "code.json").read_text(encoding="utf-8")) == code_version())
     except (OSError, UnicodeDecodeError, ValueError):
@@ -294,15 +291,14 @@ def run_grid(
     report that failed) picks up where it stopped. The runs are deterministic given the config
     and the code, so a reused cell is the cell a rerun would produce.
     """
-    reused = [] if fresh else [c for c in cells if finished(c)]
-    if reused:
+    todo = [c for c in cells if fresh or not finished(c)]
+    if len(todo) < len(cells):
         print(
-            f"reusing {len(reused)} of {len(cells)} finished cells (same config and code; "
-            "fresh=True or --fresh retrains them)",
+            f"reusing {len(cells) - len(todo)} of {len(cells)} finished cells (same config and "
+            "code; fresh=True or --fresh retrains them)",
             file=sys.stderr,
         )
-    keep = {id(c) for c in reused}
-    cells = [c for c in cells if id(c) not in keep]
+    cells = todo
     for c in cells:  # start clean: progress files of an old run would mislead the bar
         for name in ("progress.json", "result.json"):
             (Path(c.out) / name).unlink(missing_ok=True)

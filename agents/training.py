@@ -242,7 +242,7 @@ def train(
                 f"{reason}"
             ) from None
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=True))
+    atomic_write_text(run_dir / "config.yaml", config_text(config))
     model.set_logger(_logger(run_dir, config, 0 if start is None else start[1]))
 
     safety = SafetyCallback(run_dir, step_log=config.step_log)
@@ -305,6 +305,11 @@ def train(
     atomic_write_json(run_dir / "timing.json", {"train_s": train_time, "eval_s": eval_time})
     write_progress(run_dir, "done", int(model.num_timesteps))
     return TrainResult(run_dir, model, int(model.num_timesteps), summary)
+
+
+def config_text(config: TrainConfig) -> str:
+    """The text of a run's ``config.yaml`` (what a resume reads back and a grid compares)."""
+    return yaml.safe_dump(config.to_dict(), sort_keys=True)
 
 
 #: Libraries whose version can change a run's numbers.
