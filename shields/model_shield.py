@@ -200,6 +200,7 @@ class ModelShield:
         self.model = model
         self.dt = float(dt)
         self.method = method
+        self.start_at_rest = bool(start_at_rest)
         self.privileged = MODEL_METHODS[method].privileged
         self.reads_disturbance = MODEL_METHODS[method].reads_disturbance
         self.timing = bool(timing)
@@ -279,6 +280,7 @@ class ModelShield:
         self.start_certified = True
         self._warned_start = False
         self._ready = False
+        self._rates_fn: Callable[..., Any] | None = None
 
     # -- construction ----------------------------------------------------------------------------
     def _set_errors(self) -> None:
@@ -528,10 +530,21 @@ class ModelShield:
         return self.u_abs
 
     def reset(
-        self, y0: ArrayLike, *, state: ArrayLike | None = None, disturbance: ArrayLike | None = None
+        self,
+        y0: ArrayLike,
+        *,
+        state: ArrayLike | None = None,
+        disturbance: ArrayLike | None = None,
+        initial_state: ArrayLike | None = None,
     ) -> None:
-        """Start an episode from its first measurement (and, privileged, the true state)."""
+        """Start an episode from its first measurement (and, privileged, the true state).
+
+        ``initial_state``: the start the episode was asked for (an env's
+        ``reset(options={"initial_state": ...})``; the wrappers pass it on), checked against a
+        declared ``start_at_rest``. It is a request, not a measurement: the filter never uses it.
+        """
         y = self._outputs(y0)
+        moving = self._moving_start(initial_state)
         self._method.reset(y)
         self._k = 0
         self._first = True
@@ -540,18 +553,52 @@ class ModelShield:
         vals = self._psi_fn(
             *(Interval(xhat[j] - e_x[j], xhat[j] + e_x[j]) for j in range(self.model.n))
         )
-        self.start_certified = all(float(v.lo) >= 0.0 for v in vals)
+        self.start_certified = not moving and all(float(v.lo) >= 0.0 for v in vals)
         if not self.start_certified:
             self.n_uncertified_starts += 1
             if not self._warned_start:
                 warnings.warn(
-                    f"{self.model.name}: the episode starts where the safe set cannot be proven "
-                    "from the first measurement (some HOCBF level may be negative); the "
-                    "guarantee starts only once the state is inside",
+                    f"{self.model.name}: {self._start_problem(moving)}",
                     UncertifiedWarning,
                     stacklevel=2,
                 )
                 self._warned_start = True
+
+    def rest_violation(self, x0: ArrayLike) -> FloatArray:
+        """``max_i |z_i|`` over the chain derivatives ``z`` (the coordinates a start at rest has
+        at 0) at each state of ``x0`` (shape ``(n,)`` or ``(N, n)``); 0 for a start at rest."""
+        x = np.asarray(x0, dtype=np.float64)
+        n = self.model.n
+        if x.shape[-1:] != (n,) or x.ndim > 2 or not np.all(np.isfinite(x)):
+            raise ModelShieldError(
+                f"initial_state must be {n} or (N, {n}) finite numbers, got shape {x.shape}"
+            )
+        if self._rates_fn is None:
+            rates = [c for ch in self.model.chains for c in ch.coords[1:]]
+            self._rates_fn = sp.lambdify(self.model.x, rates, modules="numpy")
+        X = np.atleast_2d(x)
+        z = np.array([np.broadcast_to(v, len(X)) for v in self._rates_fn(*X.T)], dtype=float)
+        out = np.abs(z).max(axis=0) if len(z) else np.zeros(len(X))
+        return out if x.ndim == 2 else out[:1].reshape(())
+
+    def _moving_start(self, initial_state: ArrayLike | None) -> bool:
+        if initial_state is None or not self.start_at_rest:
+            return False
+        return bool(self.rest_violation(initial_state) > 1e-12)
+
+    def _start_problem(self, moving: bool) -> str:
+        if moving:
+            return (
+                "the episode was asked to start moving (initial_state has nonzero chain "
+                "derivatives) but the shield was built with start_at_rest=True: its start-up "
+                "error bounds do not cover this episode; start at rest, or build the shield "
+                "without start_at_rest"
+            )
+        return (
+            "the episode starts where the safe set cannot be proven from the first measurement "
+            "(some HOCBF level may be negative); the guarantee starts only once the state is "
+            "inside"
+        )
 
     def estimate(
         self, *, state: ArrayLike | None = None, disturbance: ArrayLike | None = None
@@ -763,13 +810,31 @@ class BatchModelShield:
         self.n_infeasible = np.zeros(N, dtype=np.int64)
         self.n_nonfinite = np.zeros(N, dtype=np.int64)
         self.start_certified = np.ones(N, dtype=bool)
+        self._warned_start = False
 
-    def reset(self, Y0: ArrayLike, mask: ArrayLike | None = None) -> None:
-        """Restart the observers of the sub-envs in ``mask`` (all if None) at ``Y0`` rows."""
+    def reset(
+        self, Y0: ArrayLike, mask: ArrayLike | None = None, initial_state: ArrayLike | None = None
+    ) -> None:
+        """Restart the observers of the sub-envs in ``mask`` (all if None) at ``Y0`` rows.
+
+        ``initial_state``: the requested starts (``(n,)`` or ``(N, n)``), checked against a
+        declared ``start_at_rest`` as in :meth:`ModelShield.reset`.
+        """
         Y = self._outputs(Y0)
         idx = np.arange(self.num_envs) if mask is None else np.flatnonzero(np.asarray(mask))
         if idx.size == 0:
             return
+        sh = self.single
+        moving = np.zeros(self.num_envs, dtype=bool)
+        if initial_state is not None and sh.start_at_rest:
+            x0 = np.asarray(initial_state, dtype=np.float64)
+            if x0.ndim == 1:
+                x0 = np.broadcast_to(x0, (self.num_envs, *x0.shape))
+            if x0.shape[0] != self.num_envs:
+                raise ModelShieldError(
+                    f"initial_state must have {self.num_envs} rows, got shape {x0.shape}"
+                )
+            moving = sh.rest_violation(x0) > 1e-12
         for j, eso in enumerate(self._eso):
             state = eso.xhat  # (N, r + 1): a live view of the batched observer's estimates
             state[idx] = 0.0
@@ -778,7 +843,6 @@ class BatchModelShield:
         self._k[idx] = 0
         for a in (self.n_steps, self.n_interventions, self.n_infeasible, self.n_nonfinite):
             a[idx] = 0
-        sh = self.single
         xhat, _ = self._estimates()
         e_x = sh.state_error[0]
         vals = sh._psi_fn(
@@ -787,7 +851,16 @@ class BatchModelShield:
         ok = np.ones(self.num_envs, dtype=bool)
         for v in vals:
             ok &= v.lo >= 0.0
+        ok &= ~moving
         self.start_certified[idx] = ok[idx]
+        if not ok[idx].all() and not self._warned_start:
+            self._warned_start = True
+            warnings.warn(
+                f"{self.model.name}: {sh._start_problem(bool(moving[idx].any()))} "
+                "(info['shield']['start_certified'] reports every sub-env's start)",
+                UncertifiedWarning,
+                stacklevel=2,
+            )
 
     def _outputs(self, Y: ArrayLike) -> FloatArray:
         arr = np.asarray(Y, dtype=np.float64)

@@ -341,7 +341,9 @@ class ModelSafetyShield(gym.Wrapper):
     ``info["shield"]`` holds ``u_ref``/``u_safe`` (action units), ``intervened``, ``feasible``,
     ``slack``, ``margin``, the estimates, ``certified``, ``start_certified`` and the episode's
     counters. Settings (``omega_c``, ``certify``, ``start_at_rest``, ...) go to
-    :class:`shields.model_shield.ModelShield`.
+    :class:`shields.model_shield.ModelShield`. A start asked for with
+    ``reset(options={"initial_state": x0})`` is checked against ``start_at_rest``: a moving one
+    makes the episode uncertified (``start_certified`` False and an ``UncertifiedWarning``).
     """
 
     def __init__(
@@ -420,7 +422,8 @@ class ModelSafetyShield(gym.Wrapper):
     ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         sh = self.shield
-        sh.reset(self._outputs(obs), **self._privileged(info))
+        start = None if options is None else options.get("initial_state")
+        sh.reset(self._outputs(obs), initial_state=start, **self._privileged(info))
         info["shield"] = _reset_info(sh)
         self._obs, self._info = obs, info
         return obs, info
@@ -481,7 +484,8 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
     ) -> tuple[Any, dict[str, Any]]:
         mask = None if options is None else options.get("reset_mask")
         obs, info = self.env.reset(seed=seed, options=options)
-        self.shield.reset(obs, mask)
+        start = None if options is None else options.get("initial_state")
+        self.shield.reset(obs, mask, initial_state=start)
         info["shield"] = {
             "certified": self.certificate.certified,
             "start_certified": self.shield.start_certified.copy(),

@@ -729,3 +729,47 @@ def test_builtin_factory_points_a_model_api_env_to_from_model() -> None:
         SafetyShield(env)
     with pytest.raises(TypeError, match=r"ACC or Segway environment, got CartPoleEnv$"):
         make_shield(gym.make("CartPole-v1"))
+
+
+def test_a_moving_start_is_refused_by_a_shield_built_for_starts_at_rest() -> None:
+    """``start_at_rest=True`` shortens the ESOs' start-up bounds; a start asked for with a speed
+    (``options["initial_state"]``) is outside them, and both wrappers report the episode as
+    uncertified (with a warning) instead of keeping the assumption silently."""
+    import warnings
+
+    from shields.certificate import UncertifiedWarning
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    model = point_mass_model()
+    env = SafetyShield.from_model(gym.make("esor_gym/PointMass-v0"), model, start_at_rest=True)
+    sh = env.shield
+    # the chain derivatives of the point mass are its velocities
+    np.testing.assert_allclose(
+        sh.rest_violation([[-8.0, 0.0, 0.3, -0.7], [-8.0, 1.0, 0.0, 0.0]]), [0.7, 0.0]
+    )
+    _, info = env.reset(seed=0)
+    assert info["shield"]["start_certified"]
+    with pytest.warns(UncertifiedWarning, match="start_at_rest=True"):
+        _, info = env.reset(seed=0, options={"initial_state": [-8.0, 0.0, 1.0, 0.0]})
+    assert not info["shield"]["start_certified"] and info["shield"]["uncertified_starts"] == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, info = env.reset(seed=0, options={"initial_state": [-8.0, 1.0, 0.0, 0.0]})
+    assert info["shield"]["start_certified"]
+    # without the declaration the start-up bounds cover a moving start: what remains is the
+    # check of the first measurement (a wide speed error leaves a HOCBF level unproven here; such
+    # a shield is not certified on the point mass at all)
+    free = SafetyShield.from_model(gym.make("esor_gym/PointMass-v0"), model, certify="off")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        free.reset(seed=0, options={"initial_state": [-8.0, 0.0, 1.0, 0.0]})
+    assert not any("start_at_rest" in str(w.message) for w in caught)
+
+    venv = gym.make_vec("esor_gym/PointMass-v0", 3, vectorization_mode="vector_entry_point")
+    sv = ModelShieldedVectorEnv(venv, model, start_at_rest=True)
+    starts = np.array([[-8.0, 0.0, 0.0, 0.0], [-8.0, 0.0, 0.5, 0.0], [-8.0, 1.0, 0.0, 0.0]])
+    with pytest.warns(UncertifiedWarning, match="start_at_rest=True"):
+        _, info = sv.reset(seed=0, options={"initial_state": starts})
+    assert info["shield"]["start_certified"].tolist() == [True, False, True]
+    with pytest.raises(ModelShieldError, match="initial_state"):
+        sh.rest_violation([1.0, 2.0])
