@@ -3,7 +3,7 @@
 Usage:
     python scripts/stress.py --campaign --out results/campaign [--episodes 150] [--quick]
     python scripts/stress.py --conservatism
-    python scripts/stress.py --point-mass [--episodes 25]
+    python scripts/stress.py --point-mass [--episodes 25] [--method esor]
     python scripts/stress.py [--seeds 50]
 
 ``--campaign`` (SPEC section 7): every named scenario of both envs x five policies (full +1,
@@ -20,7 +20,8 @@ and the RL comparison's env.
 ``--point-mass``: ``esor_gym/PointMass-v0`` behind ``SafetyShield.from_model`` (the public model
 API), every wind x four policies (straight at the goal through the obstacle, full +x, uniform
 random, bang-bang switching every 0.5 s): episodes, violations, worst true h, smallest true HOCBF
-row, infeasible steps, interventions.
+row, infeasible steps, interventions. ``--method`` picks the model shield's method (``esor``,
+or the privileged ``oracle``, ``dob``, ``ar``, given the truth from the env's info).
 
 Without any: the worst true h of every shield method (the paper's modes and
 baselines uncertified) over aggressive policies and ``--seeds`` random admissible
@@ -172,7 +173,7 @@ def _bar(items: range, desc: str) -> Any:
     return tqdm(items, desc=desc, unit="episode", leave=False)
 
 
-def point_mass_stress(episodes: int) -> list[dict[str, Any]]:
+def point_mass_stress(episodes: int, method: str = "esor") -> list[dict[str, Any]]:
     """The ``--point-mass`` table (see the module docstring)."""
     import sympy as sp
 
@@ -193,7 +194,14 @@ def point_mass_stress(episodes: int) -> list[dict[str, Any]]:
     for wind in WIND_SCENARIOS:
         env = gym.make("esor_gym/PointMass-v0", wind=wind)
         model = env.unwrapped.model
-        sh = SafetyShield.from_model(env, model, start_at_rest=True)
+        sh = SafetyShield.from_model(
+            env,
+            model,
+            method=method,
+            start_at_rest=True,
+            true_state=lambda env, info: info["state"],
+            true_disturbance=lambda env, info: info["disturbance"],
+        )
         rows = [
             bc.a
             + sum(b * u for b, u in zip(bc.b, model.u, strict=True))
@@ -203,7 +211,7 @@ def point_mass_stress(episodes: int) -> list[dict[str, Any]]:
         row_fn = sp.lambdify((*model.x, *model.u, *model.d), rows, modules="math")
         for name, pol in pols.items():
             rng = np.random.default_rng(0)
-            r = {"wind": wind, "policy": name, "episodes": episodes, "steps": 0}
+            r = {"method": method, "wind": wind, "policy": name, "episodes": episodes, "steps": 0}
             r.update(violations=0, min_h=np.inf, min_row=np.inf, infeasible=0, interventions=0)
             for ep in _bar(range(episodes), f"{wind}/{name}"):
                 obs, info = sh.reset(seed=ep)
@@ -236,15 +244,17 @@ def main() -> None:
     ap.add_argument("--attacker-decisions", type=int, default=200_000)
     ap.add_argument("--quick", action="store_true", help="three configurations (seconds)")
     ap.add_argument("--point-mass", action="store_true", help="PointMass-v0 via the model API")
+    ap.add_argument("--method", default="esor", help="--point-mass: the model shield's method")
     ap.add_argument("--seeds", type=int, default=50, help="without --campaign: random seeds")
     args = ap.parse_args()
     if args.point_mass:
         episodes = 25 if args.episodes == 150 else args.episodes
+        print(f"method: {args.method}")
         print(
             f"{'wind':<8}{'policy':<11}{'episodes':>9}{'steps':>9}{'viol':>6}{'min h':>8}", end=""
         )
         print(f"{'min row':>9}{'infeas':>8}{'interv':>8}")
-        for r in point_mass_stress(episodes):
+        for r in point_mass_stress(episodes, args.method):
             print(
                 f"{r['wind']:<8}{r['policy']:<11}{r['episodes']:>9}{r['steps']:>9}"
                 f"{r['violations']:>6}{r['min_h']:>8.3f}{r['min_row']:>9.3f}{r['infeasible']:>8}"

@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
         "--env", help="acc, segway, point_mass, an env id, or module:id for a user's env"
     )
     ap.add_argument("--algo", help="ppo, ppo_lagrangian, sac or td3")
-    ap.add_argument("--shield", help="none, esor, nominal, oracle; dob, ar (ACC and Segway only)")
+    ap.add_argument("--shield", help="none, esor, nominal, oracle, dob, ar")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--steps", type=int, help="total_timesteps (decisions)")
     ap.add_argument("--out", help="run directory")

@@ -24,6 +24,7 @@ method="mine")`` use it. Nothing in the shield branches on a method's name.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -35,12 +36,22 @@ from shields._registry import add
 from shields.bounds import best_bandwidth, eso_error_schedule, eso_gains
 from shields.certificate import Check
 from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
+from shields.observers.adaptive import PiecewiseConstantEstimator, ar_error_bound
+from shields.observers.dob import CBFDisturbanceObserver, dob_error_bound
 from shields.observers.eso import DiscreteESO
 
 if TYPE_CHECKING:
     from shields.model_shield import ModelShield
 
-__all__ = ["MODEL_METHODS", "ESOMethod", "ModelMethod", "ModelShieldError", "register"]
+__all__ = [
+    "MODEL_METHODS",
+    "ARMethod",
+    "DOBMethod",
+    "ESOMethod",
+    "ModelMethod",
+    "ModelShieldError",
+    "register",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -54,8 +65,8 @@ class ModelMethod(ABC):
 
     Args:
         shield: the shield being built (its model, bounds, ``dt`` and noise are set).
-        omega_c, start_at_rest: the shield's observer settings (methods that do not estimate
-            ignore them).
+        settings: the shield's method settings (``omega_c``, ``start_at_rest``, ``k_b``,
+            ``ar_gain``); each method takes the ones it uses and ignores the rest.
     """
 
     name: ClassVar[str]
@@ -65,7 +76,7 @@ class ModelMethod(ABC):
     state_error: FloatArray
     disturbance_error: FloatArray
 
-    def __init__(self, shield: ModelShield, *, omega_c: Any = None, start_at_rest: bool = False):
+    def __init__(self, shield: ModelShield, **settings: Any) -> None:
         self.shield = shield
         self.model = shield.model
 
@@ -109,7 +120,14 @@ class ESOMethod(ModelMethod):
     name = "esor"
     batched = True
 
-    def __init__(self, shield: ModelShield, *, omega_c: Any = None, start_at_rest: bool = False):
+    def __init__(
+        self,
+        shield: ModelShield,
+        *,
+        omega_c: Any = None,
+        start_at_rest: bool = False,
+        **settings: Any,
+    ) -> None:
         super().__init__(shield)
         model, sh = self.model, shield
         chains = model.chains
@@ -381,3 +399,211 @@ class NominalMethod(_Privileged):
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
         return self._state(state), np.zeros(self.model.p)
+
+
+def _positive_setting(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+        raise ModelShieldError(f"{name} must be a finite number > 0, got {value!r}")
+    if value <= 0.0:
+        raise ModelShieldError(f"{name} must be > 0, got {value!r}")
+    return float(value)
+
+
+class _DisturbedStates(_Privileged):
+    """A privileged baseline that estimates each channel ``d_k`` on the state equation it enters,
+    ``x_s' = F_s(x, u) + d_k`` with ``F = f + g u`` of the nominal model: the shared set-up of
+    ``dob`` and ``ar`` (the channels' states, ``F`` compiled, the box's cells, the start at the
+    middle of each range)."""
+
+    #: the error-schedule horizon: the transient from the start is tabulated this many steps
+    _horizon: ClassVar[int] = 20_000
+
+    def __init__(self, shield: ModelShield, **settings: Any) -> None:
+        super().__init__(shield)
+        model, sh = self.model, shield
+        states = [dist.state for dist in model.disturbances]
+        if len(set(states)) != len(states):
+            shared = sorted({s for s in states if states.count(s) > 1})
+            raise ModelShieldError(
+                f"method {self.name!r} estimates each disturbance on the state equation it "
+                f"enters; channels of model {model.name!r} share state(s) "
+                f"{', '.join(model.state_names[s] for s in shared)}: declare one channel per "
+                "state (their sum is one channel)"
+            )
+        self._states = np.array(states, dtype=np.int64)
+        nominal = [sp.expand(e.subs(dict.fromkeys(model.d, 0))) for e in model.rhs_exprs]
+        self._nominal = nominal
+        self._F = sp.lambdify((*model.x, *model.u), nominal, modules="math", cse=True)
+        self._mid = 0.5 * (sh.d_low + sh.d_high)
+        self._half = 0.5 * (sh.d_high - sh.d_low)
+        self._x: FloatArray | None = None  # the state of this step (read by estimate)
+        self._F_last: FloatArray | None = None  # F(x(k), u(k)) of the period that just ended
+
+    def _max(self, exprs: list[sp.Expr]) -> FloatArray:
+        """``max |e|`` of each expression of ``(x, u, d)`` over the box (4096 cells), the
+        inputs and the disturbance ranges, by interval arithmetic."""
+        model, sh = self.model, self.shield
+        lo, hi = grid_cells(model.state_low, model.state_high, cells_per_dim(model.n, 4096))
+        X = [Interval(lo[:, j], hi[:, j]) for j in range(model.n)]
+        U = [Interval(a, b) for a, b in zip(sh.u_low, sh.u_high, strict=True)]
+        D = [Interval(a, b) for a, b in zip(sh.d_low, sh.d_high, strict=True)]
+        vals = interval_function((*model.x, *model.u, *model.d), exprs)(*X, *U, *D)
+        return np.array([float(v.abs_max().max()) for v in vals])
+
+    def _schedule(self, e0: FloatArray, steady: FloatArray, lam: float) -> FloatArray:
+        """Rows ``min(lam^k e0 + (1 - lam^k) B, 2 e0)`` up to where the transient is spent (the
+        last row bounds every later step), with ``state_error`` zero rows of the same length."""
+        K = 1
+        gap = np.abs(e0 - steady)
+        while K < self._horizon and np.any(lam**K * gap > 1e-9 * np.maximum(steady, 1e-300)):
+            K += 1
+        k = np.arange(K + 1, dtype=np.float64)[:, None]
+        rows = lam**k * e0 + (1.0 - lam**k) * steady
+        rows[-1] = np.maximum(rows[-1], steady)
+        self.state_error = np.zeros((len(rows), self.model.n))
+        return np.minimum(rows, 2.0 * e0)
+
+    def reset(self, y0: FloatArray) -> None:
+        self._x = None
+        self._F_last = None
+
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        x = self._state(state)
+        if self._x is None:  # the episode's first state
+            self._start(x)
+        elif self._F_last is not None:  # the first read of a new step: absorb the period
+            self._advance(x, self._F_last)
+            self._F_last = None
+        self._x = x
+        sh = self.shield
+        return x, np.minimum(np.maximum(self._dhat(), sh.d_low), sh.d_high)
+
+    def absorb(self, y: FloatArray, u: FloatArray) -> None:
+        assert self._x is not None, "absorb before estimate"
+        self._F_last = np.array(self._F(*self._x.tolist(), *u.tolist()), dtype=np.float64)
+
+    def _start(self, x: FloatArray) -> None:
+        raise NotImplementedError
+
+    def _advance(self, x: FloatArray, F: FloatArray) -> None:
+        raise NotImplementedError
+
+    def _dhat(self) -> FloatArray:
+        raise NotImplementedError
+
+
+@register
+class DOBMethod(_DisturbedStates):
+    """DOB-CBF-QP's observer (Das & Murray 2022, :mod:`shields.observers.dob`) on every disturbed
+    state equation, privileged (true state): ``psi = x_s``, known part ``a_e = F_s(x, u)``,
+    gain ``k_b``. One estimate per channel serves every barrier of the model; the built-in ACC
+    and Segway shields put the observer on the barrier's derivative instead.
+
+    Bound (D2-D3 of :mod:`shields.observers.dob`): ``|d_k - dhat_k| <= lam^k e0 + (1 - lam^k) B``
+    with ``lam = exp(-k_b dt)``, ``e0`` the half range (the start is its middle) and
+    ``B = r dt / (exp(k_b dt) - 1) + r dt / 2 + eps`` for the rate ``r`` of ``d_k`` and the hold
+    error ``eps = max |dF_s/dt| dt / 2`` of the known part over a period (``u`` held; the
+    maximum over the box, the inputs and the ranges)."""
+
+    name = "dob"
+
+    def __init__(self, shield: ModelShield, *, k_b: Any = 10.0, **settings: Any) -> None:
+        super().__init__(shield)
+        model, sh = self.model, shield
+        self.k_b = _positive_setting("k_b", k_b)
+        p = model.p
+        rates = [
+            sp.expand(model.lie(self._nominal[s], model.rhs_exprs)) for s in self._states.tolist()
+        ]
+        self.hold_error = self._max(rates) * sh.dt / 2.0 if p else np.zeros(0)
+        self.steady = np.array(
+            [
+                dob_error_bound(self.k_b, sh.dt, float(r), a_e_hold_error=float(eps))
+                for r, eps in zip(sh.d_rate, self.hold_error, strict=True)
+            ]
+        )
+        self.lam = math.exp(-self.k_b * sh.dt)
+        self.disturbance_error = self._schedule(self._half, self.steady, self.lam)
+        self._obs = CBFDisturbanceObserver(self.k_b, sh.dt, batch_size=max(p, 1))
+
+    def numbers(self) -> dict[str, float]:
+        out = {"k_b": self.k_b}
+        for dist, b, eps in zip(self.model.disturbances, self.steady, self.hold_error, strict=True):
+            out[f"dob_bound[{dist.name}]"] = float(b)
+            out[f"dob_hold_error[{dist.name}]"] = float(eps)
+        return out
+
+    def _start(self, x: FloatArray) -> None:
+        if self.model.p:
+            self._obs.reset(x[self._states], self._mid)
+
+    def _advance(self, x: FloatArray, F: FloatArray) -> None:
+        if self.model.p:
+            self._obs.update(x[self._states], F[self._states])
+
+    def _dhat(self) -> FloatArray:
+        if not self.model.p:
+            return np.zeros(0)
+        return np.asarray(self._obs.dhat, dtype=np.float64)
+
+
+@register
+class ARMethod(_DisturbedStates):
+    """aR-QP's piecewise-constant adaptive estimator (Zhao et al. 2020,
+    :mod:`shields.observers.adaptive`), privileged (true state), gain ``ar_gain``, sampling time
+    ``dt``: it estimates an uncertainty in every state equation and the channels read theirs.
+
+    Bound: ``|d_k - dhat_k| <= e0`` (the half range) during the first period and Zhao et al.'s
+    ``gamma(T_s)`` (A4, with the sampled predictor's hold term) from the second on, with
+    ``b_d = |d_max|``, ``l_t = |rates|`` (2-norms over the channels), ``l_x = 0``, ``phi`` the
+    norm of the entry-wise largest ``|x'_i|`` and ``l_known`` the Frobenius norm of the
+    entry-wise largest Jacobian of ``F = f + g u`` (a bound of its spectral norm), all over the
+    box, the inputs and the ranges."""
+
+    name = "ar"
+
+    def __init__(self, shield: ModelShield, *, ar_gain: Any = 10.0, **settings: Any) -> None:
+        super().__init__(shield)
+        model, sh = self.model, shield
+        self.gain = _positive_setting("ar_gain", ar_gain)
+        n = model.n
+        jac = [sp.diff(e, xi) for e in self._nominal for xi in model.x]
+        self.l_known = float(np.sqrt((self._max(jac) ** 2).sum()))
+        # |x'| <= the norm of the entry-wise bounds over the box
+        self.phi = float(np.sqrt((self._max(list(model.rhs_exprs)) ** 2).sum()))
+        self.gamma = ar_error_bound(
+            n,
+            self.gain,
+            sh.dt,
+            b_d=float(np.sqrt((sh.d_abs**2).sum())),
+            l_t=float(np.sqrt((sh.d_rate**2).sum())),
+            l_x=0.0,
+            phi=self.phi,
+            l_known=self.l_known,
+        )
+        e0 = self._half
+        rows = np.vstack([e0, np.minimum(self.gamma, 2.0 * e0)]) if model.p else np.zeros((2, 0))
+        self.disturbance_error = rows
+        self.state_error = np.zeros((2, n))
+        self._est = PiecewiseConstantEstimator(n, self.gain, sh.dt)
+
+    def numbers(self) -> dict[str, float]:
+        return {
+            "ar_gain": self.gain,
+            "ar_bound": float(self.gamma),
+            "ar_phi": self.phi,
+            "ar_l_known": self.l_known,
+        }
+
+    def _start(self, x: FloatArray) -> None:
+        d0 = np.zeros(self.model.n)
+        d0[self._states] = self._mid
+        self._est.reset(x, d0)
+
+    def _advance(self, x: FloatArray, F: FloatArray) -> None:
+        self._est.update(x, F)
+
+    def _dhat(self) -> FloatArray:
+        return np.asarray(self._est.dhat, dtype=np.float64)[self._states]

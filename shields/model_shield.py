@@ -39,8 +39,10 @@ Everything is derived from the model (SPEC section 8):
 
 Methods are objects in a registry (:mod:`shields.model_methods`; a new one is one class there or
 in a file of its own, added with ``register``): ``esor`` (outputs only), ``oracle`` (privileged:
-the true state and disturbance from an explicit function, no estimation margins) and ``nominal``
-(privileged true state, ``d = 0``, certified only without disturbances).
+the true state and disturbance from an explicit function, no estimation margins), ``nominal``
+(privileged true state, ``d = 0``, certified only without disturbances), and the privileged
+baselines ``dob`` and ``ar``, which estimate each channel on its state equation with the error
+bounds of Das & Murray and of Zhao et al. derived from the model.
 """
 
 from __future__ import annotations
@@ -61,7 +63,13 @@ from scipy import ndimage
 from esor_gym.model import ControlAffineModel
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
 from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
-from shields.model_methods import MODEL_METHODS, ESOMethod, ModelMethod, ModelShieldError
+from shields.model_methods import (
+    MODEL_METHODS,
+    ESOMethod,
+    ModelMethod,
+    ModelShieldError,
+    _positive_setting,
+)
 from shields.observers.eso import DiscreteESO
 from shields.qp import DenseQP, solve_small_qp_batch
 
@@ -163,6 +171,8 @@ class ModelShield:
         omega_c: ESO bandwidth(s) [rad/s]; ``None`` chooses the best for the declared noise.
         start_at_rest: the declared start has the chain derivatives at 0 (else anywhere in the
             box, which widens the start-up transient).
+        k_b: the ``dob`` baseline's observer gain [1/s].
+        ar_gain: the ``ar`` baseline's adaptation gain [1/s].
         certify: ``"raise"``, ``"warn"`` or ``"off"`` (see :mod:`shields.certificate`).
         cells: grid cells for the Hessian and rate bounds and the first grid of the invariance
             check (more cells: tighter bounds, slower construction).
@@ -179,6 +189,8 @@ class ModelShield:
         noise_bound: float | Sequence[float] = 0.0,
         omega_c: float | Sequence[float] | None = None,
         start_at_rest: bool = False,
+        k_b: float = 10.0,
+        ar_gain: float = 10.0,
         certify: str = "raise",
         cells: int = 65536,
         max_refinements: int = 20,
@@ -197,6 +209,7 @@ class ModelShield:
             raise ModelShieldError(f"model {model.name!r} declares no barrier to keep")
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0.0):
             raise ModelShieldError(f"dt must be a finite number > 0, got {dt!r}")
+        k_b, ar_gain = _positive_setting("k_b", k_b), _positive_setting("ar_gain", ar_gain)
         self.model = model
         self.dt = float(dt)
         self.method = method
@@ -229,6 +242,8 @@ class ModelShield:
             tuple(nu.tolist()),
             None if omega_c is None else tuple(np.ravel(omega_c).tolist()),
             bool(start_at_rest),
+            float(k_b),
+            float(ar_gain),
             int(cells),
             int(max_refinements),
             MODEL_METHODS[method],
@@ -236,7 +251,7 @@ class ModelShield:
         cached = _BUILT.get(key)
         if cached is None:
             self._method: ModelMethod = MODEL_METHODS[method](
-                self, omega_c=omega_c, start_at_rest=start_at_rest
+                self, omega_c=omega_c, start_at_rest=start_at_rest, k_b=k_b, ar_gain=ar_gain
             )
             self._set_errors()
             self._psi_fn = interval_function(

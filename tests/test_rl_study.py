@@ -287,9 +287,15 @@ def test_point_mass_reference_hits_the_obstacle_unless_shielded() -> None:
     assert summary["none"]["total_cost"] > 0.0 and summary["none"]["mean_terminated"] == 1.0
 
 
-def test_point_mass_takes_the_model_shields_methods_only() -> None:
-    with pytest.raises(ConfigError, match=r"not available for a plant of the model API.*esor"):
-        make_env(EnvConfig(env="point_mass", shield="dob"), monitor=False)
+def test_point_mass_takes_the_model_shields_methods() -> None:
+    """The privileged baselines dob and ar run on the point mass through agents (the truth from
+    the env's info); nominal is refused by its certificate (it assumes d = 0)."""
+    for method in ("dob", "ar"):
+        env = make_env(EnvConfig(env="point_mass", shield=method), monitor=False, seed=0)
+        env.reset(seed=0)
+        for _ in range(50):
+            *_, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+        assert info["cost"] == 0.0 and info["shield"]["steps"] == 50
     with pytest.raises(ConfigError, match="not certified"):  # nominal assumes d = 0
         make_env(EnvConfig(env="point_mass", shield="nominal"), monitor=False)
 
