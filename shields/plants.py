@@ -376,6 +376,7 @@ class ACCAdapter(PlantAdapter):
         self.clf = ACCSpeedCLF(model, rate=clf_rate)
         # |dv/dt| <= A1 over v in [0, v_max], |u| <= u_max (F_r >= 0 and increasing there).
         inv_m = 1.0 / p.m
+        self._speed_terms = (inv_m, p.f0, p.f1, p.f2)  # plain floats for known_parts
         A1 = (model.drag(self.v_max) + p.u_max) * inv_m + b0.magnitude
         drag_slope = p.f1 + 2.0 * p.f2 * self.v_max
         vdd = drag_slope * A1 * inv_m + b0.rate  # |d2v/dt2| with u held
@@ -638,7 +639,7 @@ class ACCAdapter(PlantAdapter):
         acceleration estimate: with ``-y_1`` alone the jump of ``u`` between periods would leak
         into the estimated lead speed at coarse ``dt``.
         """
-        _, inv_m, f0, f1, f2, _ = self.barrier._c
+        inv_m, f0, f1, f2 = self._speed_terms
         v = y[0]
         acc = (u - f0 - (f1 + f2 * v) * v) * inv_m
         out = [acc]
