@@ -885,3 +885,45 @@ def test_point_mass_stress_compares_the_model_methods_one_flag_apart() -> None:
         assert sum(r["infeasible"] for r in rows) == 0
         assert min(r["min_h"] for r in rows) >= 0.0
         assert sum(r["interventions"] for r in rows) > 0
+
+
+@pytest.mark.parametrize("method", ["dob", "ar"])
+def test_model_baselines_on_a_cart_with_drag_and_slope(method: str) -> None:
+    """On the cart with drag and a slope, ``v' = -0.2 v - 0.1 sin p + 0.5 F + w``, the known part
+    of the disturbed state equation changes within a held period: dob's bound includes its hold
+    error (0.2 |v'| + 0.1 |p'|, times dt / 2) and ar's its Lipschitz constant. Both bounds hold at
+    every step of noise-free runs that push at the wall, which is never crossed."""
+    from esor_gym.integrate import rk4
+
+    model = _cart(f=lambda x: [x[1], -0.2 * x[1] - 0.1 * sp.sin(x[0])])
+    sh = ModelShield(model, dt=0.01, method=method, start_at_rest=True)
+    if method == "dob":
+        # dF_v/dt = -0.2 v' - 0.1 cos(p) v: between its maximum on a grid of the box, the
+        # inputs and the wind, and the triangle bound 0.2 (0.2 + 0.1 + 0.5 + 0.1) + 0.1 * 1
+        eps = sh.certificate.numbers["dob_hold_error[w]"]
+        p, v, F, w = np.meshgrid(*(np.linspace(-1, 1, 41),) * 4, indexing="ij")
+        p, w = 5.0 * p, 0.1 * w
+        rate = -0.2 * (-0.2 * v - 0.1 * np.sin(p) + 0.5 * F + w) - 0.1 * np.cos(p) * v
+        assert np.abs(rate).max() * 0.01 / 2 <= eps <= (0.2 * 0.9 + 0.1) * 0.01 / 2
+    else:
+        # F = (v, -0.2 v - 0.1 sin p + 0.5 F): entry-wise |J| <= [[0, 1], [0.1, 0.2]]
+        assert sh.certificate.numbers["ar_l_known"] == pytest.approx(math.sqrt(1.05), rel=1e-6)
+    rhs = model.rhs_function()
+    rng = np.random.default_rng(2)
+    p_max, worst = -math.inf, 0.0
+    for _ in range(3):
+        amp, per = rng.uniform(0, 0.1), rng.uniform(4, 10)  # |w'| <= 0.1 2 pi / 4 < 0.2
+
+        def wind(t: float, amp: float = amp, per: float = per) -> tuple[float]:
+            return (amp * math.sin(2 * math.pi * t / per),)
+
+        x, t = (float(rng.uniform(-4, 0)), 0.0), 0.0
+        sh.reset([x[0]], state=x)
+        for k in range(1200):
+            ed = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
+            u, info = sh.filter([x[0]], [1.0 if k < 1000 else -1.0], state=x)
+            worst = max(worst, abs(info["disturbance_estimate"][0] - wind(t)[0]) / ed[0])
+            x = rk4(rhs, x, (float(u[0]),), wind, t, 0.01, 1)
+            t += 0.01
+            p_max = max(p_max, x[0])
+    assert 3.0 < p_max <= 4.0 and 0.01 < worst <= 1.0
