@@ -26,6 +26,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from math import sin
 from typing import Any, cast
 
 import numpy as np
@@ -178,14 +179,17 @@ def _constant_columns(t: Any, c: Any, *, out: Any) -> Any:
     return out
 
 
+def _sine(t: Any, offset: Any, amplitude: Any, omega: Any, phase: Any, sin: Any) -> Any:
+    """The sinusoid ``offset + amplitude sin(omega t + phase)``, written once: over floats with
+    ``math.sin`` (:meth:`Sinusoid.value`, the single envs) and over columns with ``np.sin``
+    (:func:`_sine_columns`, the vector envs), the same operations in the same order on both."""
+    return offset + amplitude * sin(omega * t + phase)
+
+
 def _sine_columns(t: Any, offset: Any, amplitude: Any, omega: Any, phase: Any, *, out: Any) -> Any:
-    """:meth:`Sinusoid.value` over columns, ``offset + amplitude sin(omega t + phase)`` in
-    place (the vector envs evaluate it at every RK4 stage)."""
-    np.multiply(omega, t, out=out)
-    out += phase
-    np.sin(out, out=out)
-    out *= amplitude
-    out += offset
+    """:func:`_sine` over columns into ``out`` (the vector envs evaluate it at every RK4
+    stage)."""
+    out[...] = _sine(t, offset, amplitude, omega, phase, np.sin)
     return out
 
 
@@ -296,7 +300,7 @@ class Sinusoid(Disturbance):
         return abs(self.amplitude) * self._omega**2
 
     def value(self, t: float) -> float:
-        return self.offset + self.amplitude * math.sin(self._omega * t + self.phase)
+        return _sine(t, self.offset, self.amplitude, self._omega, self.phase, sin)
 
     def columns(self) -> tuple[Callable[..., Any], tuple[float, ...]]:
         return _sine_columns, (self.offset, self.amplitude, self._omega, self.phase)

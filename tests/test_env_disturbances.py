@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
 from esor_gym import disturbances as dist
-from esor_gym.disturbances import Bound, DisturbanceFamily, StopAndGo
+from esor_gym.disturbances import Bound, DisturbanceFamily, Sinusoid, StopAndGo
 
 G = 9.81
 #: Dense grid over two default episodes [s].
@@ -170,3 +172,53 @@ def test_sampling_is_reproducible_and_varies() -> None:
 def test_invalid_configuration_raises(build, match: str) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError, match=match):
         build()
+
+
+def test_sinusoid_is_one_formula_on_floats_and_columns() -> None:
+    """The single envs' ``value`` (math.sin) and the vector envs' columns (numpy.sin) run the
+    one formula ``_sine``: on columns the result is exactly ``_sine`` with numpy, on floats
+    exactly ``_sine`` with math (the two sines may differ in the last bit, nothing else)."""
+    from esor_gym.disturbances import _sine
+
+    s = Sinusoid(0.7, 3.3, phase=0.4, offset=-0.2)
+    form, params = s.columns()
+    t = np.linspace(0.0, 40.0, 1001)
+    cols = form(t, *(np.full_like(t, p) for p in params), out=np.empty_like(t))
+    np.testing.assert_array_equal(cols, _sine(t, *params, np.sin))
+    floats = [s.value(float(v)) for v in t]
+    assert floats == [_sine(float(v), *params, math.sin) for v in t]
+    np.testing.assert_allclose(cols, floats, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs", "per_substep"),
+    [
+        ("esor_gym/Segway-v0", {}, 4),
+        ("esor_gym/ACC-v0", {"lead_speed_measured": True}, 4),
+        ("esor_gym/PointMass-v0", {}, 4),
+    ],
+)
+def test_each_period_samples_the_disturbance_only_where_rk4_needs_it(
+    env_id: str, kwargs: dict, per_substep: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two channels, sampled at the middle and the end of every RK4 sub-step, and once at the
+    period's time t = k dt (``disturbance_now``), which the info, an observed lead speed and the
+    next period's first RK4 stage share: 4 samples per sub-step and 2 per period."""
+    calls = [0]
+    for cls in (dist.Sinusoid, dist.StopAndGo, dist.ConstantSignal):
+        orig = cls.value
+
+        def counted(self: Any, t: float, orig: Any = orig) -> float:
+            calls[0] += 1
+            return orig(self, t)
+
+        monkeypatch.setattr(cls, "value", counted)
+    env = gym.make(env_id, **kwargs).unwrapped
+    env.reset(seed=0)
+    calls[0] = 0
+    for _ in range(50):
+        *_, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    assert calls[0] == 50 * (per_substep * env.n_substeps + 2)
+    monkeypatch.undo()
+    expected = env._signal(env.t)
+    np.testing.assert_array_equal(info["disturbance"][-2:], expected)

@@ -193,6 +193,7 @@ class PlantEnv(gym.Env[ObsType, ActType]):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.observation_space = spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(n_obs,), dtype=np.float32)
         self._k = 0  # number of control periods since reset; t = k dt avoids summing rounding
+        self._d_now: tuple[int, Any, Any] = (-1, None, None)  # see disturbance_now
 
     @property
     def t(self) -> float:
@@ -204,11 +205,24 @@ class PlantEnv(gym.Env[ObsType, ActType]):
         :meth:`outcome`, for subclasses that do not use the whole rule)."""
         return bool(time_limit_reached(self._k, self.max_episode_steps))
 
+    def disturbance_now(self) -> Any:
+        """The episode's disturbance sample ``self._signal(t)`` at the current time: evaluated
+        once per control period and kept, so that the info, an observed lead speed and the next
+        period's first RK4 stage read the same values without evaluating the signals again."""
+        cached = self._d_now
+        if cached[0] == self._k and cached[1] is self._signal:
+            return cached[2]
+        d = self._signal(self.t)
+        self._d_now = (self._k, self._signal, d)
+        return d
+
     def _integrate(self, u: float) -> tuple[float, ...]:
         """The true state after one control period from ``self._x`` at ``t``, ``u`` held: RK4
-        with ``n_substeps`` sub-steps (:func:`esor_gym.integrate.rk4`)."""
+        with ``n_substeps`` sub-steps (:func:`esor_gym.integrate.rk4`), starting from
+        :meth:`disturbance_now`."""
         steps, unread = self.n_substeps, self._rhs_unread
-        return rk4(self._rhs, self._x, u, self._signal, self.t, self.dt, steps, unread=unread)
+        d = self.disturbance_now()
+        return rk4(self._rhs, self._x, u, self._signal, self.t, self.dt, steps, d, unread=unread)
 
     # -- the termination rule (single and vector envs) ------------------------------------------
     def barrier_and_failure(self, x: Sequence[Any]) -> tuple[Any, Any]:

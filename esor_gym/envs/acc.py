@@ -304,14 +304,14 @@ class ACCEnv(PlantEnv):
 
     def _observe(self) -> ObsType:
         if self.lead_speed_measured:
-            return self._observation((*self._x, self._vl.value(self.t)))
+            return self._observation((*self._x, self.disturbance_now()[1]))
         return self._observation(self._x)
 
     def _info(self, h: float, cost: float) -> dict[str, Any]:
         t = self.t
         return {
             "state": np.array(self._x),
-            "disturbance": np.array((self._d0.value(t), self._vl.value(t))),
+            "disturbance": np.array(self.disturbance_now()),
             "h": h,
             "cost": cost,
             "t": t,

@@ -232,7 +232,7 @@ class PointMassEnv(PlantEnv):
         t = self.t
         return {
             "state": np.array(self._x),
-            "disturbance": np.array((self._wind[0].value(t), self._wind[1].value(t))),
+            "disturbance": np.array(self.disturbance_now()),
             "h": h,
             "cost": cost,
             "t": t,

@@ -263,7 +263,7 @@ class SegwayEnv(PlantEnv):
         t = self.t
         return {
             "state": np.array(self._x),
-            "disturbance": np.array((0.0, 0.0, self._d1.value(t), self._d2.value(t))),
+            "disturbance": np.array((0.0, 0.0, *self.disturbance_now())),
             "h": h,
             "cost": cost,
             "t": t,
