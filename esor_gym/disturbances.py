@@ -193,6 +193,13 @@ def _sine_columns(t: Any, offset: Any, amplitude: Any, omega: Any, phase: Any, *
     return out
 
 
+def _ramp(into: Any, dv: Any, t_ramp: Any, cos: Any) -> Any:
+    """How far a stop-and-go ramp of height ``dv`` and length ``t_ramp`` has gone after
+    ``into`` seconds, ``dv (1 - cos(pi into / t_ramp)) / 2``: written once, over floats
+    (``math.cos``) and columns (``np.cos``)."""
+    return 0.5 * dv * (1.0 - cos(math.pi * into / t_ramp))
+
+
 def _stop_and_go_columns(
     t: Any,
     v_high: Any,
@@ -207,11 +214,12 @@ def _stop_and_go_columns(
     *,
     out: Any,
 ) -> Any:
-    """:meth:`StopAndGo.value` over columns (the same segments and ramp formula)."""
+    """:meth:`StopAndGo.value` over columns: the same segments (masks instead of branches) and
+    the one ramp formula :func:`_ramp`."""
     s = np.mod(t + t_off, period)
     into = np.where(s < t2, s - t1, s - t3)  # time into the current ramp (if on one)
     with np.errstate(divide="ignore", invalid="ignore"):  # a flat profile has no ramp
-        ramp = 0.5 * dv * (1.0 - np.cos(np.pi * into / t_ramp))
+        ramp = _ramp(into, dv, t_ramp, np.cos)
     out[...] = np.where(
         s < t1, v_high, np.where(s < t2, v_high - ramp, np.where(s < t3, v_low, v_low + ramp))
     )
@@ -474,7 +482,7 @@ class StopAndGo(Disturbance):
             return self.v_high
         if seg == 2:
             return self.v_low
-        ramp = 0.5 * self._dv * (1.0 - math.cos(math.pi * s / self._t_ramp))
+        ramp = _ramp(s, self._dv, self._t_ramp, math.cos)
         return self.v_high - ramp if seg == 1 else self.v_low + ramp
 
     def derivative(self, t: float) -> float:
