@@ -24,7 +24,9 @@ method="mine")`` use it. Nothing in the shield branches on a method's name.
 
 from __future__ import annotations
 
+import copy
 import math
+import numbers
 from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -70,6 +72,8 @@ class ModelMethod(ABC):
     """
 
     name: ClassVar[str]
+    #: whether the error bounds use the declared start (``start_at_rest``)
+    uses_start: ClassVar[bool] = False
     privileged: ClassVar[bool] = False
     reads_disturbance: ClassVar[bool] = False
     batched: ClassVar[bool] = False
@@ -97,6 +101,14 @@ class ModelMethod(ABC):
     ) -> tuple[FloatArray, FloatArray]:
         """``(xhat, dhat)`` for the current step."""
 
+    def peek(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        """``(xhat, dhat)`` as :meth:`estimate` returns them, leaving the method as it was (for
+        :meth:`shields.model_shield.ModelShield.estimate`); the same call where reading changes
+        nothing."""
+        return self.estimate(state, disturbance)
+
     def absorb(self, y: FloatArray, u: FloatArray) -> None:  # noqa: B027 - optional hook
         """Take in the step's measurement with the applied input."""
 
@@ -119,6 +131,7 @@ class ESOMethod(ModelMethod):
 
     name = "esor"
     batched = True
+    uses_start = True
 
     def __init__(
         self,
@@ -402,7 +415,11 @@ class NominalMethod(_Privileged):
 
 
 def _positive_setting(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+    if (
+        isinstance(value, bool | np.bool_)
+        or not isinstance(value, numbers.Real)
+        or not math.isfinite(value)
+    ):
         raise ModelShieldError(f"{name} must be a finite number > 0, got {value!r}")
     if value <= 0.0:
         raise ModelShieldError(f"{name} must be > 0, got {value!r}")
@@ -480,9 +497,24 @@ class _DisturbedStates(_Privileged):
         sh = self.shield
         return x, np.minimum(np.maximum(self._dhat(), sh.d_low), sh.d_high)
 
+    def peek(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        # reading a new step's state advances the observer: do it on a copy of it
+        twin = copy.copy(self)
+        twin._set_observer(copy.deepcopy(self._observer()))
+        return twin.estimate(state, disturbance)
+
     def absorb(self, y: FloatArray, u: FloatArray) -> None:
-        assert self._x is not None, "absorb before estimate"
+        if self._x is None:
+            raise ModelShieldError(f"method {self.name!r}: absorb before the step's estimate")
         self._F_last = np.array(self._F(*self._x.tolist(), *u.tolist()), dtype=np.float64)
+
+    def _observer(self) -> Any:
+        raise NotImplementedError
+
+    def _set_observer(self, obs: Any) -> None:
+        raise NotImplementedError
 
     def _start(self, x: FloatArray) -> None:
         raise NotImplementedError
@@ -534,6 +566,12 @@ class DOBMethod(_DisturbedStates):
             out[f"dob_bound[{dist.name}]"] = float(b)
             out[f"dob_hold_error[{dist.name}]"] = float(eps)
         return out
+
+    def _observer(self) -> Any:
+        return self._obs
+
+    def _set_observer(self, obs: Any) -> None:
+        self._obs = obs
 
     def _start(self, x: FloatArray) -> None:
         if self.model.p:
@@ -596,6 +634,12 @@ class ARMethod(_DisturbedStates):
             "ar_phi": self.phi,
             "ar_l_known": self.l_known,
         }
+
+    def _observer(self) -> Any:
+        return self._est
+
+    def _set_observer(self, obs: Any) -> None:
+        self._est = obs
 
     def _start(self, x: FloatArray) -> None:
         d0 = np.zeros(self.model.n)

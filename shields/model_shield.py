@@ -144,6 +144,18 @@ def robust_rows(
     return C, l, margin
 
 
+def _applied(fn: Callable[[FloatArray], ArrayLike], u: FloatArray) -> FloatArray:
+    """``fn(u)``, the input the plant receives for the chosen ``u`` (one row or ``(N, m)``),
+    checked: the same shape, finite."""
+    v = np.asarray(fn(u), dtype=np.float64)
+    if v.shape != u.shape or not np.isfinite(v).all():
+        raise ModelShieldError(
+            f"applied_input must map inputs of shape {u.shape} to finite numbers of the same "
+            f"shape, got {v!r}"
+        )
+    return v
+
+
 @dataclass(frozen=True)
 class _Rows:
     """Compiled row data: values and gradients at a point, Hessian and rate bounds."""
@@ -296,6 +308,11 @@ class ModelShield:
         self._warned_start = False
         self._ready = False
         self._rates_fn: Callable[..., Any] | None = None
+        #: ``u -> the input the plant receives`` for a chosen ``u`` (e.g. after the env's
+        #: float32 actions), or None (the same ``u``): the observers absorb, and ``filter``
+        #: returns, what the plant gets, so that the rounding of the action does not enter the
+        #: estimated disturbance. The wrappers set it from their action maps.
+        self.applied_input: Callable[[FloatArray], ArrayLike] | None = None
 
     # -- construction ----------------------------------------------------------------------------
     def _set_errors(self) -> None:
@@ -597,7 +614,7 @@ class ModelShield:
         return out if x.ndim == 2 else out[:1].reshape(())
 
     def _moving_start(self, initial_state: ArrayLike | None) -> bool:
-        if initial_state is None or not self.start_at_rest:
+        if initial_state is None or not (self.start_at_rest and self._method.uses_start):
             return False
         return bool(self.rest_violation(initial_state) > 1e-12)
 
@@ -625,7 +642,7 @@ class ModelShield:
         """
         if not self._ready:
             raise ModelShieldError("ModelShield.estimate called before reset(y0)")
-        xhat, dhat = self._method.estimate(state, disturbance)
+        xhat, dhat = self._method.peek(state, disturbance)
         return xhat.copy(), dhat.copy()
 
     def observe(self, y: ArrayLike, u: ArrayLike) -> None:
@@ -740,6 +757,8 @@ class ModelShield:
         u = np.minimum(np.maximum(res.x, self.u_low), self.u_high)
         ref_clipped = np.minimum(np.maximum(ur, self.u_low), self.u_high)
         intervened = bool(np.abs(u - ref_clipped).max() > 1e-9)
+        if self.applied_input is not None:
+            u = _applied(self.applied_input, u)
         self.n_steps += 1
         self.n_interventions += intervened
         self.n_infeasible += not res.found
@@ -826,6 +845,8 @@ class BatchModelShield:
         self.n_nonfinite = np.zeros(N, dtype=np.int64)
         self.start_certified = np.ones(N, dtype=bool)
         self._warned_start = False
+        #: as :attr:`ModelShield.applied_input`, on ``(N, m)`` rows (set by the vector wrapper)
+        self.applied_input: Callable[[FloatArray], ArrayLike] | None = None
 
     def reset(
         self, Y0: ArrayLike, mask: ArrayLike | None = None, initial_state: ArrayLike | None = None
@@ -841,8 +862,13 @@ class BatchModelShield:
             return
         sh = self.single
         moving = np.zeros(self.num_envs, dtype=bool)
-        if initial_state is not None and sh.start_at_rest:
+        if initial_state is not None and sh.start_at_rest and sh._method.uses_start:
             x0 = np.asarray(initial_state, dtype=np.float64)
+            if x0.ndim not in (1, 2):
+                n = self.model.n
+                raise ModelShieldError(
+                    f"initial_state must be {n} or (N, {n}) finite numbers, got shape {x0.shape}"
+                )
             if x0.ndim == 1:
                 x0 = np.broadcast_to(x0, (self.num_envs, *x0.shape))
             if x0.shape[0] != self.num_envs:
@@ -941,6 +967,8 @@ class BatchModelShield:
         intervened = (
             np.max(np.abs(U - np.minimum(np.maximum(ur, sh.u_low), sh.u_high)), axis=1) > 1e-9
         )
+        if self.applied_input is not None:
+            U = _applied(self.applied_input, U)
         self.n_steps += 1
         self.n_interventions += intervened
         self.n_infeasible += ~found

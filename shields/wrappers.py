@@ -396,6 +396,8 @@ class ModelSafetyShield(gym.Wrapper):
         assert action_to_input is not None and input_to_action is not None
         self._to_input = action_to_input
         self._to_action = input_to_action
+        # the observers absorb the input the env receives, after the action's rounding
+        self.shield.applied_input = lambda u: self._to_input(self._to_action(u))
         self._true_state = true_state
         self._true_disturbance = true_disturbance
         self._obs: Any = None
@@ -477,6 +479,7 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         self._to_input, self._to_action = _affine_maps(
             env.single_action_space, model.input_low, model.input_high
         )
+        self.shield.applied_input = lambda U: self._to_input(self._to_action(U))
         self._obs: Any = None
 
     def reset(

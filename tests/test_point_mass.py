@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -927,3 +928,84 @@ def test_model_baselines_on_a_cart_with_drag_and_slope(method: str) -> None:
             t += 0.01
             p_max = max(p_max, x[0])
     assert 3.0 < p_max <= 4.0 and 0.01 < worst <= 1.0
+
+
+def _triangle(amp: float, rate: float, phase: float = 0.0) -> Callable[[float], float]:
+    """A triangle wave between -amp and amp with slopes +-rate: the steepest signal a declared
+    rate allows, on which Das & Murray's bound (D3) is attained."""
+    span = 2.0 * amp
+    period = 2.0 * span / rate
+
+    def f(t: float) -> float:
+        s = ((t + phase) % period) * rate
+        return -amp + (s if s < span else 2.0 * span - s)
+
+    return f
+
+
+def test_model_dob_bound_is_attained_on_ramps_and_reading_it_changes_nothing() -> None:
+    """Triangle winds at the declared rate: the dob error reaches its bound (D3 is tight on a
+    ramp) and never exceeds it; ar stays below its own. ``ModelShield.estimate`` read after a
+    decision (to log it) leaves the next decision's estimate as it was."""
+    from esor_gym.integrate import rk4
+
+    model = point_mass_model()
+    rate = model.disturbances[0].rate
+    w1, w2 = _triangle(0.2, rate), _triangle(0.2, rate, 0.7)
+
+    def wind(t: float) -> tuple[float, float]:
+        return w1(t), w2(t)
+
+    rhs = model.rhs_function()
+    worst = {}
+    for method, logging in (("dob", False), ("dob", True), ("ar", False)):
+        sh = ModelShield(model, dt=0.01, method=method, start_at_rest=True)
+        x: tuple[float, ...] = (-6.0, 0.3, 0.0, 0.0)
+        sh.reset(x[:2], state=x)
+        rng, ratios = np.random.default_rng(1), []
+        for k in range(800):
+            ed = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
+            u, info = sh.filter(x[:2], rng.choice([-1.0, 1.0], 2), state=x)
+            if logging:
+                sh.estimate(state=x)  # the state of this step, after its decision
+            ratios.append(np.max(np.abs(info["disturbance_estimate"] - wind(k * 0.01)) / ed))
+            x = rk4(rhs, x, tuple(u), wind, k * 0.01, 0.01, 1)
+        worst[method, logging] = ratios
+    assert worst["dob", True] == worst["dob", False]
+    assert 0.999 < max(worst["dob", False]) <= 1.0 + 1e-9
+    assert 0.1 < max(worst["ar", False]) <= 1.0
+
+
+def test_model_baselines_absorb_the_rounded_action_and_ignore_the_declared_start() -> None:
+    """Behind the wrapper the observers absorb the input the env gets from the float32 action:
+    with a fast observer (k_b = 1000, bound 6e-4) the dob bound holds on the gust wind (the
+    float64 input left up to 2e-5 of it uncovered). A moving start does not make a privileged
+    method's episode uncertified (only the ESOs' bounds use the declared start); numpy numbers
+    are valid gains, and a gain so fast that k_b dt > 700 is valid too."""
+    from esor_gym.envs.point_mass import WIND_SCENARIOS
+
+    gust = WIND_SCENARIOS["gust"]()
+    env = SafetyShield.from_model(
+        gym.make("esor_gym/PointMass-v0", wind=gust, max_episode_seconds=20.0),
+        point_mass_model(gust),
+        method="dob",
+        k_b=np.float32(1000.0),
+        start_at_rest=True,
+        true_state=_truth,
+    )
+    sh = env.shield
+    rng, worst = np.random.default_rng(0), 0.0
+    _, info = env.reset(seed=0)
+    while True:
+        _, dhat = sh.estimate(state=info["state"])
+        if sh._k:
+            ed = sh.disturbance_error[min(sh._k, len(sh.disturbance_error) - 1)]
+            worst = max(worst, float(np.max(np.abs(info["disturbance"] - dhat) / ed)))
+        *_, terminated, truncated, info = env.step(rng.uniform(-1, 1, 2))
+        if terminated or truncated:
+            break
+    assert 0.9 < worst <= 1.0  # measured 1 - 3.3e-6; 1 + 2.0e-5 absorbing the float64 input
+    _, info = env.reset(seed=1, options={"initial_state": [-6.0, 0.0, 0.5, 0.0]})
+    assert info["shield"]["start_certified"]
+    fast = ModelShield(point_mass_model(), dt=0.01, method="dob", k_b=1e6, start_at_rest=True)
+    assert fast.certificate.certified and np.all(np.isfinite(fast.disturbance_error))

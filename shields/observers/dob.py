@@ -105,8 +105,10 @@ def dob_error_bound(
         else check.nonnegative("b_e_rate_in_period", b_e_rate_in_period)
     )
     eps = check.nonnegative("a_e_hold_error", a_e_hold_error)
-    # dt / expm1(k_b dt) = lam dt / (1 - lam) without cancellation for small k_b dt.
-    return bh * T / expm1(kb * T) + r * T / 2.0 + eps
+    # dt / expm1(k_b dt) = lam dt / (1 - lam) without cancellation for small k_b dt (and 0
+    # to double precision, where expm1 would overflow, for k_b dt beyond 700).
+    main = bh * T / expm1(kb * T) if kb * T < 700.0 else 0.0
+    return main + r * T / 2.0 + eps
 
 
 class CBFDisturbanceObserver:
