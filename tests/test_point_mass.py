@@ -292,7 +292,7 @@ def test_own_system_guide_runs_as_written(
 
     doc = Path(__file__).resolve().parents[1] / "docs" / "own-system.md"
     blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), flags=re.S)
-    assert len(blocks) == 4
+    assert len(blocks) == 5
     monkeypatch.chdir(tmp_path)
     ns: dict[str, object] = {"__name__": "__guide__"}
     try:
@@ -302,6 +302,11 @@ def test_own_system_guide_runs_as_written(
         gym.registry.pop("my/PointMass-v0", None)
     out = capsys.readouterr().out
     assert "certified" in out and "closest h" in out
+    closest = {
+        m: float(v) for m, v in re.findall(r"^\s*(dob|ar|esor): closest h = ([-\d.]+)", out, re.M)
+    }
+    assert set(closest) == {"dob", "ar", "esor"} and min(closest.values()) >= 0.0
+    assert closest["esor"] > max(closest["dob"], closest["ar"])  # it knows the least
     assert ns["h_min"] >= 0.0  # type: ignore[operator]
     assert not isinstance(ns["env"], type) and ns["env"].certificate.certified  # type: ignore[attr-defined]
     results = ns["results"]
