@@ -30,6 +30,7 @@ observers restarted on the first observation of the next one in the same step.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -37,7 +38,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from numpy.typing import NDArray
 
-from shields.core import Shield, ShieldError, privileged_inputs
+from shields.core import Shield, ShieldError, float32_action, privileged_inputs
 from shields.factory import make_shield
 from shields.methods import SHIELD_METHODS, BatchMethod
 from shields.pipeline import decide
@@ -88,6 +89,8 @@ class BatchShield:
             raise ShieldError(f"num_envs must be a positive int, got {num_envs!r}")
         self.single = shield
         self.adapter = ad
+        #: as :attr:`shields.core.Shield.applied_input`, on ``(N,)`` columns
+        self.applied_input: Callable[[Any], Any] | None = None
         self.method = shield.method
         self.privileged = shield.privileged
         self.num_envs = N = num_envs
@@ -267,6 +270,9 @@ class BatchShield:
         }
         if self.timing:  # one closed form serves the batch: each sub-env's share of it
             info["solve_time"] = np.full(N, solve_time / N)
+        if self.applied_input is not None:
+            u = self.applied_input(u)
+            info["u_safe"] = u.copy()
         self._method.absorb(ycols, u, x, d_hat)  # after the info copies: x, d_hat may view it
         return u.copy(), info
 
@@ -410,6 +416,7 @@ class ShieldedVectorEnv(VectorWrapper):
         proto = prototype_of(env)
         self.shield = BatchShield(make_shield(proto, method, **settings), env.num_envs)
         self.u_max = float(proto.unwrapped.u_max)  # type: ignore[attr-defined]
+        self.shield.applied_input = float32_action(self.u_max)
         self._obs: Any = None
         self._info: dict[str, Any] = {}
         self._action = np.empty((env.num_envs, 1), dtype=np.float32)

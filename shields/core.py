@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import KeysView
+from collections.abc import Callable, KeysView
 from dataclasses import dataclass
 from typing import Any
 
@@ -81,6 +81,19 @@ PRIVILEGED_METHODS: frozenset[str] = frozenset(
 )
 MARGIN_MODES = ("certified", "rigorous", "steady_state")
 QP_BACKENDS = ("exact", "proxsuite")
+
+
+def float32_action(u_max: float) -> Callable[[Any], Any]:
+    """The input an env applies for a decided input ``u`` when the action is ``u / u_max``
+    rounded to float32 and the env multiplies it by ``u_max`` again (esor_gym's envs and the
+    shield wrappers): ``float32(u / u_max) * u_max``, on a float or on an array."""
+
+    def applied(u: Any) -> Any:
+        if isinstance(u, np.ndarray):
+            return (u / u_max).astype(np.float32).astype(np.float64) * u_max
+        return float(np.float32(u / u_max)) * u_max
+
+    return applied
 
 
 def clf_argmin(r: Any, cu: Any, e: Any, w: float, p: float) -> Any:
@@ -210,6 +223,11 @@ class Shield:
         self.record = bool(record)
         self.timing = bool(timing)
         self.records: list[dict[str, Any]] = []
+        #: ``u -> the input the plant receives`` for a decided ``u`` (e.g. after the env's
+        #: float32 action), or None (the same ``u``): the observers absorb, and ``filter``
+        #: returns, what the plant gets, so that the action's rounding does not enter the
+        #: estimated disturbance. The wrappers set it (:func:`float32_action`).
+        self.applied_input: Callable[[float], float] | None = None
         self.bound_T = None if bound_T is None else check.positive("bound_T", bound_T)
         self._interval = interval
         self._method: ShieldMethod = method_cls(self)
@@ -463,6 +481,8 @@ class Shield:
                     "feasible": feasible,
                 }
             )
+        if self.applied_input is not None:
+            u = self.applied_input(u)
         self._method.absorb(yv, u, x, d_hat, terms)
         info = {
             "u_ref": r_policy,

@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from shields.core import Shield, privileged_inputs
+from shields.core import Shield, float32_action, privileged_inputs
 
 __all__ = ["Policy", "Rollout", "rollout"]
 
@@ -83,6 +83,8 @@ def rollout(
     u_max = float(base.u_max)  # type: ignore[attr-defined]
     obs, info = env.reset(seed=seed, options=options)
     if shield is not None:
+        # the env gets float32 actions: the observers absorb the input it applies
+        shield.applied_input = float32_action(u_max)
         shield.reset(obs, **privileged_inputs(shield.privileged, info))
     limit = max_steps if max_steps is not None else _horizon(env)
     n_x = len(info["state"])

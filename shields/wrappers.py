@@ -14,7 +14,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from shields.core import Shield, ShieldError, privileged_inputs
+from shields.core import Shield, ShieldError, float32_action, privileged_inputs
 from shields.factory import make_shield
 
 __all__ = [
@@ -152,6 +152,8 @@ class SafetyShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         self.shield: Shield = make_shield(env, method, **settings)
         self.u_max = float(env.unwrapped.u_max)  # type: ignore[attr-defined]
+        # the observers absorb the input the env applies for the float32 action it gets
+        self.shield.applied_input = float32_action(self.u_max)
         # The policy's actions are references in the plant's normalised units (a ClipAction
         # below widens the space it shows to the reals; the shield's stays [-1, 1]).
         self.action_space = env.unwrapped.action_space
@@ -239,6 +241,8 @@ class ShieldedPolicy:
         else:
             raise TypeError("policy must be callable or have an SB3-style predict()")
         self.shield = shield
+        # act() hands the env a float32 action: the observers absorb what it applies
+        shield.applied_input = float32_action(shield.u_max)
         self.last_info: dict[str, Any] = {}
         self._started = False
 
