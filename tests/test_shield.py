@@ -450,3 +450,41 @@ def test_shielded_policy_wraps_an_sb3_model() -> None:
     assert worst >= 0.0 and safe.last_info["u_safe"] == pytest.approx(
         float(action[0]) * env.unwrapped.u_max, rel=1e-6
     )
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"),
+    [("esor_gym/ACC-v0", {"disturbance": "random"}), ("esor_gym/Segway-v0", {})],
+)
+def test_the_observers_absorb_the_input_the_env_applies(env_id: str, kwargs: dict) -> None:
+    """The env gets the action float32(u / u_max) and applies it times u_max: with
+    ``applied_input = float32_action(u_max)`` (set by every wrapper) the shield returns, and its
+    observers absorb, exactly that input, single and batched; without it they would absorb the
+    float64 decision, up to 6e-8 of u_max away (on 245 of these 300 ACC steps)."""
+    from shields.batch import BatchShield, ShieldedVectorEnv
+    from shields.core import float32_action
+
+    env = gym.make(env_id, **kwargs)
+    u_max = float(env.unwrapped.u_max)
+    assert SafetyShield(gym.make(env_id, **kwargs), certify="off").shield.applied_input is not None
+    sh = make_shield(env, certify="off")  # the Segway has no certified barrier
+    sh.applied_input = float32_action(u_max)
+    obs, info = env.reset(seed=3)
+    sh.reset(obs)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        u_ref = float(rng.uniform(-1.2, 1.2)) * u_max
+        u, _ = sh.filter(obs, u_ref)
+        obs, *_, info = env.step(np.array([u / u_max], dtype=np.float32))
+        assert info["u"] == u  # bit for bit
+    N = 4
+    venv = gym.make_vec(env_id, N, vectorization_mode="vector_entry_point", **kwargs)
+    assert ShieldedVectorEnv(venv, certify="off").shield.applied_input is not None
+    bs = BatchShield(make_shield(env, certify="off"), N)
+    bs.applied_input = float32_action(u_max)
+    obs, _ = venv.reset(seed=0)
+    bs.reset(obs)
+    for _ in range(50):
+        U, _ = bs.filter(obs, rng.uniform(-1.2, 1.2, N) * u_max)
+        obs, *_, vinfo = venv.step((U / u_max).astype(np.float32)[:, None])
+        np.testing.assert_array_equal(vinfo["u"], U)
