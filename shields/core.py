@@ -47,6 +47,7 @@ the least-violating input. The returned input is always finite.
 from __future__ import annotations
 
 import math
+import struct
 import warnings
 from collections.abc import Callable, KeysView
 from dataclasses import dataclass
@@ -83,15 +84,20 @@ MARGIN_MODES = ("certified", "rigorous", "steady_state")
 QP_BACKENDS = ("exact", "proxsuite")
 
 
+_F32 = struct.Struct("f")
+
+
 def float32_action(u_max: float) -> Callable[[Any], Any]:
     """The input an env applies for a decided input ``u`` when the action is ``u / u_max``
     rounded to float32 and the env multiplies it by ``u_max`` again (esor_gym's envs and the
     shield wrappers): ``float32(u / u_max) * u_max``, on a float or on an array."""
 
+    pack, unpack = _F32.pack, _F32.unpack  # C's float cast, 3x cheaper than numpy's scalar
+
     def applied(u: Any) -> Any:
         if isinstance(u, np.ndarray):
             return (u / u_max).astype(np.float32).astype(np.float64) * u_max
-        return float(np.float32(u / u_max)) * u_max
+        return unpack(pack(u / u_max))[0] * u_max
 
     return applied
 
