@@ -87,19 +87,30 @@ QP_BACKENDS = ("exact", "proxsuite")
 _F32 = struct.Struct("f")
 
 
+class _Float32Action:
+    """``u -> float32(u / u_max) * u_max`` (a class, not a closure, so that shields pickle)."""
+
+    __slots__ = ("_pack", "_unpack", "u_max")
+
+    def __init__(self, u_max: float) -> None:
+        self.u_max = float(u_max)
+        # C's float cast through struct: the bits of numpy's, at a third of its cost
+        self._pack, self._unpack = _F32.pack, _F32.unpack
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_Float32Action, (self.u_max,))
+
+    def __call__(self, u: Any) -> Any:
+        if isinstance(u, np.ndarray):
+            return (u / self.u_max).astype(np.float32).astype(np.float64) * self.u_max
+        return self._unpack(self._pack(u / self.u_max))[0] * self.u_max
+
+
 def float32_action(u_max: float) -> Callable[[Any], Any]:
     """The input an env applies for a decided input ``u`` when the action is ``u / u_max``
     rounded to float32 and the env multiplies it by ``u_max`` again (esor_gym's envs and the
     shield wrappers): ``float32(u / u_max) * u_max``, on a float or on an array."""
-
-    pack, unpack = _F32.pack, _F32.unpack  # C's float cast, 3x cheaper than numpy's scalar
-
-    def applied(u: Any) -> Any:
-        if isinstance(u, np.ndarray):
-            return (u / u_max).astype(np.float32).astype(np.float64) * u_max
-        return unpack(pack(u / u_max))[0] * u_max
-
-    return applied
+    return _Float32Action(u_max)
 
 
 def clf_argmin(r: Any, cu: Any, e: Any, w: float, p: float) -> Any:

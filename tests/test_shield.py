@@ -466,7 +466,12 @@ def test_the_observers_absorb_the_input_the_env_applies(env_id: str, kwargs: dic
 
     env = gym.make(env_id, **kwargs)
     u_max = float(env.unwrapped.u_max)
-    assert SafetyShield(gym.make(env_id, **kwargs), certify="off").shield.applied_input is not None
+    import pickle
+
+    wrapped = SafetyShield(gym.make(env_id, **kwargs), certify="off").shield
+    assert wrapped.applied_input is not None
+    copy = pickle.loads(pickle.dumps(wrapped))  # the shield still pickles with its hook
+    assert copy.applied_input(0.123456789 * u_max) == wrapped.applied_input(0.123456789 * u_max)
     sh = make_shield(env, certify="off")  # the Segway has no certified barrier
     sh.applied_input = float32_action(u_max)
     obs, info = env.reset(seed=3)
