@@ -26,7 +26,6 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from math import sin
 from typing import Any, cast
 
 import numpy as np
@@ -179,17 +178,21 @@ def _constant_columns(t: Any, c: Any, *, out: Any) -> Any:
     return out
 
 
-def _sine(t: Any, offset: Any, amplitude: Any, omega: Any, phase: Any, sin: Any) -> Any:
-    """The sinusoid ``offset + amplitude sin(omega t + phase)``, written once: over floats with
-    ``math.sin`` (:meth:`Sinusoid.value`, the single envs) and over columns with ``np.sin``
-    (:func:`_sine_columns`, the vector envs), the same operations in the same order on both."""
-    return offset + amplitude * sin(omega * t + phase)
+class _SineColumns:
+    """A sinusoid's parameters as columns, with numpy's sine: :meth:`Sinusoid.value` (the one
+    formula) evaluated on it gives the vector envs' values."""
+
+    __slots__ = ("_omega", "amplitude", "offset", "phase")
+    _sin = staticmethod(np.sin)
+
+    def __init__(self, offset: Any, amplitude: Any, omega: Any, phase: Any) -> None:
+        self.offset, self.amplitude, self._omega, self.phase = offset, amplitude, omega, phase
 
 
 def _sine_columns(t: Any, offset: Any, amplitude: Any, omega: Any, phase: Any, *, out: Any) -> Any:
-    """:func:`_sine` over columns into ``out`` (the vector envs evaluate it at every RK4
-    stage)."""
-    out[...] = _sine(t, offset, amplitude, omega, phase, np.sin)
+    """:meth:`Sinusoid.value` over columns into ``out``: the same formula, run on
+    :class:`_SineColumns` (the vector envs evaluate it at every RK4 stage)."""
+    out[...] = Sinusoid.value(_SineColumns(offset, amplitude, omega, phase), t)  # type: ignore[arg-type]
     return out
 
 
@@ -272,6 +275,8 @@ class Sinusoid(Disturbance):
     ``|amplitude| (2 pi / period)^2`` (all attained); range ``offset -+ |amplitude|``.
     """
 
+    _sin = staticmethod(math.sin)  # the sine of :meth:`value`; numpy's on columns
+
     def __init__(
         self, amplitude: float, period: float, phase: float = 0.0, offset: float = 0.0
     ) -> None:
@@ -308,7 +313,9 @@ class Sinusoid(Disturbance):
         return abs(self.amplitude) * self._omega**2
 
     def value(self, t: float) -> float:
-        return _sine(t, self.offset, self.amplitude, self._omega, self.phase, sin)
+        # The one formula of the single and the vector envs: ``_sin`` is math.sin here and
+        # numpy's on the columns of _sine_columns (the same operations in the same order).
+        return self.offset + self.amplitude * self._sin(self._omega * t + self.phase)
 
     def columns(self) -> tuple[Callable[..., Any], tuple[float, ...]]:
         return _sine_columns, (self.offset, self.amplitude, self._omega, self.phase)

@@ -175,18 +175,18 @@ def test_invalid_configuration_raises(build, match: str) -> None:  # type: ignor
 
 
 def test_sinusoid_is_one_formula_on_floats_and_columns() -> None:
-    """The single envs' ``value`` (math.sin) and the vector envs' columns (numpy.sin) run the
-    one formula ``_sine``: on columns the result is exactly ``_sine`` with numpy, on floats
-    exactly ``_sine`` with math (the two sines may differ in the last bit, nothing else)."""
-    from esor_gym.disturbances import _sine
-
+    """The single envs' ``value`` and the vector envs' columns run the one formula,
+    :meth:`Sinusoid.value`, with math.sin on floats and numpy.sin on columns: the columns equal
+    the formula written out with numpy, bit for bit, and the floats the formula with math
+    (the two sines may differ in the last bit, nothing else)."""
     s = Sinusoid(0.7, 3.3, phase=0.4, offset=-0.2)
     form, params = s.columns()
+    offset, amplitude, omega, phase = params
     t = np.linspace(0.0, 40.0, 1001)
     cols = form(t, *(np.full_like(t, p) for p in params), out=np.empty_like(t))
-    np.testing.assert_array_equal(cols, _sine(t, *params, np.sin))
+    np.testing.assert_array_equal(cols, offset + amplitude * np.sin(omega * t + phase))
     floats = [s.value(float(v)) for v in t]
-    assert floats == [_sine(float(v), *params, math.sin) for v in t]
+    assert floats == [offset + amplitude * math.sin(omega * float(v) + phase) for v in t]
     np.testing.assert_allclose(cols, floats, rtol=0, atol=1e-15)
 
 
