@@ -253,6 +253,8 @@ class BatchShield:
         self.n_interventions += intervened
         self.n_steps += 1
         N = self.num_envs
+        if self.applied_input is not None:
+            u = self.applied_input(u)
         info = {
             "u_ref": r_policy.copy(),
             "u_safe": u.copy(),
@@ -270,9 +272,6 @@ class BatchShield:
         }
         if self.timing:  # one closed form serves the batch: each sub-env's share of it
             info["solve_time"] = np.full(N, solve_time / N)
-        if self.applied_input is not None:
-            u = self.applied_input(u)
-            info["u_safe"] = u.copy()
         self._method.absorb(ycols, u, x, d_hat)  # after the info copies: x, d_hat may view it
         return u.copy(), info
 

@@ -434,6 +434,7 @@ class _DisturbedStates(_Privileged):
 
     #: the error-schedule horizon: the transient from the start is tabulated this many steps
     _horizon: ClassVar[int] = 20_000
+    _obs: Any  #: the subclass's observer (its per-episode state)
 
     def __init__(self, shield: ModelShield, **settings: Any) -> None:
         super().__init__(shield)
@@ -500,21 +501,15 @@ class _DisturbedStates(_Privileged):
     def peek(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
-        # reading a new step's state advances the observer: do it on a copy of it
+        # reading a new step's state advances the observer (``_obs``): do it on a copy of it
         twin = copy.copy(self)
-        twin._set_observer(copy.deepcopy(self._observer()))
+        twin._obs = copy.deepcopy(self._obs)
         return twin.estimate(state, disturbance)
 
     def absorb(self, y: FloatArray, u: FloatArray) -> None:
         if self._x is None:
             raise ModelShieldError(f"method {self.name!r}: absorb before the step's estimate")
         self._F_last = np.array(self._F(*self._x.tolist(), *u.tolist()), dtype=np.float64)
-
-    def _observer(self) -> Any:
-        raise NotImplementedError
-
-    def _set_observer(self, obs: Any) -> None:
-        raise NotImplementedError
 
     def _start(self, x: FloatArray) -> None:
         raise NotImplementedError
@@ -566,12 +561,6 @@ class DOBMethod(_DisturbedStates):
             out[f"dob_bound[{dist.name}]"] = float(b)
             out[f"dob_hold_error[{dist.name}]"] = float(eps)
         return out
-
-    def _observer(self) -> Any:
-        return self._obs
-
-    def _set_observer(self, obs: Any) -> None:
-        self._obs = obs
 
     def _start(self, x: FloatArray) -> None:
         if self.model.p:
@@ -625,7 +614,7 @@ class ARMethod(_DisturbedStates):
         rows = np.vstack([e0, np.minimum(self.gamma, 2.0 * e0)]) if model.p else np.zeros((2, 0))
         self.disturbance_error = rows
         self.state_error = np.zeros((2, n))
-        self._est = PiecewiseConstantEstimator(n, self.gain, sh.dt)
+        self._obs = PiecewiseConstantEstimator(n, self.gain, sh.dt)
 
     def numbers(self) -> dict[str, float]:
         return {
@@ -635,19 +624,13 @@ class ARMethod(_DisturbedStates):
             "ar_l_known": self.l_known,
         }
 
-    def _observer(self) -> Any:
-        return self._est
-
-    def _set_observer(self, obs: Any) -> None:
-        self._est = obs
-
     def _start(self, x: FloatArray) -> None:
         d0 = np.zeros(self.model.n)
         d0[self._states] = self._mid
-        self._est.reset(x, d0)
+        self._obs.reset(x, d0)
 
     def _advance(self, x: FloatArray, F: FloatArray) -> None:
-        self._est.update(x, F)
+        self._obs.update(x, F)
 
     def _dhat(self) -> FloatArray:
-        return np.asarray(self._est.dhat, dtype=np.float64)[self._states]
+        return np.asarray(self._obs.dhat, dtype=np.float64)[self._states]

@@ -850,23 +850,9 @@ def test_model_baselines_refuse_what_they_cannot_estimate() -> None:
     are refused by name; their gains must be positive; neither runs in the batched shield."""
     from shields.model_shield import BatchModelShield
 
-    x = sp.symbols("p v", real=True)
-    shared = ControlAffineModel(
-        name="shared",
-        states=("p", "v"),
-        inputs=("u",),
-        f=lambda x: [x[1], 0],
-        g=lambda x: [[0], [1]],
-        outputs=lambda x: [x[0]],
-        relative_degrees=(2,),
-        disturbances=(Disturbance("a", 1, 0.1, 0.1), Disturbance("b", 1, 0.1, 0.1)),
-        input_low=(-1.0,),
-        input_high=(1.0,),
-        state_low=(-5.0, -2.0),
-        state_high=(5.0, 2.0),
-        barriers=(Barrier("wall", lambda x: 4.0 - x[0], (1.0, 1.0)),),
+    shared = _model(  # the cart with a second channel on the same speed equation
+        disturbances=(Disturbance("a", 1, 0.1, 0.1), Disturbance("b", 1, 0.1, 0.1))
     )
-    del x
     for method in ("dob", "ar"):
         with pytest.raises(ModelShieldError, match=r"share state\(s\) v"):
             ModelShield(shared, dt=0.01, method=method, certify="off")
