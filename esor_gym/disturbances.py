@@ -196,36 +196,37 @@ def _sine_columns(t: Any, offset: Any, amplitude: Any, omega: Any, phase: Any, *
     return out
 
 
-def _ramp(into: Any, dv: Any, t_ramp: Any, cos: Any) -> Any:
-    """How far a stop-and-go ramp of height ``dv`` and length ``t_ramp`` has gone after
-    ``into`` seconds, ``dv (1 - cos(pi into / t_ramp)) / 2``: written once, over floats
-    (``math.cos``) and columns (``np.cos``)."""
-    return 0.5 * dv * (1.0 - cos(math.pi * into / t_ramp))
+class _StopAndGoColumns:
+    """A stop-and-go profile's parameters as columns, with numpy's operations:
+    :meth:`StopAndGo.value` (the one formula) evaluated on it gives the vector envs' values."""
+
+    __slots__ = ("_dv", "_levels", "_starts", "_t1", "_t2", "_t3", "_t_ramp", "period", "t_offset")
+    _cos = staticmethod(np.cos)
+    _signs = np.array([0.0, -1.0, 0.0, 1.0])
+
+    def __init__(self, *columns: Any) -> None:
+        v_high, v_low, self._dv, self._t_ramp, t1, t2, t3, self.period, self.t_offset = columns
+        self._t1, self._t2, self._t3 = t1, t2, t3
+        self._starts = _Pair(t1, t3)
+        self._levels = _Pair(v_high, v_low)
 
 
-def _stop_and_go_columns(
-    t: Any,
-    v_high: Any,
-    v_low: Any,
-    dv: Any,
-    t_ramp: Any,
-    t1: Any,
-    t2: Any,
-    t3: Any,
-    period: Any,
-    t_off: Any,
-    *,
-    out: Any,
-) -> Any:
-    """:meth:`StopAndGo.value` over columns: the same segments (masks instead of branches) and
-    the one ramp formula :func:`_ramp`."""
-    s = np.mod(t + t_off, period)
-    into = np.where(s < t2, s - t1, s - t3)  # time into the current ramp (if on one)
-    with np.errstate(divide="ignore", invalid="ignore"):  # a flat profile has no ramp
-        ramp = _ramp(into, dv, t_ramp, np.cos)
-    out[...] = np.where(
-        s < t1, v_high, np.where(s < t2, v_high - ramp, np.where(s < t3, v_low, v_low + ramp))
-    )
+class _Pair:
+    """``pair[late]`` over columns, as a tuple ``(early, late)[late]`` is on floats."""
+
+    __slots__ = ("_early", "_late")
+
+    def __init__(self, early: Any, late: Any) -> None:
+        self._early, self._late = early, late
+
+    def __getitem__(self, late: Any) -> Any:
+        return np.where(late, self._late, self._early)
+
+
+def _stop_and_go_columns(t: Any, *columns: Any, out: Any) -> Any:
+    """:meth:`StopAndGo.value` over columns into ``out``: the same formula, run on
+    :class:`_StopAndGoColumns` (the vector envs evaluate it at every RK4 stage)."""
+    out[...] = StopAndGo.value(_StopAndGoColumns(*columns), t)  # type: ignore[arg-type]
     return out
 
 
@@ -425,11 +426,15 @@ class StopAndGo(Disturbance):
         self.t_stop = check.nonnegative("t_stop", t_stop)
         self.t_offset = check.finite("t_offset", t_offset)
         self._dv = self.v_high - self.v_low
-        self._t_ramp = math.pi * self._dv / (2.0 * self.accel)
+        t_ramp = math.pi * self._dv / (2.0 * self.accel)
         self._t1 = self.t_cruise  # end of cruise
-        self._t2 = self._t1 + self._t_ramp  # end of braking
+        self._t2 = self._t1 + t_ramp  # end of braking
         self._t3 = self._t2 + self.t_stop  # end of standstill
-        self.period = self._t3 + self._t_ramp
+        self.period = self._t3 + t_ramp
+        # the ramp's length, 1 on a flat profile (no ramp segment: the value keeps it finite)
+        self._t_ramp = t_ramp if t_ramp > 0.0 else 1.0
+        self._starts = (self._t1, self._t3)  # of the ramps down and up: (early, late)
+        self._levels = (self.v_high, self.v_low)  # before and after braking
         if self.period <= 0.0:
             raise ValueError("StopAndGo needs a positive period: t_cruise + t_stop + ramps > 0")
 
@@ -459,16 +464,8 @@ class StopAndGo(Disturbance):
     def rate2_bound(self) -> float:
         return 2.0 * self.accel**2 / self._dv if self._dv > 0.0 else 0.0
 
-    def _phase(self, t: float) -> tuple[int, float]:
-        """Segment index (0 cruise, 1 brake, 2 stop, 3 accelerate) and time into it [s]."""
-        s = (t + self.t_offset) % self.period
-        if s < self._t1:
-            return 0, s
-        if s < self._t2:
-            return 1, s - self._t1
-        if s < self._t3:
-            return 2, s - self._t2
-        return 3, s - self._t3
+    _cos = staticmethod(math.cos)  # the cosine of :meth:`value`; numpy's on columns
+    _signs = (0.0, -1.0, 0.0, 1.0)  # of the ramp in each segment
 
     def columns(self) -> tuple[Callable[..., Any], tuple[float, ...]]:
         return _stop_and_go_columns, (
@@ -484,20 +481,29 @@ class StopAndGo(Disturbance):
         )
 
     def value(self, t: float) -> float:
-        seg, s = self._phase(t)
-        if seg == 0:
-            return self.v_high
-        if seg == 2:
-            return self.v_low
-        ramp = _ramp(s, self._dv, self._t_ramp, math.cos)
-        return self.v_high - ramp if seg == 1 else self.v_low + ramp
+        # The one formula of the single and the vector envs: floats here, columns through
+        # _stop_and_go_columns (numpy's operations; ``[late]`` picks per column). The level and
+        # the ramp's sign follow from the segment; the ramp ``dv (1 - cos(pi into / t_ramp)) / 2``
+        # is evaluated on every segment and weighted 0 on the flat ones (``_t_ramp`` is 1 on a
+        # flat profile, which has no ramp segment, so that it stays finite).
+        seg, late, into = StopAndGo._segment(self, t)
+        ramp = 0.5 * self._dv * (1.0 - self._cos(math.pi * into / self._t_ramp))
+        return self._levels[late] + self._signs[seg] * ramp
+
+    def _segment(self, t: Any) -> tuple[Any, Any, Any]:
+        """The segment at ``t`` (0 cruise, 1 brake, 2 stop, 3 accelerate), whether it is past
+        braking (1 on segments 2 and 3, else 0), and the time since the start of the segment's
+        ramp [s], over floats or columns (``0 + bool`` is an int on both; :meth:`value` runs
+        on both)."""
+        s = (t + self.t_offset) % self.period
+        late = 0 + (s >= self._t2)
+        seg = late + (s >= self._t1) + (s >= self._t3)
+        return seg, late, s - self._starts[late]
 
     def derivative(self, t: float) -> float:
-        seg, s = self._phase(t)
-        if seg in (0, 2):
-            return 0.0
-        slope = self.accel * math.sin(math.pi * s / self._t_ramp)
-        return -slope if seg == 1 else slope
+        seg, _, into = self._segment(t)
+        sign = self._signs[seg]
+        return sign * self.accel * math.sin(math.pi * into / self._t_ramp) if sign else 0.0
 
 
 class RandomStopAndGo(DisturbanceFamily):

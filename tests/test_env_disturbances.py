@@ -191,6 +191,53 @@ def test_sinusoid_is_one_formula_on_floats_and_columns() -> None:
 
 
 @pytest.mark.parametrize(
+    "profile",
+    [
+        {},
+        {"v_low": 3.0, "accel": 4.0, "t_offset": 123.4},
+        {"t_cruise": 0.0, "t_stop": 0.0},
+        {"v_low": 14.0, "v_high": 14.0},  # flat: no ramp segment
+    ],
+)
+def test_stop_and_go_is_one_formula_on_floats_and_columns(profile: dict) -> None:
+    """:meth:`StopAndGo.value` runs on floats (single envs) and on columns (vector envs,
+    ``columns()``): both equal the profile written out segment by segment, on a fine grid and
+    at every segment boundary, and the flat parts (cruise, standstill) exactly."""
+    s = dist.StopAndGo(**profile)
+    dv = s.v_high - s.v_low
+    t_ramp = math.pi * dv / (2.0 * s.accel)
+    t1, t2 = s.t_cruise, s.t_cruise + t_ramp
+    t3 = t2 + s.t_stop
+
+    def written_out(t: float) -> tuple[float, bool]:
+        x = (t + s.t_offset) % s.period
+        if x < t1:
+            return s.v_high, True
+        if x < t2:
+            return s.v_high - 0.5 * dv * (1.0 - math.cos(math.pi * (x - t1) / t_ramp)), False
+        if x < t3:
+            return s.v_low, True
+        return s.v_low + 0.5 * dv * (1.0 - math.cos(math.pi * (x - t3) / t_ramp)), False
+
+    edges = [e - s.t_offset + k * s.period for k in range(3) for e in (0.0, t1, t2, t3)]
+    t = np.sort(np.concatenate([np.linspace(0.0, 3.0 * s.period, 3001), np.array(edges)]))
+    t = t[t >= 0.0]
+    form, params = s.columns()
+    cols = form(t, *(np.full_like(t, p) for p in params), out=np.empty_like(t))
+    ref = [written_out(float(v)) for v in t]
+    want = np.array([v for v, _ in ref])
+    flat = np.array([f for _, f in ref])
+    floats = np.array([s.value(float(v)) for v in t])
+    assert flat.any() == (s.t_cruise > 0.0 or s.t_stop > 0.0)
+    assert flat.all() == (dv == 0.0)
+    np.testing.assert_array_equal(floats[flat], want[flat])
+    np.testing.assert_array_equal(cols[flat], want[flat])
+    np.testing.assert_allclose(floats, want, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(cols, want, rtol=0, atol=1e-13)
+    assert ((floats >= s.v_low - 1e-12) & (floats <= s.v_high + 1e-12)).all()
+
+
+@pytest.mark.parametrize(
     ("env_id", "kwargs", "per_substep"),
     [
         ("esor_gym/Segway-v0", {}, 4),
