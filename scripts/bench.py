@@ -357,6 +357,33 @@ def shielded_vector_ratio(n_steps: int, n: int = 256) -> tuple[float, float]:
     return native, dummy
 
 
+def model_shielded_vector_ratio(n_steps: int, n: int = 256) -> tuple[float, float]:
+    """Steps/s of the batched model shield (ESOR) on the vector point mass vs N
+    ``SafetyShield.from_model`` envs in SB3's DummyVecEnv (random 2-D actions)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from shields import SafetyShield
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    env_id = "esor_gym/PointMass-v0"
+    acts = np.random.default_rng(0).uniform(-1, 1, (64, n, 2)).astype(np.float32)
+    steps = max(20, n_steps // n)
+    venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+    native = ModelShieldedVectorEnv(venv, venv.unwrapped.model, start_at_rest=True)
+    native.reset(seed=0)
+
+    def make() -> gym.Env:
+        env = gym.make(env_id)
+        return SafetyShield.from_model(env, env.unwrapped.model, start_at_rest=True)  # type: ignore[attr-defined]
+
+    dummy = DummyVecEnv([make] * n)
+    dummy.reset()
+    return (
+        vec_steps_per_second(native.step, acts, steps),
+        vec_steps_per_second(dummy.step, acts, max(5, steps // 4)),
+    )
+
+
 def ppo_rates(total: int, n_envs: int = 16) -> tuple[float, float]:
     """PPO timesteps/s on the vector ACC without and with the batched ESOR shield (tiny nets)."""
     import torch
@@ -489,6 +516,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     native, dummy = shielded_vector_ratio(vec_budget)
     print("\nShielded vector ACC (ESOR, N = 256) vs 256 SafetyShield envs in DummyVecEnv")
     print(f"{'batched [steps/s]':>18} {'DummyVecEnv [steps/s]':>22} {'ratio':>7}  goal >= 20")
+    print(f"{native:18.0f} {dummy:22.0f} {native / dummy:7.1f}")
+    native, dummy = model_shielded_vector_ratio(vec_budget)
+    print("\nShielded vector PointMass (model shield, ESOR, N = 256) vs 256 envs in DummyVecEnv")
+    print(f"{'batched [steps/s]':>18} {'DummyVecEnv [steps/s]':>22} {'ratio':>7}")
     print(f"{native:18.0f} {dummy:22.0f} {native / dummy:7.1f}")
     plain, shielded = ppo_rates(4096 if args.quick else 32_768)
     print("\nPPO on the vector ACC (N = 16, MLP 16x16), with and without the batched ESOR shield")

@@ -42,3 +42,14 @@ def batch_size(value: Any) -> int | None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"batch_size must be None or an integer >= 1, got {value!r}")
     return int(value)
+
+
+def batch_mask(mask: Any, batch_size: int, ready: bool) -> Any:
+    """A restart mask of a batch of observers, checked: shape (N,) of bools; before the first
+    start it must cover the whole batch (the other rows would have no state)."""
+    rows = np.asarray(mask)
+    if rows.dtype != np.bool_ or rows.shape != (batch_size,):
+        raise ValueError(f"reset: mask must be {batch_size} bools, got {rows.dtype} {rows.shape}")
+    if not ready and not rows.all():
+        raise ValueError("reset: the first reset of a batch must start every observer (no mask)")
+    return rows

@@ -3,13 +3,15 @@
 A method supplies what the shield's single filter pipeline needs and nothing else:
 
 * ``privileged``: whether it reads the true state (it then says so everywhere it appears);
-  ``reads_disturbance``: whether it also reads the true disturbance; ``batched``: whether
-  :class:`shields.model_shield.BatchModelShield` runs it on columns;
+  ``reads_disturbance``: whether it also reads the true disturbance;
 * ``state_error``, ``disturbance_error``: bounds of ``|x - xhat|`` and ``|d - dhat|`` at every
   step ``k`` of an episode (rows; the last row holds from then on);
 * ``checks()`` and ``numbers()``: its own conditions and constants for the certificate;
 * ``reset(y0)``, ``estimate(state, disturbance) -> (xhat, dhat)``, ``absorb(y, u)``: the
-  episode's start, the estimate used at this step, and the update after the input is chosen.
+  episode's start, the estimate used at this step, and the update after the input is chosen;
+* optionally ``batch(N)``: the same on N columns (a :class:`BatchModelMethod`), for
+  :class:`shields.model_shield.BatchModelShield` and the vector envs. All five built-in
+  methods have one.
 
 Adding a method is one class, here or in a file of its own::
 
@@ -48,6 +50,7 @@ if TYPE_CHECKING:
 __all__ = [
     "MODEL_METHODS",
     "ARMethod",
+    "BatchModelMethod",
     "DOBMethod",
     "ESOMethod",
     "ModelMethod",
@@ -76,7 +79,6 @@ class ModelMethod(ABC):
     uses_start: ClassVar[bool] = False
     privileged: ClassVar[bool] = False
     reads_disturbance: ClassVar[bool] = False
-    batched: ClassVar[bool] = False
     state_error: FloatArray
     disturbance_error: FloatArray
 
@@ -112,6 +114,44 @@ class ModelMethod(ABC):
     def absorb(self, y: FloatArray, u: FloatArray) -> None:  # noqa: B027 - optional hook
         """Take in the step's measurement with the applied input."""
 
+    @classmethod
+    def batched(cls) -> bool:
+        """Whether the class has a batched form of its own (:meth:`batch` defined on it, not
+        inherited: a subclass changes per-step pieces its parent's batch does not know of)."""
+        return "batch" in vars(cls)
+
+    def batch(self, num_envs: int) -> BatchModelMethod:
+        """This method on ``num_envs`` columns (:class:`shields.model_shield.BatchModelShield`),
+        sharing its construction; a method without a batched form raises."""
+        raise ModelShieldError(f"method {self.name!r} is not batched")
+
+
+class BatchModelMethod(ABC):
+    """A method on N columns, one sub-env each (the batched counterpart of
+    :class:`ModelMethod`, built by :meth:`ModelMethod.batch`). Rows are sub-envs; each has its
+    own episode. ``state`` and ``disturbance`` are ``(N, n)`` and ``(N, p)`` arrays (privileged
+    methods only)."""
+
+    def __init__(self, method: ModelMethod, num_envs: int) -> None:
+        self.method = method
+        self.model = method.model
+        self.shield = method.shield
+        self.num_envs = num_envs
+
+    @abstractmethod
+    def reset(self, rows: NDArray[np.bool_], Y: FloatArray) -> None:
+        """Start the episodes of the sub-envs in ``rows`` from their first measurements."""
+
+    @abstractmethod
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        """``(xhat, dhat)`` of every sub-env for the current step, ``(N, n)`` and ``(N, p)``."""
+
+    def absorb(self, Y: FloatArray, U: FloatArray, xhat: FloatArray) -> None:  # noqa: B027
+        """Take in the step's measurements with the applied inputs (``xhat``: the estimates
+        the inputs were chosen at)."""
+
 
 #: The registry: method name -> class.
 MODEL_METHODS: dict[str, type[ModelMethod]] = {}
@@ -130,7 +170,6 @@ class ESOMethod(ModelMethod):
     ``dhat = R^-1 (fhat - b(xhat))``."""
 
     name = "esor"
-    batched = True
     uses_start = True
 
     def __init__(
@@ -334,6 +373,66 @@ class ESOMethod(ModelMethod):
         for i, eso in enumerate(self.esos):
             eso.update(y[i], known=float(sum(a[i * m + j] * u[j] for j in range(m))))
 
+    def batch(self, num_envs: int) -> BatchModelMethod:
+        return _BatchESO(self, num_envs)
+
+
+class _BatchESO(BatchModelMethod):
+    """The ESOs of :class:`ESOMethod` on columns: one batched observer per output."""
+
+    def __init__(self, method: ESOMethod, num_envs: int) -> None:
+        super().__init__(method, num_envs)
+        self.esos = [
+            DiscreteESO(e.r, e.omega_c, e.T, discretization="zoh", batch_size=num_envs)
+            for e in method.esos
+        ]
+        model = self.model
+        self._eso_method = method
+        # numpy forms of the drift and the gain (the single method's run on floats)
+        drifts = [sp.expand(ch.b) for ch in model.chains]
+        self._drift = sp.lambdify(model.x, drifts, modules="numpy", cse=True)
+        gains = [v for ch in model.chains for v in ch.a]
+        self._gain = sp.lambdify(model.x, gains, modules="numpy", cse=True)
+        self._T, self._t0 = model.chain_to_state, model.chain_offset
+
+    def _columns(self, values: list[Any]) -> list[FloatArray]:
+        return [np.broadcast_to(v, (self.num_envs,)) for v in values]
+
+    def reset(self, rows: NDArray[np.bool_], Y: FloatArray) -> None:
+        for j, (eso, f0) in enumerate(zip(self.esos, self._eso_method._f0, strict=True)):
+            state = eso.xhat  # (N, r + 1): a live view of the batched observer's estimates
+            state[rows] = 0.0
+            state[rows, 0] = Y[rows, j]
+            state[rows, eso.r] = f0
+
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        Z = np.concatenate([eso.zhat for eso in self.esos], axis=1)
+        xhat = (Z - self._t0) @ self._T.T
+        if not self.model.p:
+            return xhat, np.zeros((self.num_envs, 0))
+        F = np.column_stack([eso.fhat for eso in self.esos])
+        meth = self._eso_method
+        if not meth._drift_free:
+            F = F - np.column_stack(self._columns(self._drift(*xhat.T)))
+        elif meth._drift_offset is not None:
+            F = F - meth._drift_offset
+        sh = self.shield
+        return xhat, np.minimum(np.maximum(F @ meth._Rinv.T, sh.d_low), sh.d_high)
+
+    def absorb(self, Y: FloatArray, U: FloatArray, xhat: FloatArray) -> None:
+        meth, m = self._eso_method, self.model.m
+        if meth._gain_constant:
+            known = [U @ a for a in meth._a_rows]
+        else:
+            gains = self._columns(self._gain(*xhat.T))
+            known = [
+                sum(gains[i * m + j] * U[:, j] for j in range(m)) for i in range(len(self.esos))
+            ]
+        for j, eso in enumerate(self.esos):
+            eso.update(Y[:, j], known=known[j])
+
 
 class _Privileged(ModelMethod):
     """Reads the true state (no state error); subclasses say what it assumes about ``d``."""
@@ -353,6 +452,49 @@ class _Privileged(ModelMethod):
         if x.shape != (self.model.n,) or not np.all(np.isfinite(x)):
             raise ModelShieldError(f"state must be {self.model.n} finite numbers, got {state!r}")
         return x
+
+
+class _BatchPrivileged(BatchModelMethod):
+    """A privileged method on columns: the true states ``(N, n)`` (and disturbances)."""
+
+    def reset(self, rows: NDArray[np.bool_], Y: FloatArray) -> None:
+        pass
+
+    def _states(self, state: ArrayLike | None) -> FloatArray:
+        name, shape = self.method.name, (self.num_envs, self.model.n)
+        if state is None:
+            raise ModelShieldError(
+                f"method {name!r} is privileged: pass the true states (state=, shape {shape})"
+            )
+        x = np.array(state, dtype=np.float64)  # a copy: an env's info may be a live view
+        if x.shape != shape or not np.all(np.isfinite(x)):
+            raise ModelShieldError(f"state must be finite with shape {shape}, got {x.shape}")
+        return x
+
+
+class _BatchOracle(_BatchPrivileged):
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        x = self._states(state)
+        shape = (self.num_envs, self.model.p)
+        if not self.model.p:
+            return x, np.zeros(shape)
+        if disturbance is None:
+            raise ModelShieldError(
+                f"the oracle needs the true disturbances (disturbance=, shape {shape})"
+            )
+        d = np.array(disturbance, dtype=np.float64)
+        if d.shape != shape or not np.all(np.isfinite(d)):
+            raise ModelShieldError(f"disturbance must be finite with shape {shape}, got {d.shape}")
+        return x, d
+
+
+class _BatchNominal(_BatchPrivileged):
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        return self._states(state), np.zeros((self.num_envs, self.model.p))
 
 
 @register
@@ -379,6 +521,9 @@ class OracleMethod(_Privileged):
         if d.shape != (p,) or not np.all(np.isfinite(d)):
             raise ModelShieldError(f"disturbance must be {p} finite numbers, got {disturbance!r}")
         return x, d
+
+    def batch(self, num_envs: int) -> BatchModelMethod:
+        return _BatchOracle(self, num_envs)
 
 
 @register
@@ -412,6 +557,9 @@ class NominalMethod(_Privileged):
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
         return self._state(state), np.zeros(self.model.p)
+
+    def batch(self, num_envs: int) -> BatchModelMethod:
+        return _BatchNominal(self, num_envs)
 
 
 def _positive_setting(name: str, value: Any) -> float:
@@ -521,6 +669,107 @@ class _DisturbedStates(_Privileged):
         raise NotImplementedError
 
 
+class _BatchDisturbedStates(_BatchPrivileged):
+    """``dob`` or ``ar`` on columns: each sub-env's observer starts at its first state (the
+    middle of each range) and then absorbs its periods, as the single method's does."""
+
+    method: _DisturbedStates
+
+    def __init__(self, method: _DisturbedStates, num_envs: int) -> None:
+        super().__init__(method, num_envs)
+        model = self.model
+        self._F = sp.lambdify((*model.x, *model.u), method._nominal, modules="numpy", cse=True)
+        self._fresh = np.ones(num_envs, dtype=bool)  # sub-envs whose next state is a start
+        self._x: FloatArray | None = None
+        self._F_last: FloatArray | None = None
+
+    def reset(self, rows: NDArray[np.bool_], Y: FloatArray) -> None:
+        self._fresh |= rows
+
+    def estimate(
+        self, state: ArrayLike | None, disturbance: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray]:
+        x = self._states(state)
+        if self._F_last is not None:  # the first read of a new step: absorb the period
+            self._advance(x, self._F_last)  # (a restarted row is overwritten just below)
+            self._F_last = None
+        if self._fresh.any():
+            self._start(x, None if self._fresh.all() else self._fresh.copy())
+            self._fresh[:] = False
+        self._x = x
+        sh = self.shield
+        return x, np.minimum(np.maximum(self._dhat(), sh.d_low), sh.d_high)
+
+    def absorb(self, Y: FloatArray, U: FloatArray, xhat: FloatArray) -> None:
+        if self._x is None:
+            raise ModelShieldError(f"method {self.method.name!r}: absorb before the estimate")
+        cols = self._F(*self._x.T, *U.T)
+        self._F_last = np.column_stack([np.broadcast_to(v, (self.num_envs,)) for v in cols])
+
+    @abstractmethod
+    def _start(self, x: FloatArray, rows: NDArray[np.bool_] | None) -> None:
+        """Start the observers of ``rows`` (all if None) at the states ``x``."""
+
+    @abstractmethod
+    def _advance(self, x: FloatArray, F: FloatArray) -> None:
+        """Absorb the period that ended at ``x`` with the known parts ``F``."""
+
+    @abstractmethod
+    def _dhat(self) -> FloatArray:
+        """The estimates ``(N, p)`` before clipping to the ranges."""
+
+
+class _BatchDOB(_BatchDisturbedStates):
+    method: DOBMethod
+
+    def __init__(self, method: DOBMethod, num_envs: int) -> None:
+        super().__init__(method, num_envs)
+        p = self.model.p
+        self._obs = CBFDisturbanceObserver(
+            method.k_b, method.shield.dt, batch_size=max(num_envs * p, 1)
+        )
+        self._mid = np.tile(method._mid, num_envs)
+
+    def _start(self, x: FloatArray, rows: NDArray[np.bool_] | None) -> None:
+        p = self.model.p
+        if p:
+            mask = None if rows is None else np.repeat(rows, p)
+            self._obs.reset(x[:, self.method._states].ravel(), self._mid, mask=mask)
+
+    def _advance(self, x: FloatArray, F: FloatArray) -> None:
+        if self.model.p:
+            st = self.method._states
+            self._obs.update(x[:, st].ravel(), F[:, st].ravel())
+
+    def _dhat(self) -> FloatArray:
+        p = self.model.p
+        if not p:
+            return np.zeros((self.num_envs, 0))
+        return np.asarray(self._obs.dhat, dtype=np.float64).reshape(self.num_envs, p)
+
+
+class _BatchAR(_BatchDisturbedStates):
+    method: ARMethod
+
+    def __init__(self, method: ARMethod, num_envs: int) -> None:
+        super().__init__(method, num_envs)
+        n = self.model.n
+        self._obs = PiecewiseConstantEstimator(
+            n, method.gain, method.shield.dt, batch_size=num_envs
+        )
+        self._d0 = np.zeros((num_envs, n))
+        self._d0[:, method._states] = method._mid
+
+    def _start(self, x: FloatArray, rows: NDArray[np.bool_] | None) -> None:
+        self._obs.reset(x, self._d0, mask=rows)
+
+    def _advance(self, x: FloatArray, F: FloatArray) -> None:
+        self._obs.update(x, F)
+
+    def _dhat(self) -> FloatArray:
+        return np.asarray(self._obs.dhat, dtype=np.float64)[:, self.method._states]
+
+
 @register
 class DOBMethod(_DisturbedStates):
     """DOB-CBF-QP's observer (Das & Murray 2022, :mod:`shields.observers.dob`) on every disturbed
@@ -574,6 +823,9 @@ class DOBMethod(_DisturbedStates):
         if not self.model.p:
             return np.zeros(0)
         return np.asarray(self._obs.dhat, dtype=np.float64)
+
+    def batch(self, num_envs: int) -> BatchModelMethod:
+        return _BatchDOB(self, num_envs)
 
 
 @register
@@ -634,3 +886,6 @@ class ARMethod(_DisturbedStates):
 
     def _dhat(self) -> FloatArray:
         return np.asarray(self._obs.dhat, dtype=np.float64)[self._states]
+
+    def batch(self, num_envs: int) -> BatchModelMethod:
+        return _BatchAR(self, num_envs)

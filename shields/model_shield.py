@@ -65,12 +65,11 @@ from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
 from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
 from shields.model_methods import (
     MODEL_METHODS,
-    ESOMethod,
+    BatchModelMethod,
     ModelMethod,
     ModelShieldError,
     _positive_setting,
 )
-from shields.observers.eso import DiscreteESO
 from shields.qp import DenseQP, solve_small_qp_batch
 
 __all__ = [
@@ -786,20 +785,24 @@ class ModelShield:
 
 class BatchModelShield:
     """N model shields on columns, for vector envs: the construction and the certificate of one
-    :class:`ModelShield` (built once), N ESOs per output in one batched observer, the rows at all
-    N estimates in one numpy call, the same assembly (:func:`robust_rows`), and N exact QPs at
-    once (:func:`shields.qp.solve_small_qp_batch`, so ``m <= 2``; it gives the same solutions
-    as the single shield's proxsuite QP, to the solver's tolerance).
+    :class:`ModelShield` (built once), its method on columns (:meth:`ModelMethod.batch`: N ESOs
+    per output in one batched observer, or the privileged baselines on ``(N, n)`` true
+    states), the rows at all N estimates in one numpy call, the same assembly
+    (:func:`robust_rows`), the single shield's free check (the reference clipped to the box
+    wherever it meets every row), and the other exact QPs at once
+    (:func:`shields.qp.solve_small_qp_batch`, so ``m <= 2``; it gives the same solutions as
+    the single shield's proxsuite QP, to the solver's tolerance).
 
-    Only methods with ``batched = True`` run here (``esor``: outputs only). Each sub-env has
-    its own step count, so the error schedule restarts with each sub-env's episode.
+    Each sub-env has its own step count, so the error schedule restarts with each sub-env's
+    episode. Privileged methods take ``state=`` (``(N, n)``) and, the oracle,
+    ``disturbance=`` (``(N, p)``) in :meth:`reset` and :meth:`filter`.
     """
 
     def __init__(self, shield: ModelShield, num_envs: int) -> None:
         if not isinstance(shield, ModelShield):
             raise ModelShieldError(f"need a ModelShield to batch, got {type(shield).__name__}")
-        if not MODEL_METHODS[shield.method].batched:
-            batched = ", ".join(sorted(k for k, c in MODEL_METHODS.items() if c.batched))
+        if not type(shield._method).batched():
+            batched = ", ".join(sorted(k for k, c in MODEL_METHODS.items() if c.batched()))
             raise ModelShieldError(
                 f"method {shield.method!r} is not batched; batched methods: {batched}"
             )
@@ -807,24 +810,15 @@ class BatchModelShield:
             raise ModelShieldError(
                 f"the batched QP is exact for m <= 2 inputs; this model has {shield.model.m}"
             )
-        if not isinstance(num_envs, int) or num_envs < 1:
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ModelShieldError(f"num_envs must be a positive int, got {num_envs!r}")
         self.single = shield
         self.model = model = shield.model
         self.num_envs = N = num_envs
         self.certificate = shield.certificate
-        self.method, self.privileged = shield.method, False
-        method = shield._method
-        if not isinstance(method, ESOMethod):  # the batch runs the method's ESOs on columns
-            raise ModelShieldError(
-                f"method {shield.method!r} is flagged batched but is no ESOMethod (the batch runs "
-                "the method's ESOs on columns)"
-            )
-        self._eso = [
-            DiscreteESO(e.r, e.omega_c, e.T, discretization="zoh", batch_size=N)
-            for e in method.esos
-        ]
-        self._method: ESOMethod = method
+        self.method, self.privileged = shield.method, shield.privileged
+        self.reads_disturbance = shield.reads_disturbance
+        self._method: BatchModelMethod = shield._method.batch(N)
         x, m, p = model.x, model.m, model.p
         rows = shield._rows
         parts = [e for bc in model.barrier_chains for e in (bc.a, *bc.b, *bc.e)]
@@ -832,8 +826,6 @@ class BatchModelShield:
         self._values = sp.lambdify(x, parts + grads, modules="numpy", cse=True)
         self._n_parts = len(parts)
         self._nr, self._npart = rows.n_rows, 1 + m + p
-        self._T = model.chain_to_state
-        self._t0 = model.chain_offset
         self._k = np.zeros(N, dtype=np.int64)
         self._eye = np.broadcast_to(np.eye(m), (N, m, m))
         self._lb = np.broadcast_to(shield.u_low, (N, m))
@@ -849,19 +841,29 @@ class BatchModelShield:
         self.applied_input: Callable[[FloatArray], ArrayLike] | None = None
 
     def reset(
-        self, Y0: ArrayLike, mask: ArrayLike | None = None, initial_state: ArrayLike | None = None
+        self,
+        Y0: ArrayLike,
+        mask: ArrayLike | None = None,
+        initial_state: ArrayLike | None = None,
+        *,
+        state: ArrayLike | None = None,
+        disturbance: ArrayLike | None = None,
     ) -> None:
         """Restart the observers of the sub-envs in ``mask`` (all if None) at ``Y0`` rows.
 
         ``initial_state``: the requested starts (``(n,)`` or ``(N, n)``), checked against a
-        declared ``start_at_rest`` as in :meth:`ModelShield.reset`.
+        declared ``start_at_rest`` as in :meth:`ModelShield.reset`. ``state`` (and
+        ``disturbance``): every sub-env's true state, privileged methods only.
         """
         Y = self._outputs(Y0)
-        idx = np.arange(self.num_envs) if mask is None else np.flatnonzero(np.asarray(mask))
-        if idx.size == 0:
+        N = self.num_envs
+        rows = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        if rows.shape != (N,):
+            raise ModelShieldError(f"mask must have shape ({N},), got {rows.shape}")
+        if not rows.any():
             return
         sh = self.single
-        moving = np.zeros(self.num_envs, dtype=bool)
+        moving = np.zeros(N, dtype=bool)
         if initial_state is not None and sh.start_at_rest and sh._method.uses_start:
             x0 = np.asarray(initial_state, dtype=np.float64)
             if x0.ndim not in (1, 2):
@@ -870,34 +872,28 @@ class BatchModelShield:
                     f"initial_state must be {n} or (N, {n}) finite numbers, got shape {x0.shape}"
                 )
             if x0.ndim == 1:
-                x0 = np.broadcast_to(x0, (self.num_envs, *x0.shape))
-            if x0.shape[0] != self.num_envs:
-                raise ModelShieldError(
-                    f"initial_state must have {self.num_envs} rows, got shape {x0.shape}"
-                )
+                x0 = np.broadcast_to(x0, (N, *x0.shape))
+            if x0.shape[0] != N:
+                raise ModelShieldError(f"initial_state must have {N} rows, got shape {x0.shape}")
             moving = sh.rest_violation(x0) > 1e-12
-        for j, eso in enumerate(self._eso):
-            state = eso.xhat  # (N, r + 1): a live view of the batched observer's estimates
-            state[idx] = 0.0
-            state[idx, 0] = Y[idx, j]
-            state[idx, eso.r] = self._method._f0[j]
-        self._k[idx] = 0
+        self._method.reset(rows, Y)
+        self._k[rows] = 0
         for a in (self.n_steps, self.n_interventions, self.n_infeasible, self.n_nonfinite):
-            a[idx] = 0
-        xhat, _ = self._estimates()
+            a[rows] = 0
+        xhat, _ = self._method.estimate(state, disturbance)
         e_x = sh.state_error[0]
         vals = sh._psi_fn(
             *(Interval(xhat[:, j] - e_x[j], xhat[:, j] + e_x[j]) for j in range(self.model.n))
         )
-        ok = np.ones(self.num_envs, dtype=bool)
+        ok = np.ones(N, dtype=bool)
         for v in vals:
             ok &= v.lo >= 0.0
         ok &= ~moving
-        self.start_certified[idx] = ok[idx]
-        if not ok[idx].all() and not self._warned_start:
+        self.start_certified[rows] = ok[rows]
+        if not ok[rows].all() and not self._warned_start:
             self._warned_start = True
             warnings.warn(
-                f"{self.model.name}: {sh._start_problem(bool(moving[idx].any()))} "
+                f"{self.model.name}: {sh._start_problem(bool(moving[rows].any()))} "
                 "(info['shield']['start_certified'] reports every sub-env's start)",
                 UncertifiedWarning,
                 stacklevel=2,
@@ -912,24 +908,16 @@ class BatchModelShield:
             raise ModelShieldError("outputs must be finite")
         return arr
 
-    def _estimates(self) -> tuple[FloatArray, FloatArray]:
-        Z = np.concatenate([eso.zhat for eso in self._eso], axis=1)
-        xhat = (Z - self._t0) @ self._T.T
-        if not self.model.p:
-            return xhat, np.zeros((self.num_envs, 0))
-        F = np.column_stack([eso.fhat for eso in self._eso])
-        meth = self._method
-        if not meth._drift_free:
-            F = F - np.column_stack(
-                [np.broadcast_to(v, (self.num_envs,)) for v in meth._drift(*xhat.T)]
-            )
-        elif meth._drift_offset is not None:
-            F = F - meth._drift_offset
-        sh = self.single
-        return xhat, np.minimum(np.maximum(F @ meth._Rinv.T, sh.d_low), sh.d_high)
-
-    def filter(self, Y: ArrayLike, U_ref: ArrayLike) -> tuple[FloatArray, dict[str, Any]]:
-        """The safe inputs ``(N, m)`` for the measurements ``(N, outputs)`` and references."""
+    def filter(
+        self,
+        Y: ArrayLike,
+        U_ref: ArrayLike,
+        *,
+        state: ArrayLike | None = None,
+        disturbance: ArrayLike | None = None,
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        """The safe inputs ``(N, m)`` for the measurements ``(N, outputs)`` and references
+        (``state``, ``disturbance``: the true values, privileged methods only)."""
         sh, model = self.single, self.model
         N, n, m = self.num_envs, model.n, model.m
         Yv = self._outputs(Y)
@@ -939,7 +927,7 @@ class BatchModelShield:
         bad = ~np.all(np.isfinite(ur), axis=1)
         if bad.any():
             ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
-        xhat, dhat = self._estimates()
+        xhat, dhat = self._method.estimate(state, disturbance)
         k = np.minimum(self._k, len(sh.state_error) - 1)
         out = np.stack([np.broadcast_to(v, (N,)) for v in self._values(*xhat.T)], axis=1)
         nr, npart = self._nr, self._npart
@@ -960,29 +948,31 @@ class BatchModelShield:
             sh.d_high,
             m,
         )
-        U, found = solve_small_qp_batch(
-            self._eye, -ur, np.ascontiguousarray(C), l, self._inf, self._lb, self._ub, check=False
-        )
+        # The free check of the single shield's QP: the reference clipped to the box is the
+        # exact optimum wherever it meets every row (NaN rows compare false: solved).
+        ref = np.minimum(np.maximum(ur, sh.u_low), sh.u_high)
+        U, found = ref.copy(), np.ones(N, dtype=bool)
+        solve = ~np.all(np.einsum("nkm,nm->nk", C, ref) >= l, axis=1)
+        if solve.any():
+            U[solve], found[solve] = solve_small_qp_batch(
+                self._eye[solve],
+                -ur[solve],
+                np.ascontiguousarray(C[solve]),
+                l[solve],
+                self._inf[solve],
+                self._lb[solve],
+                self._ub[solve],
+                check=False,
+            )
         U = np.minimum(np.maximum(U, sh.u_low), sh.u_high)
-        intervened = (
-            np.max(np.abs(U - np.minimum(np.maximum(ur, sh.u_low), sh.u_high)), axis=1) > 1e-9
-        )
+        intervened = np.max(np.abs(U - ref), axis=1) > 1e-9
         if self.applied_input is not None:
             U = _applied(self.applied_input, U)
         self.n_steps += 1
         self.n_interventions += intervened
         self.n_infeasible += ~found
         self.n_nonfinite += bad
-        meth = self._method
-        if meth._gain_constant:
-            known = [U @ a for a in meth._a_rows]
-        else:
-            gains = [np.broadcast_to(v, (N,)) for v in meth._gain(*xhat.T)]
-            known = [
-                sum(gains[i * m + j] * U[:, j] for j in range(m)) for i in range(len(self._eso))
-            ]
-        for j, eso in enumerate(self._eso):
-            eso.update(Yv[:, j], known=known[j])
+        self._method.absorb(Yv, U, xhat)
         self._k += 1
         return U, {
             "u_ref": ur,

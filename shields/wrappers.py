@@ -455,14 +455,25 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
     """Filter every action of a vector env through a :class:`shields.model_shield.BatchModelShield`
     of its plant's ``ControlAffineModel`` (the vector counterpart of :class:`ModelSafetyShield`).
 
-    ``ModelShieldedVectorEnv(venv, model, **settings)``: the env's single action space is a Box
-    mapped affinely onto the model's input bounds; the observations are the outputs; ``dt`` and
-    ``noise_bound`` come from the env. Needs ``AutoresetMode.SAME_STEP``: a sub-env that ends
-    restarts its observers on the next episode's first observation in the same step.
-    ``info["shield"]`` holds per-env arrays (``u_ref``, ``u_safe`` in action units).
+    ``ModelShieldedVectorEnv(venv, model, method=..., **settings)``: the env's single action
+    space is a Box mapped affinely onto the model's input bounds; the observations are the
+    outputs; ``dt`` and ``noise_bound`` come from the env. Privileged methods take the true
+    states through ``true_state(env, info) -> (N, n)`` and, the oracle, the disturbances
+    through ``true_disturbance(env, info) -> (N, p)``, as the single wrapper does. Needs
+    ``AutoresetMode.SAME_STEP``: a sub-env that ends restarts its observers on the next
+    episode's first observation (and state) in the same step. ``info["shield"]`` holds per-env
+    arrays (``u_ref``, ``u_safe`` in action units).
     """
 
-    def __init__(self, env: gym.vector.VectorEnv, model: Any, **settings: Any) -> None:
+    def __init__(
+        self,
+        env: gym.vector.VectorEnv,
+        model: Any,
+        *,
+        true_state: Callable[[gym.vector.VectorEnv, dict[str, Any]], Any] | None = None,
+        true_disturbance: Callable[[gym.vector.VectorEnv, dict[str, Any]], Any] | None = None,
+        **settings: Any,
+    ) -> None:
         from shields.model_shield import BatchModelShield, ModelShield
 
         super().__init__(env)
@@ -478,13 +489,39 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
                 "the vector env must expose dt and noise_bound (or pass noise_bound=)"
             )
         single = ModelShield(model, dt=float(dt), noise_bound=noise, **settings)
+        method = single.method
+        if single.privileged and true_state is None:
+            raise ShieldError(
+                f"method {method!r} is privileged: pass true_state=lambda env, info: ... "
+                "(the (N, n) true states)"
+            )
+        if single.reads_disturbance and model.p and true_disturbance is None:
+            raise ShieldError(
+                f"method {method!r} reads the true disturbance: pass "
+                "true_disturbance=lambda env, info: ... (the (N, p) disturbances)"
+            )
         self.shield = BatchModelShield(single, env.num_envs)
         self.certificate = single.certificate
         self._to_input, self._to_action = _affine_maps(
             env.single_action_space, model.input_low, model.input_high
         )
         self.shield.applied_input = lambda U: self._to_input(self._to_action(U))
+        self._true_state = true_state
+        self._true_disturbance = true_disturbance
         self._obs: Any = None
+        self._info: dict[str, Any] = {}
+
+    @property
+    def method(self) -> str:
+        return self.shield.method
+
+    def _privileged(self, info: dict[str, Any]) -> dict[str, Any]:
+        if not self.shield.privileged:
+            return {}
+        out = {"state": self._true_state(self.env, info)}  # type: ignore[misc]
+        if self._true_disturbance is not None:
+            out["disturbance"] = self._true_disturbance(self.env, info)
+        return out
 
     def reset(
         self, *, seed: Any = None, options: dict[str, Any] | None = None
@@ -492,19 +529,19 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         mask = None if options is None else options.get("reset_mask")
         obs, info = self.env.reset(seed=seed, options=options)
         start = None if options is None else options.get("initial_state")
-        self.shield.reset(obs, mask, initial_state=start)
+        self.shield.reset(obs, mask, initial_state=start, **self._privileged(info))
         info["shield"] = {
             "certified": self.certificate.certified,
             "start_certified": self.shield.start_certified.copy(),
         }
-        self._obs = obs
+        self._obs, self._info = obs, info
         return obs, info
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         if self._obs is None:
             raise ShieldError("ModelShieldedVectorEnv.step called before reset()")
         a = np.asarray(actions, dtype=np.float64)
-        u, sinfo = self.shield.filter(self._obs, self._to_input(a))
+        u, sinfo = self.shield.filter(self._obs, self._to_input(a), **self._privileged(self._info))
         a_safe = self._to_action(u)
         obs, reward, terminated, truncated, info = self.env.step(a_safe)
         sh = self.shield
@@ -516,6 +553,6 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         info["shield"] = sinfo
         done = terminated | truncated
         if done.any():
-            sh.reset(obs, done)
-        self._obs = obs
+            sh.reset(obs, done, **self._privileged(info))
+        self._obs, self._info = obs, info
         return obs, reward, terminated, truncated, info

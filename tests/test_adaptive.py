@@ -265,6 +265,33 @@ def test_batch_equals_single_estimators() -> None:
     assert_array_equal(out, singles)
 
 
+def test_a_masked_reset_restarts_only_its_rows() -> None:
+    """``reset(..., mask=)`` restarts the masked estimators (predictor at ``x0 - dhat0 / rho``)
+    and leaves the others bit for bit; the first reset must start the whole batch."""
+    rng = np.random.default_rng(6)
+    N, n = 3, 2
+    est = PiecewiseConstantEstimator(n, A_GAIN, TS, batch_size=N)
+    with pytest.raises(ValueError, match="first reset of a batch must start every observer"):
+        est.reset(np.zeros((N, n)), mask=np.array([True, False, False]))
+    est.reset(rng.normal(size=(N, n)))
+    for _ in range(10):
+        est.update(rng.normal(size=(N, n)), rng.normal(size=(N, n)))
+    before_d, before_x = est.dhat, est.xhat
+    mask = np.array([False, True, False])
+    x0, d0 = rng.normal(size=(N, n)), rng.normal(size=(N, n))
+    est.reset(x0, d0, mask=mask)
+    assert_array_equal(est.dhat[~mask], before_d[~mask])
+    assert_array_equal(est.xhat[~mask], before_x[~mask])
+    single = PiecewiseConstantEstimator(n, A_GAIN, TS)
+    single.reset(x0[1], d0[1])
+    assert_array_equal(est.dhat[1], single.dhat)
+    assert_array_equal(est.xhat[1], single.xhat)
+    x1, F = rng.normal(size=(N, n)), rng.normal(size=(N, n))
+    est.update(x1, F)
+    single.update(x1[1], F[1])
+    assert_array_equal(est.dhat[1], single.dhat)
+
+
 @pytest.mark.parametrize(
     ("args", "match"),
     [

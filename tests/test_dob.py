@@ -178,6 +178,35 @@ def test_batch_equals_single_observers() -> None:
     assert_allclose(batch.xi, batch.c * psi[:, -1] - singles[:, -1], rtol=1e-13)
 
 
+def test_a_masked_reset_restarts_only_its_rows() -> None:
+    """``reset(..., mask=)`` restarts the masked observers (a sub-env's new episode) and leaves
+    the others' estimates bit for bit; the first reset must start the whole batch."""
+    rng = np.random.default_rng(8)
+    N = 4
+    obs = CBFDisturbanceObserver(K_B, DT, batch_size=N)
+    with pytest.raises(ValueError, match="first reset of a batch must start every observer"):
+        obs.reset(np.zeros(N), mask=np.array([True, False, True, True]))
+    obs.reset(rng.normal(size=N), 0.3)
+    for _ in range(20):
+        obs.update(rng.normal(size=N), rng.normal(size=N))
+    before = obs.dhat
+    mask = np.array([False, True, False, True])
+    psi0 = rng.normal(size=N)
+    obs.reset(psi0, -0.7, mask=mask)
+    after = obs.dhat
+    assert_array_equal(after[~mask], before[~mask])
+    assert_array_equal(after[mask], [-0.7, -0.7])
+    assert_allclose(obs.xi[mask], obs.c * psi0[mask] + 0.7, rtol=1e-15)
+    psi1, ae = rng.normal(size=N), rng.normal(size=N)
+    obs.update(psi1, ae)  # the restarted rows run as fresh single observers do
+    fresh = CBFDisturbanceObserver(K_B, DT)
+    fresh.reset(psi0[1], -0.7)
+    fresh.update(psi1[1], ae[1])
+    assert obs.dhat[1] == fresh.dhat
+    with pytest.raises(ValueError, match="mask must be 4 bools"):
+        obs.reset(psi0, mask=[1, 0, 0, 1])
+
+
 def test_xi_form_matches_das_murray_recursion() -> None:
     """xi(k+1) = lam xi(k) + (1 - lam)(a_e(k) + c psi(k)), dhat = c psi - xi."""
     rng = np.random.default_rng(9)

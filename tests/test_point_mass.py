@@ -17,7 +17,7 @@ from esor_gym.model import Barrier, ControlAffineModel, Disturbance, ModelError
 from shields import SafetyShield, UncertifiedError, make_shield
 from shields.intervals import Interval
 from shields.model_shield import ModelShield, ModelShieldError, interval_function
-from shields.wrappers import ModelSafetyShield
+from shields.wrappers import ModelSafetyShield, ShieldError
 
 
 @pytest.fixture(scope="module")
@@ -553,20 +553,33 @@ def test_acc_through_the_model_api_is_refused_like_the_builtin_headway_barrier()
     assert info["shield"]["interventions"] > 1500
 
 
-def test_batched_model_shield_makes_the_single_shields_decisions() -> None:
-    """ModelShieldedVectorEnv on PointMassVectorEnv against N SafetyShield.from_model envs: the
-    same safe actions (to the QP tolerance and float32) and states, across autoresets."""
-    from shields.model_shield import BatchModelShield
+@pytest.mark.parametrize("method", ["esor", "oracle", "nominal", "dob", "ar"])
+def test_batched_model_shield_makes_the_single_shields_decisions(method: str) -> None:
+    """ModelShieldedVectorEnv on PointMassVectorEnv against N SafetyShield.from_model envs, for
+    every method (the privileged ones given the true states through ``true_state``): the same
+    safe actions (to the QP tolerance and float32), estimates and states, across autoresets."""
+    import warnings
+
     from shields.wrappers import ModelShieldedVectorEnv
 
     N, kw = 3, {"wind": "random", "noise_std": 0.0, "max_episode_seconds": 3.0}
+    truth = {}
+    if method in ("oracle", "nominal", "dob", "ar"):
+        truth["true_state"] = lambda e, i: i["state"]
+    if method == "oracle":
+        truth["true_disturbance"] = lambda e, i: i["disturbance"]
+    settings = {"start_at_rest": True, **({"certify": "off"} if method == "nominal" else {})}
     venv = gym.make_vec("esor_gym/PointMass-v0", N, vectorization_mode="vector_entry_point", **kw)
-    sv = ModelShieldedVectorEnv(venv, venv.unwrapped.model, start_at_rest=True)
-    assert sv.certificate.certified
-    singles = []
-    for _ in range(N):
-        e = gym.make("esor_gym/PointMass-v0", **kw)
-        singles.append(SafetyShield.from_model(e, e.unwrapped.model, start_at_rest=True))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # nominal: uncertified (d != 0), as intended
+        sv = ModelShieldedVectorEnv(venv, venv.unwrapped.model, method=method, **truth, **settings)
+        singles = []
+        for _ in range(N):
+            e = gym.make("esor_gym/PointMass-v0", **kw)
+            singles.append(
+                SafetyShield.from_model(e, e.unwrapped.model, method=method, **truth, **settings)
+            )
+    assert sv.method == method and sv.certificate.certified == (method != "nominal")
     obs, _ = sv.reset(seed=3)
     for i, s in enumerate(singles):
         np.testing.assert_array_equal(s.reset(seed=3 + i)[0], obs[i])
@@ -582,6 +595,11 @@ def test_batched_model_shield_makes_the_single_shields_decisions() -> None:
             np.testing.assert_allclose(
                 inf["shield"]["u_safe"], info["shield"]["u_safe"][i], atol=1e-5
             )
+            np.testing.assert_allclose(  # the observers' arithmetic is the same on columns
+                inf["shield"]["disturbance_estimate"],
+                info["shield"]["disturbance_estimate"][i],
+                atol=1e-5 if method == "esor" else 1e-12,
+            )
             assert (te, tr) == (term[i], trunc[i])
             if te or tr:
                 ends += 1
@@ -589,9 +607,82 @@ def test_batched_model_shield_makes_the_single_shields_decisions() -> None:
             else:
                 np.testing.assert_allclose(inf["state"], info["state"][i], atol=1e-6)
     assert ends >= 6 and interventions > 100
-    single = singles[0].shield
-    with pytest.raises(ModelShieldError, match="'oracle' is not batched; batched methods: esor"):
-        BatchModelShield(ModelShield(single.model, dt=0.01, method="oracle", start_at_rest=True), 2)
+    if method == "dob":  # the estimates move (not the starts' middles held)
+        assert np.ptp(info["shield"]["disturbance_estimate"]) > 0.01
+
+
+def test_batched_model_shield_runs_a_trigonometric_model_as_the_single_one() -> None:
+    """The Segway through the public API (sin and cos in the drift and the input gain): the
+    batched ESOs evaluate them on columns and follow the single shields' estimates (run
+    uncertified: the generic certificate refuses this barrier)."""
+    import warnings
+
+    from esor_gym.disturbances import paper_segway_disturbances
+    from esor_gym.plants.segway import SegwayModel
+    from shields.model_shield import BatchModelShield
+
+    model = SegwayModel().as_control_affine(disturbance=paper_segway_disturbances().bounds)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        batch = BatchModelShield(ModelShield(model, dt=0.01, certify="off", max_refinements=0), 3)
+        single = ModelShield(model, dt=0.01, certify="off", max_refinements=0)
+    rng = np.random.default_rng(5)
+    Y = np.array([[0.0, 0.05], [0.1, -0.1], [0.0, 0.2]])
+    refs = rng.uniform(-5.0, 5.0, (30, 3, 1))
+    ys = Y + np.cumsum(rng.normal(0.0, 1e-3, (30, 3, 2)), axis=0)
+    batch.reset(Y)
+    got = [batch.filter(ys[k], refs[k]) for k in range(30)]
+    for i in range(3):
+        single.reset(Y[i])
+        for k in range(30):
+            u, info = single.filter(ys[k, i], refs[k, i])
+            np.testing.assert_allclose(got[k][0][i], u, atol=1e-6)
+            np.testing.assert_allclose(
+                got[k][1]["disturbance_estimate"][i], info["disturbance_estimate"], atol=1e-6
+            )
+    assert np.ptp([g[1]["disturbance_estimate"][:, 1] for g in got]) > 0.1
+
+
+def test_batched_model_shield_refuses_what_it_cannot_run() -> None:
+    """A registered method without a batched form of its own (here a subclass of the oracle:
+    it would inherit a batch that knows nothing of its changes), a privileged method without
+    its true states, and a bad mask are refused by name."""
+    from shields.model_methods import MODEL_METHODS, OracleMethod, register
+    from shields.model_shield import BatchModelShield
+
+    model = point_mass_model()
+
+    @register
+    class Pessimist(OracleMethod):
+        name = "pessimist"
+
+    try:
+        sh = ModelShield(model, dt=0.01, method="pessimist", start_at_rest=True)
+        with pytest.raises(
+            ModelShieldError,
+            match=r"'pessimist' is not batched; batched "
+            r"methods: ar, dob, esor, nominal, oracle$",
+        ):
+            BatchModelShield(sh, 2)
+    finally:
+        MODEL_METHODS.pop("pessimist", None)
+    batch = BatchModelShield(ModelShield(model, dt=0.01, method="dob", start_at_rest=True), 2)
+    y0 = np.array([[-8.0, 0.0], [-8.0, 0.5]])
+    with pytest.raises(ModelShieldError, match=r"privileged: pass the true states \(state=, "):
+        batch.reset(y0)
+    with pytest.raises(ModelShieldError, match=r"state must be finite with shape \(2, 4\)"):
+        batch.reset(y0, state=np.zeros(4))
+    with pytest.raises(ModelShieldError, match=r"mask must have shape \(2,\)"):
+        batch.reset(y0, mask=[True])
+    venv = gym.make_vec("esor_gym/PointMass-v0", 2, vectorization_mode="vector_entry_point")
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    with pytest.raises(ShieldError, match="privileged: pass true_state="):
+        ModelShieldedVectorEnv(venv, model, method="ar", start_at_rest=True)
+    with pytest.raises(ShieldError, match="reads the true disturbance: pass true_disturbance="):
+        ModelShieldedVectorEnv(
+            venv, model, method="oracle", true_state=lambda e, i: i["state"], start_at_rest=True
+        )
 
 
 def test_a_second_shield_of_the_same_configuration_reuses_the_derivation() -> None:
@@ -847,9 +938,7 @@ def test_model_dob_and_ar_bounds_hold_on_simulated_episodes(method: str) -> None
 
 def test_model_baselines_refuse_what_they_cannot_estimate() -> None:
     """dob and ar estimate each channel on its own state equation: two channels on one state
-    are refused by name; their gains must be positive; neither runs in the batched shield."""
-    from shields.model_shield import BatchModelShield
-
+    are refused by name; their gains must be positive."""
     shared = _model(  # the cart with a second channel on the same speed equation
         disturbances=(Disturbance("a", 1, 0.1, 0.1), Disturbance("b", 1, 0.1, 0.1))
     )
@@ -861,8 +950,6 @@ def test_model_baselines_refuse_what_they_cannot_estimate() -> None:
         ModelShield(model, dt=0.01, method="dob", k_b=0.0, start_at_rest=True)
     with pytest.raises(ModelShieldError, match="ar_gain must be a finite number"):
         ModelShield(model, dt=0.01, method="ar", ar_gain="fast", start_at_rest=True)
-    with pytest.raises(ModelShieldError, match="not batched"):
-        BatchModelShield(ModelShield(model, dt=0.01, method="dob", start_at_rest=True), 2)
 
 
 def test_point_mass_stress_compares_the_model_methods_one_flag_apart() -> None:

@@ -222,16 +222,26 @@ class PiecewiseConstantEstimator:
         """Predictor state at the current sample: a copy of shape (n,) or (N, n)."""
         return self._xhat.copy() if self.batched else self._xhat[0].copy()
 
-    def reset(self, x0: ArrayLike, dhat0: ArrayLike | None = None) -> None:
+    def reset(
+        self, x0: ArrayLike, dhat0: ArrayLike | None = None, *, mask: ArrayLike | None = None
+    ) -> None:
         """Start at ``t_0`` from the measured state ``x0`` with estimate ``dhat0`` (default 0).
 
         The predictor starts at ``xhat = x0 - dhat0 / rho`` so that (A2) holds at ``t_0``.
+        ``mask`` (a batch only, shape (N,) of bools): restart only those estimators; the others
+        keep their state.
         """
         x = self._as_states("x0", x0)
         d = np.zeros_like(x) if dhat0 is None else self._as_states("dhat0", dhat0)
-        self._x[:] = x
-        self._dhat[:] = d
-        np.subtract(x, d / self.rho, out=self._xhat)
+        if mask is None:
+            self._x[:] = x
+            self._dhat[:] = d
+            np.subtract(x, d / self.rho, out=self._xhat)
+        else:
+            rows = check.batch_mask(mask, self.batch_size, self._ready)
+            self._x[rows] = x[rows]
+            self._dhat[rows] = d[rows]
+            self._xhat[rows] = x[rows] - d[rows] / self.rho
         self._ready = True
 
     def update(self, x: ArrayLike, fx_gu: ArrayLike) -> None:

@@ -162,15 +162,23 @@ class CBFDisturbanceObserver:
         xi = self.c * self._psi - self._dhat
         return xi if self.batched else float(xi[0])
 
-    def reset(self, psi0: ArrayLike, dhat0: ArrayLike = 0.0) -> None:
+    def reset(
+        self, psi0: ArrayLike, dhat0: ArrayLike = 0.0, *, mask: ArrayLike | None = None
+    ) -> None:
         """Start at ``t_0`` with ``psi(0) = psi0`` and ``dhat(0) = dhat0`` (sets ``xi`` to match).
 
-        Scalars are broadcast over a batch; arrays must have shape (N,).
+        Scalars are broadcast over a batch; arrays must have shape (N,). ``mask`` (a batch
+        only, shape (N,) of bools): restart only those observers; the others keep their state.
         """
         psi = self._as_batch("psi0", psi0)
         dh = self._as_batch("dhat0", dhat0)
-        self._psi[:] = psi
-        self._dhat[:] = dh
+        if mask is None:
+            self._psi[:] = psi
+            self._dhat[:] = dh
+        else:
+            rows = check.batch_mask(mask, self.batch_size, self._ready)
+            self._psi[rows] = psi[rows]
+            self._dhat[rows] = dh[rows]
         self._ready = True
 
     def update(self, psi: ArrayLike, a_e: ArrayLike) -> None:
