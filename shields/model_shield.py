@@ -746,31 +746,37 @@ class ModelShield:
         self._l[...] = l
         C, l = self._C, self._l
         self._q[:] = -ur
-        if self._first:
-            res = self._qp.solve(
-                P=self._P, q=self._q, C=C, l=l, u=self._u_inf, lb=self.u_low, ub=self.u_high
-            )
-            self._first = False
-        else:
-            res = self._qp.solve(q=self._q, C=C, l=l)
-        u = np.minimum(np.maximum(res.x, self.u_low), self.u_high)
         ref_clipped = np.minimum(np.maximum(ur, self.u_low), self.u_high)
+        if not self._first and bool(((C * ref_clipped).sum(axis=1) >= l).all()):
+            # DenseQP's free check, on the arrays at hand: the clipped reference meets every
+            # row, so it is the exact optimum (NaN rows compare false and go to the QP)
+            u, found, solve_time = ref_clipped, True, 0.0
+        else:
+            if self._first:
+                res = self._qp.solve(
+                    P=self._P, q=self._q, C=C, l=l, u=self._u_inf, lb=self.u_low, ub=self.u_high
+                )
+                self._first = False
+            else:
+                res = self._qp.solve(q=self._q, C=C, l=l)
+            u = np.minimum(np.maximum(res.x, self.u_low), self.u_high)
+            found, solve_time = res.found, res.solve_time
         intervened = bool(np.abs(u - ref_clipped).max() > 1e-9)
         if self.applied_input is not None:
             u = _applied(self.applied_input, u)
         self.n_steps += 1
         self.n_interventions += intervened
-        self.n_infeasible += not res.found
+        self.n_infeasible += not found
         self.n_nonfinite += nonfinite
         self._method.absorb(yv, u)
         self._k += 1
         # the violation of the rows, for an infeasible QP only (the backup's slack)
-        slack = 0.0 if res.found else max(float((l - C @ u).max()), 0.0)
+        slack = 0.0 if found else max(float((l - C @ u).max()), 0.0)
         info = {
             "u_ref": ur,
             "u_safe": u,
             "intervened": intervened,
-            "feasible": bool(res.found),
+            "feasible": bool(found),
             "slack": slack,
             "row_values": V[:, 0] + C @ u + (V[:, 1 + m :] @ dhat if p else 0.0) - margin,
             "margin": margin,
@@ -779,7 +785,7 @@ class ModelShield:
             "nonfinite_ref": nonfinite,
         }
         if self.timing:
-            info["solve_time"] = res.solve_time
+            info["solve_time"] = solve_time
         return u, info
 
 
