@@ -877,6 +877,51 @@ def _truth(env: gym.Env, info: dict) -> np.ndarray:
 
 
 @pytest.mark.parametrize("method", ["dob", "ar"])
+def test_batched_dob_and_ar_bounds_hold_across_staggered_restarts(method: str) -> None:
+    """The batched privileged baselines on 8 sub-envs whose episodes restart at different steps
+    (partial resets through ``reset_mask`` and the env's own ends): every sub-env's error
+    ``|d - dhat|`` stays within the single shield's bound of its own step count, and the
+    restarted rows start again from the bound of step 0 (measured worst ratios 0.988 at the
+    starts, 0.975 (dob) and 0.184 (ar) after them, over 40 restarts)."""
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    N = 8
+    venv = gym.make_vec(
+        "esor_gym/PointMass-v0",
+        N,
+        vectorization_mode="vector_entry_point",
+        wind="random",
+        max_episode_seconds=4.0,
+    )
+    sv = ModelShieldedVectorEnv(
+        venv,
+        venv.unwrapped.model,
+        method=method,
+        start_at_rest=True,
+        true_state=lambda e, i: i["state"],
+    )
+    sh = sv.shield
+    bound = sh.single.disturbance_error
+    rng = np.random.default_rng(2)
+    _, info = sv.reset(seed=11)
+    worst, later, restarts = 0.0, 0.0, 0
+    for step in range(900):
+        if step % 97 == 50:  # restart a random half of the sub-envs
+            mask = rng.random(N) < 0.5
+            restarts += int(mask.sum())
+            _, info = sv.reset(options={"reset_mask": mask})
+            assert (sh._k[mask] == 0).all() and (sh._k[~mask] > 0).all()
+        d, k = info["disturbance"].copy(), np.minimum(sh._k, len(bound) - 1)
+        a = rng.uniform(-1.0, 1.0, (N, 2)).astype(np.float32)
+        _, _, term, trunc, info = sv.step(a)
+        err = np.abs(d - info["shield"]["disturbance_estimate"]) / bound[k]
+        worst = max(worst, float(err.max()))  # at step 0: |d| against the half range
+        later = max(later, float(err[k > 0].max(initial=0.0)))
+        restarts += int((term | trunc).sum())
+    assert restarts > 20 and 0.05 < worst <= 1.0 and 0.05 < later <= 1.0
+
+
+@pytest.mark.parametrize("method", ["dob", "ar"])
 def test_model_dob_and_ar_bounds_hold_on_simulated_episodes(method: str) -> None:
     """The privileged baselines of the model shield: their per-step error bounds of
     ``|d - dhat|`` hold at every step of random-wind episodes under random inputs and full pushes
