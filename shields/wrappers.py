@@ -329,6 +329,23 @@ def _affine_maps(
     return to_input, to_action
 
 
+def _privileged_args(
+    true_state: Callable[[Any, dict[str, Any]], Any] | None,
+    true_disturbance: Callable[[Any, dict[str, Any]], Any] | None,
+    env: Any,
+    info: dict[str, Any],
+) -> dict[str, Any]:
+    """The ``state=`` (and ``disturbance=``) keywords of a privileged shield's call, from the
+    user's functions of ``(env, info)``; none for an output-only method (``true_state`` None:
+    the wrappers refuse a privileged method without it)."""
+    if true_state is None:
+        return {}
+    out = {"state": true_state(env, info)}
+    if true_disturbance is not None:
+        out["disturbance"] = true_disturbance(env, info)
+    return out
+
+
 class ModelSafetyShield(gym.Wrapper):
     """A shield for any Gymnasium env whose plant is a :class:`esor_gym.model.ControlAffineModel`.
 
@@ -402,8 +419,9 @@ class ModelSafetyShield(gym.Wrapper):
         self._to_action = input_to_action
         # the observers absorb the input the env receives, after the action's rounding
         self.shield.applied_input = lambda u: self._to_input(self._to_action(u))
-        self._true_state = true_state
-        self._true_disturbance = true_disturbance
+        # an output-only method is never handed the truth, even where the user gave it
+        self._true_state = true_state if self.shield.privileged else None
+        self._true_disturbance = true_disturbance if self.shield.privileged else None
         self._obs: Any = None
         self._info: dict[str, Any] = {}
 
@@ -416,12 +434,7 @@ class ModelSafetyShield(gym.Wrapper):
         return self.shield.certificate
 
     def _privileged(self, info: dict[str, Any]) -> dict[str, Any]:
-        if not self.shield.privileged:
-            return {}
-        out = {"state": self._true_state(self.env, info)}  # type: ignore[misc]
-        if self._true_disturbance is not None:
-            out["disturbance"] = self._true_disturbance(self.env, info)
-        return out
+        return _privileged_args(self._true_state, self._true_disturbance, self.env, info)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -506,8 +519,9 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
             env.single_action_space, model.input_low, model.input_high
         )
         self.shield.applied_input = lambda U: self._to_input(self._to_action(U))
-        self._true_state = true_state
-        self._true_disturbance = true_disturbance
+        # an output-only method is never handed the truth, even where the user gave it
+        self._true_state = true_state if self.shield.privileged else None
+        self._true_disturbance = true_disturbance if self.shield.privileged else None
         self._obs: Any = None
         self._info: dict[str, Any] = {}
 
@@ -516,12 +530,7 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         return self.shield.method
 
     def _privileged(self, info: dict[str, Any]) -> dict[str, Any]:
-        if not self.shield.privileged:
-            return {}
-        out = {"state": self._true_state(self.env, info)}  # type: ignore[misc]
-        if self._true_disturbance is not None:
-            out["disturbance"] = self._true_disturbance(self.env, info)
-        return out
+        return _privileged_args(self._true_state, self._true_disturbance, self.env, info)
 
     def reset(
         self, *, seed: Any = None, options: dict[str, Any] | None = None

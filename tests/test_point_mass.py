@@ -643,6 +643,27 @@ def test_batched_model_shield_runs_a_trigonometric_model_as_the_single_one() -> 
     assert np.ptp([g[1]["disturbance_estimate"][:, 1] for g in got]) > 0.1
 
 
+def test_an_output_only_shield_is_never_handed_the_true_state() -> None:
+    """``esor`` behind both model wrappers, given ``true_state``/``true_disturbance`` functions
+    (as ``agents`` passes them for every method): the functions are never called."""
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    def forbidden(env: object, info: dict) -> None:
+        raise AssertionError("the output-only shield read the true state")
+
+    truth = {"true_state": forbidden, "true_disturbance": forbidden, "start_at_rest": True}
+    env = SafetyShield.from_model(gym.make("esor_gym/PointMass-v0"), point_mass_model(), **truth)
+    venv = gym.make_vec("esor_gym/PointMass-v0", 2, vectorization_mode="vector_entry_point")
+    sv = ModelShieldedVectorEnv(venv, venv.unwrapped.model, **truth)
+    env.reset(seed=0)
+    sv.reset(seed=0)
+    for _ in range(5):
+        env.step(np.array([1.0, 0.0], np.float32))
+        sv.step(np.ones((2, 2), np.float32))
+    sv.reset(options={"reset_mask": np.array([True, False])})
+    assert sv.shield.n_steps.tolist() == [0, 5] and env.shield.n_steps == 5
+
+
 def test_batched_model_shield_refuses_what_it_cannot_run() -> None:
     """A registered method without a batched form of its own (here a subclass of the oracle:
     it would inherit a batch that knows nothing of its changes), a privileged method without
