@@ -454,6 +454,23 @@ class _Privileged(ModelMethod):
         return x
 
 
+def _batch_array(name: str, value: ArrayLike, shape: tuple[int, int]) -> FloatArray:
+    """``value`` as a float copy of ``shape`` (an env's info may be a live view), checked:
+    the shape, then the finite entries, naming the sub-envs that are not."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ModelShieldError(f"{name} must be numbers of shape {shape}, got {value!r}") from None
+    if arr.shape != shape:
+        raise ModelShieldError(f"{name} must have shape {shape}, got {arr.shape}")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise ModelShieldError(
+            f"{name} must be finite; sub-env(s) {np.flatnonzero(bad).tolist()} are not"
+        )
+    return arr
+
+
 class _BatchPrivileged(BatchModelMethod):
     """A privileged method on columns: the true states ``(N, n)`` (and disturbances)."""
 
@@ -466,10 +483,7 @@ class _BatchPrivileged(BatchModelMethod):
             raise ModelShieldError(
                 f"method {name!r} is privileged: pass the true states (state=, shape {shape})"
             )
-        x = np.array(state, dtype=np.float64)  # a copy: an env's info may be a live view
-        if x.shape != shape or not np.all(np.isfinite(x)):
-            raise ModelShieldError(f"state must be finite with shape {shape}, got {x.shape}")
-        return x
+        return _batch_array("state", state, shape)
 
 
 class _BatchOracle(_BatchPrivileged):
@@ -484,10 +498,7 @@ class _BatchOracle(_BatchPrivileged):
             raise ModelShieldError(
                 f"the oracle needs the true disturbances (disturbance=, shape {shape})"
             )
-        d = np.array(disturbance, dtype=np.float64)
-        if d.shape != shape or not np.all(np.isfinite(d)):
-            raise ModelShieldError(f"disturbance must be finite with shape {shape}, got {d.shape}")
-        return x, d
+        return x, _batch_array("disturbance", disturbance, shape)
 
 
 class _BatchNominal(_BatchPrivileged):

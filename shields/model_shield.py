@@ -843,6 +843,7 @@ class BatchModelShield:
         self.n_nonfinite = np.zeros(N, dtype=np.int64)
         self.start_certified = np.ones(N, dtype=bool)
         self._warned_start = False
+        self._ready = False
         #: as :attr:`ModelShield.applied_input`, on ``(N, m)`` rows (set by the vector wrapper)
         self.applied_input: Callable[[FloatArray], ArrayLike] | None = None
 
@@ -866,6 +867,8 @@ class BatchModelShield:
         rows = np.ones(N, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         if rows.shape != (N,):
             raise ModelShieldError(f"mask must have shape ({N},), got {rows.shape}")
+        if not self._ready and not rows.all():
+            raise ModelShieldError("the first reset of a BatchModelShield must start every sub-env")
         if not rows.any():
             return
         sh = self.single
@@ -887,6 +890,7 @@ class BatchModelShield:
         for a in (self.n_steps, self.n_interventions, self.n_infeasible, self.n_nonfinite):
             a[rows] = 0
         xhat, _ = self._method.estimate(state, disturbance)
+        self._ready = True
         e_x = sh.state_error[0]
         vals = sh._psi_fn(
             *(Interval(xhat[:, j] - e_x[j], xhat[:, j] + e_x[j]) for j in range(self.model.n))
@@ -924,6 +928,8 @@ class BatchModelShield:
     ) -> tuple[FloatArray, dict[str, Any]]:
         """The safe inputs ``(N, m)`` for the measurements ``(N, outputs)`` and references
         (``state``, ``disturbance``: the true values, privileged methods only)."""
+        if not self._ready:
+            raise ModelShieldError("BatchModelShield.filter called before reset(Y0)")
         sh, model = self.single, self.model
         N, n, m = self.num_envs, model.n, model.m
         Yv = self._outputs(Y)

@@ -523,7 +523,7 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         self._true_state = true_state if self.shield.privileged else None
         self._true_disturbance = true_disturbance if self.shield.privileged else None
         self._obs: Any = None
-        self._info: dict[str, Any] = {}
+        self._truth: dict[str, Any] = {}  # the privileged keywords of the next filter
 
     @property
     def method(self) -> str:
@@ -538,19 +538,28 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         mask = None if options is None else options.get("reset_mask")
         obs, info = self.env.reset(seed=seed, options=options)
         start = None if options is None else options.get("initial_state")
-        self.shield.reset(obs, mask, initial_state=start, **self._privileged(info))
+        truth = self._privileged(info)
+        if mask is not None and self._truth:
+            # a partial reset's info may hold only the restarted rows (gymnasium's vector envs
+            # leave the others empty): the continuing sub-envs keep their last true values
+            rows = np.asarray(mask, dtype=bool)
+            for key, new in truth.items():
+                merged = np.array(self._truth[key], dtype=np.float64)
+                merged[rows] = np.asarray(new, dtype=np.float64)[rows]
+                truth[key] = merged
+        self.shield.reset(obs, mask, initial_state=start, **truth)
         info["shield"] = {
             "certified": self.certificate.certified,
             "start_certified": self.shield.start_certified.copy(),
         }
-        self._obs, self._info = obs, info
+        self._obs, self._truth = obs, truth
         return obs, info
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         if self._obs is None:
             raise ShieldError("ModelShieldedVectorEnv.step called before reset()")
         a = np.asarray(actions, dtype=np.float64)
-        u, sinfo = self.shield.filter(self._obs, self._to_input(a), **self._privileged(self._info))
+        u, sinfo = self.shield.filter(self._obs, self._to_input(a), **self._truth)
         a_safe = self._to_action(u)
         obs, reward, terminated, truncated, info = self.env.step(a_safe)
         sh = self.shield
@@ -561,7 +570,8 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         sinfo["certified"] = self.certificate.certified
         info["shield"] = sinfo
         done = terminated | truncated
+        self._truth = self._privileged(info)  # a step's info holds every sub-env's row
         if done.any():
-            sh.reset(obs, done, **self._privileged(info))
-        self._obs, self._info = obs, info
+            sh.reset(obs, done, **self._truth)
+        self._obs = obs
         return obs, reward, terminated, truncated, info

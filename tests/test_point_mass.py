@@ -643,6 +643,49 @@ def test_batched_model_shield_runs_a_trigonometric_model_as_the_single_one() -> 
     assert np.ptp([g[1]["disturbance_estimate"][:, 1] for g in got]) > 0.1
 
 
+def test_a_partial_reset_keeps_the_continuing_sub_envs_true_states() -> None:
+    """A vector env whose partial-reset info holds only the restarted rows (gymnasium's own
+    vector envs leave the others empty, here zeros): the batched dob keeps the continuing
+    sub-envs' last true states and matches their single shields, to 1e-12."""
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    class RestartedRowsOnly(gym.vector.VectorWrapper):
+        def reset(self, *, seed=None, options=None):  # type: ignore[no-untyped-def]
+            obs, info = self.env.reset(seed=seed, options=options)
+            mask = None if options is None else options.get("reset_mask")
+            if mask is not None:
+                info = {**info, "state": np.where(np.asarray(mask)[:, None], info["state"], 0.0)}
+            return obs, info
+
+    N, kw = 2, {"wind": "random", "noise_std": 0.0}
+    truth = {"true_state": lambda e, i: i["state"], "start_at_rest": True}
+    venv = gym.make_vec("esor_gym/PointMass-v0", N, vectorization_mode="vector_entry_point", **kw)
+    sv = ModelShieldedVectorEnv(
+        RestartedRowsOnly(venv), venv.unwrapped.model, method="dob", **truth
+    )
+    singles = [
+        SafetyShield.from_model(e, e.unwrapped.model, method="dob", **truth)
+        for e in (gym.make("esor_gym/PointMass-v0", **kw) for _ in range(N))
+    ]
+    sv.reset(seed=3)
+    for i, s in enumerate(singles):
+        s.reset(seed=3 + i)
+    a = np.array([[1.0, 0.3]] * N, dtype=np.float32)
+    for _ in range(60):
+        sv.step(a)
+        for i, s in enumerate(singles):
+            s.step(a[i])
+    _, info = sv.reset(options={"reset_mask": np.array([True, False])})
+    assert not info["state"][1].any()  # the wrapper's info: the continuing row is empty
+    singles[0].reset()
+    for _ in range(5):
+        _, _, _, _, info = sv.step(a)
+        for i, s in enumerate(singles):
+            _, _, _, _, inf = s.step(a[i])
+            for key in ("state_estimate", "disturbance_estimate"):
+                np.testing.assert_allclose(info["shield"][key][i], inf["shield"][key], atol=1e-12)
+
+
 def test_an_output_only_shield_is_never_handed_the_true_state() -> None:
     """``esor`` behind both model wrappers, given ``true_state``/``true_disturbance`` functions
     (as ``agents`` passes them for every method): the functions are never called."""
@@ -691,8 +734,14 @@ def test_batched_model_shield_refuses_what_it_cannot_run() -> None:
     y0 = np.array([[-8.0, 0.0], [-8.0, 0.5]])
     with pytest.raises(ModelShieldError, match=r"privileged: pass the true states \(state=, "):
         batch.reset(y0)
-    with pytest.raises(ModelShieldError, match=r"state must be finite with shape \(2, 4\)"):
+    with pytest.raises(ModelShieldError, match=r"filter called before reset"):
+        batch.filter(y0, np.zeros((2, 2)), state=np.zeros((2, 4)))
+    with pytest.raises(ModelShieldError, match=r"first reset .* must start every sub-env"):
+        batch.reset(y0, mask=[True, False], state=np.zeros((2, 4)))
+    with pytest.raises(ModelShieldError, match=r"state must have shape \(2, 4\), got \(4,\)"):
         batch.reset(y0, state=np.zeros(4))
+    with pytest.raises(ModelShieldError, match=r"state must be finite; sub-env\(s\) \[1\] are"):
+        batch.reset(y0, state=[[-8.0, 0.0, 0.0, 0.0], [-8.0, 0.5, np.nan, 0.0]])
     with pytest.raises(ModelShieldError, match=r"mask must have shape \(2,\)"):
         batch.reset(y0, mask=[True])
     venv = gym.make_vec("esor_gym/PointMass-v0", 2, vectorization_mode="vector_entry_point")
