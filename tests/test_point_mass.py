@@ -553,6 +553,37 @@ def test_acc_through_the_model_api_is_refused_like_the_builtin_headway_barrier()
     assert info["shield"]["interventions"] > 1500
 
 
+@pytest.mark.parametrize("profile", ["stop_and_go", "random"])
+def test_acc_through_the_model_api_is_certified_with_the_wall_barrier(profile: str) -> None:
+    """The ACC through the public API with ``barrier="wall"`` (``D - tau_d v_f - v_f^2 /
+    (2 b_f)``, the lead treated as a wall): the generic certificate proves it for the suite's
+    braking-lead profiles, where the headway barrier is refused, and under full throttle the
+    true wall barrier, hence the task's h, stays >= 0 in every episode. The price is the gap:
+    the smallest task h is tens of metres (measured 54.5 on stop-and-go, 81.9 on random)."""
+    from esor_gym.plants.acc import guaranteed_braking
+
+    env = gym.make("esor_gym/ACC-v0", lead_profile=profile)
+    acc, b = env.unwrapped.model, env.unwrapped.disturbance_bounds
+    model = acc.as_control_affine(disturbance=(b["d0"], b["v_l"]), barrier="wall")
+    shielded = SafetyShield.from_model(env, model, max_refinements=4)
+    assert shielded.certificate.certified
+    b_f, tau = guaranteed_braking(acc.params, b["d0"].high), acc.params.tau_d
+    assert 0.9 < b_f < 1.0  # what 0.3 g of braking keeps against the declared d0
+    worst_wall, worst_h = math.inf, math.inf
+    for ep in range(3):
+        _, info = shielded.reset(seed=ep)
+        while True:
+            *_, terminated, truncated, info = shielded.step(np.array([1.0], np.float32))
+            v, gap = info["state"][:2]
+            worst_wall = min(worst_wall, gap - tau * v - v * v / (2 * b_f))
+            worst_h = min(worst_h, info["h"])
+            if terminated or truncated:
+                break
+    assert worst_wall >= 0.0 and 10.0 < worst_h < 150.0
+    with pytest.raises(ValueError, match="unknown barrier 'rss'"):
+        acc.as_control_affine(disturbance=(b["d0"], b["v_l"]), barrier="rss")
+
+
 @pytest.mark.parametrize("method", ["esor", "oracle", "nominal", "dob", "ar"])
 def test_batched_model_shield_makes_the_single_shields_decisions(method: str) -> None:
     """ModelShieldedVectorEnv on PointMassVectorEnv against N SafetyShield.from_model envs, for

@@ -135,22 +135,48 @@ class ACCModel:
         gap_max: float = 200.0,
         v_max: float = SPEED_LIMIT,
         alpha: float = 0.25,
+        barrier: str = "headway",
     ) -> Any:
         """This model through the public API (:class:`esor_gym.model.ControlAffineModel`):
         the same ``f`` and ``g`` (:meth:`_fg` on SymPy symbols), outputs ``(v_f, D)``, the
         disturbances ``d0`` on ``v_f'`` and the lead speed ``v_l`` on ``D'`` (the gap is an
         unactuated channel: its ESO estimates ``v_l``) with the given :class:`Bound` pair, the
-        force bound, the paper's headway barrier ``D - tau_d v_f`` at rate ``alpha`` and the
-        box ``0 <= v_f <= v_max``, ``0 <= D <= gap_max``.
+        force bound, a barrier at rate ``alpha`` and the box ``0 <= v_f <= v_max``,
+        ``0 <= D <= gap_max``.
 
-        The generic model shield refuses it, as the built-in shield refuses the headway
-        barrier: once the lead may brake, no input keeps ``D - tau_d v_f`` where the ego car
-        is much faster than the lead (``tests/test_point_mass.py``).
+        ``barrier="headway"``: the paper's ``D - tau_d v_f``. The generic model shield refuses
+        it, as the built-in shield refuses the headway barrier: once the lead may brake, no
+        input keeps it where the ego car is much faster than the lead
+        (``tests/test_point_mass.py``).
+
+        ``barrier="wall"``: ``D - tau_d v_f - v_f^2 / (2 b_f)``, the headway plus the ego car's
+        own stopping distance at the deceleration ``b_f`` full braking guarantees against the
+        declared ``d0`` (:func:`guaranteed_braking`). Under full braking ``dh/dt >= v_l + tau_d
+        b_f > 0`` for any lead (``v_l >= 0``): it treats the lead as a wall that may stop at
+        once, so it needs no bound on the lead's braking and the generic certificate can prove
+        it for every lead profile of the suite, at the price of a gap of the ego car's whole
+        stopping distance. It keeps ``D - tau_d v_f >= 0``.
         """
         from esor_gym.model import Barrier, ControlAffineModel, Disturbance
 
         b0, bl = disturbance
         u = self.params.u_max
+        if barrier == "headway":
+            h = Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,))
+        elif barrier == "wall":
+            b_f = guaranteed_braking(self.params, float(b0.high), v_max)
+            if not b_f > 0.0:
+                raise ValueError(
+                    f"barrier='wall' needs braking that beats the declared d0 (b_f = {b_f:.4g} "
+                    "m/s^2 <= 0): no input stops the car; lower d0's upper bound"
+                )
+            h = Barrier(
+                "wall",
+                lambda x: self.headway(x[0], x[1]) - x[0] * x[0] / (2.0 * b_f),
+                (alpha,),
+            )
+        else:
+            raise ValueError(f"unknown barrier {barrier!r}; valid: 'headway', 'wall'")
         return ControlAffineModel(
             name="ACC",
             states=("v_f", "D"),
@@ -168,7 +194,7 @@ class ACCModel:
             input_high=(u,),
             state_low=(0.0, 0.0),
             state_high=(v_max, gap_max),
-            barriers=(Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,)),),
+            barriers=(h,),
         )
 
     def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any]]:
