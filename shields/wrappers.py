@@ -464,15 +464,42 @@ class ModelSafetyShield(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+def _vector_attr(env: gym.vector.VectorEnv, name: str) -> Any:
+    """A setting the sub-envs of ``env`` share: the vector env's own attribute (esor_gym's
+    native vector envs, or their ``prototype`` env), else the sub-envs' (gymnasium's
+    ``SyncVectorEnv``/``AsyncVectorEnv`` through ``get_attr``), which must agree; None if none
+    declares it."""
+    base = env.unwrapped
+    for holder in (base, getattr(base, "prototype", None)):
+        value = getattr(holder, name, None) if holder is not None else None
+        if value is not None:
+            return value
+    get_attr = getattr(env, "get_attr", None)  # SyncVectorEnv, AsyncVectorEnv and wrappers
+    if get_attr is None:
+        return None
+    try:
+        values = get_attr(name)
+    except (AttributeError, NotImplementedError):
+        return None
+    if values is None or len(values) == 0 or any(v is None for v in values):
+        return None
+    first = np.asarray(values[0], dtype=np.float64)
+    if any(not np.array_equal(np.asarray(v, dtype=np.float64), first) for v in values[1:]):
+        raise ShieldError(f"the sub-envs declare different {name} values: {list(values)!r}")
+    return values[0]
+
+
 class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
     """Filter every action of a vector env through a :class:`shields.model_shield.BatchModelShield`
     of its plant's ``ControlAffineModel`` (the vector counterpart of :class:`ModelSafetyShield`).
 
     ``ModelShieldedVectorEnv(venv, model, method=..., **settings)``: the env's single action
     space is a Box mapped affinely onto the model's input bounds; the observations are the
-    outputs; ``dt`` and ``noise_bound`` come from the env. Privileged methods take the true
-    states through ``true_state(env, info) -> (N, n)`` and, the oracle, the disturbances
-    through ``true_disturbance(env, info) -> (N, p)``, as the single wrapper does. Needs
+    outputs; ``dt`` and ``noise_bound`` come from the env or its sub-envs (gymnasium's
+    ``SyncVectorEnv`` with ``autoreset_mode=SAME_STEP`` works), or are passed as ``dt=`` and
+    ``noise_bound=``. Privileged methods take the true states through
+    ``true_state(env, info) -> (N, n)`` and, the oracle, the disturbances through
+    ``true_disturbance(env, info) -> (N, p)``, as the single wrapper does. Needs
     ``AutoresetMode.SAME_STEP``: a sub-env that ends restarts its observers on the next
     episode's first observation (and state) in the same step. ``info["shield"]`` holds per-env
     arrays (``u_ref``, ``u_safe`` in action units).
@@ -494,12 +521,17 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
             raise ShieldError(
                 "ModelShieldedVectorEnv needs a vector env with AutoresetMode.SAME_STEP"
             )
-        base = env.unwrapped
-        dt, nb = getattr(base, "dt", None), getattr(base, "prototype", base)
-        noise = settings.pop("noise_bound", getattr(nb, "noise_bound", None))
-        if dt is None or noise is None:
+        dt = settings.pop("dt", None)
+        if dt is None:
+            dt = _vector_attr(env, "dt")
+        noise = settings.pop("noise_bound", None)
+        if noise is None:
+            noise = _vector_attr(env, "noise_bound")
+        missing = [k for k, v in (("dt", dt), ("noise_bound", noise)) if v is None]
+        if missing:
             raise ShieldError(
-                "the vector env must expose dt and noise_bound (or pass noise_bound=)"
+                f"the vector env declares no {' and no '.join(missing)}: pass dt= (the control "
+                "period) and noise_bound= (0 for exact outputs)"
             )
         single = ModelShield(model, dt=float(dt), noise_bound=noise, **settings)
         method = single.method

@@ -717,6 +717,63 @@ def test_a_partial_reset_keeps_the_continuing_sub_envs_true_states() -> None:
                 np.testing.assert_allclose(info["shield"][key][i], inf["shield"][key], atol=1e-12)
 
 
+@pytest.mark.parametrize("method", ["esor", "dob"])
+def test_gymnasium_sync_vector_env_behind_the_batched_shield(method: str) -> None:
+    """A user's env needs no vector form of its own: gymnasium's ``SyncVectorEnv`` (SAME_STEP
+    autoreset) behind ``ModelShieldedVectorEnv``, ``dt`` and ``noise_bound`` read from the
+    sub-envs, makes the decisions of N single shields across autoresets and a partial reset
+    (whose info gymnasium fills for the restarted rows only)."""
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    N, kw = 3, {"wind": "random", "max_episode_seconds": 2.0}
+    truth = {"start_at_rest": True}
+    if method == "dob":
+        truth["true_state"] = lambda e, i: i["state"]
+    venv = SyncVectorEnv(
+        [lambda: gym.make("esor_gym/PointMass-v0", **kw)] * N,
+        autoreset_mode=AutoresetMode.SAME_STEP,
+    )
+    model = point_mass_model()
+    sv = ModelShieldedVectorEnv(venv, model, method=method, **truth)
+    assert sv.shield.single.dt == 0.01
+    singles = [
+        SafetyShield.from_model(
+            gym.make("esor_gym/PointMass-v0", **kw), model, method=method, **truth
+        )
+        for _ in range(N)
+    ]
+    sv.reset(seed=5)
+    for i, s in enumerate(singles):
+        s.reset(seed=5 + i)
+    rng = np.random.default_rng(1)
+    ends = 0
+    for step in range(450):
+        if step == 120:
+            sv.reset(options={"reset_mask": np.array([False, True, False])})
+            singles[1].reset()
+        a = rng.uniform(-1, 1, (N, 2)).astype(np.float32)
+        _, _, term, trunc, info = sv.step(a)
+        for i, s in enumerate(singles):
+            _, _, te, tr, inf = s.step(a[i])
+            np.testing.assert_allclose(
+                inf["shield"]["u_safe"], info["shield"]["u_safe"][i], atol=1e-5
+            )
+            assert (te, tr) == (term[i], trunc[i])
+            if te or tr:
+                ends += 1
+                s.reset()
+    assert ends >= 3
+    with pytest.raises(ShieldError, match=r"declares no dt and no noise_bound: pass dt="):
+        ModelShieldedVectorEnv(
+            SyncVectorEnv(
+                [lambda: gym.make("CartPole-v1")], autoreset_mode=AutoresetMode.SAME_STEP
+            ),
+            model,
+        )
+
+
 def test_an_output_only_shield_is_never_handed_the_true_state() -> None:
     """``esor`` behind both model wrappers, given ``true_state``/``true_disturbance`` functions
     (as ``agents`` passes them for every method): the functions are never called."""
