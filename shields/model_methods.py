@@ -448,7 +448,10 @@ class _Privileged(ModelMethod):
             raise ModelShieldError(
                 f"method {self.name!r} is privileged: pass the true state (state=...)"
             )
-        x = np.asarray(state, dtype=np.float64).reshape(-1)
+        try:
+            x = np.asarray(state, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            x = np.zeros(0)  # ragged or not numbers: refused below
         if x.shape != (self.model.n,) or not np.all(np.isfinite(x)):
             raise ModelShieldError(f"state must be {self.model.n} finite numbers, got {state!r}")
         return x
@@ -528,7 +531,10 @@ class OracleMethod(_Privileged):
             return x, np.zeros(0)
         if disturbance is None:
             raise ModelShieldError("the oracle needs the true disturbance (disturbance=...)")
-        d = np.asarray(disturbance, dtype=np.float64).reshape(-1)
+        try:
+            d = np.asarray(disturbance, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            d = np.zeros(0)  # ragged or not numbers: refused below
         if d.shape != (p,) or not np.all(np.isfinite(d)):
             raise ModelShieldError(f"disturbance must be {p} finite numbers, got {disturbance!r}")
         return x, d

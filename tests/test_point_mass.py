@@ -932,6 +932,11 @@ def test_observer_only_use_follows_the_filtered_loop_exactly() -> None:
     oracle = ModelShield(model, method="oracle", **kw)
     with pytest.raises(ModelShieldError, match="output-only"):
         oracle.observe(y, [0.0, 0.0])
+    for ragged in ([[1.0, 2.0], [3.0]], "abc"):  # refused by name, not by numpy
+        with pytest.raises(ModelShieldError, match="state must be 4 finite numbers"):
+            oracle.reset(y, state=ragged, disturbance=[0.0, 0.0])
+    with pytest.raises(ModelShieldError, match="disturbance must be 2 finite numbers"):
+        oracle.reset(y, state=[-8.0, 0.0, 0.0, 0.0], disturbance=[[0.0], [0.0, 1.0]])
 
 
 def test_builtin_barrier_rows_are_the_public_derivation() -> None:
