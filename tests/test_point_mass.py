@@ -292,7 +292,7 @@ def test_own_system_guide_runs_as_written(
 
     doc = Path(__file__).resolve().parents[1] / "docs" / "own-system.md"
     blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), flags=re.S)
-    assert len(blocks) == 5
+    assert len(blocks) == 6
     monkeypatch.chdir(tmp_path)
     ns: dict[str, object] = {"__name__": "__guide__"}
     try:
@@ -308,6 +308,7 @@ def test_own_system_guide_runs_as_written(
     assert set(closest) == {"dob", "ar", "esor"} and min(closest.values()) >= 0.0
     assert closest["esor"] > max(closest["dob"], closest["ar"])  # it knows the least
     assert ns["h_min"] >= 0.0  # type: ignore[operator]
+    assert 0.0 <= ns["closest_batch"] < 5.0  # type: ignore[operator]  # they pass the obstacle
     assert not isinstance(ns["env"], type) and ns["env"].certificate.certified  # type: ignore[attr-defined]
     results = ns["results"]
     assert {k: r.num_timesteps for k, r in results.items()} == {"esor": 512, "none": 512}  # type: ignore[attr-defined]
