@@ -718,21 +718,25 @@ def test_a_partial_reset_keeps_the_continuing_sub_envs_true_states() -> None:
                 np.testing.assert_allclose(info["shield"][key][i], inf["shield"][key], atol=1e-12)
 
 
-@pytest.mark.parametrize("method", ["esor", "dob"])
-def test_gymnasium_sync_vector_env_behind_the_batched_shield(method: str) -> None:
-    """A user's env needs no vector form of its own: gymnasium's ``SyncVectorEnv`` (SAME_STEP
-    autoreset) behind ``ModelShieldedVectorEnv``, ``dt`` and ``noise_bound`` read from the
-    sub-envs, makes the decisions of N single shields across autoresets and a partial reset
-    (whose info gymnasium fills for the restarted rows only)."""
-    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+@pytest.mark.parametrize(
+    ("method", "vector"), [("esor", "sync"), ("dob", "sync"), ("dob", "async")]
+)
+def test_gymnasium_vector_envs_behind_the_batched_shield(method: str, vector: str) -> None:
+    """A user's env needs no vector form of its own: gymnasium's ``SyncVectorEnv`` or
+    ``AsyncVectorEnv`` (SAME_STEP autoreset) behind ``ModelShieldedVectorEnv``, ``dt`` and
+    ``noise_bound`` read from the sub-envs, makes the decisions of N single shields across
+    autoresets and a partial reset (whose info gymnasium fills for the restarted rows only)."""
+    from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 
     from shields.wrappers import ModelShieldedVectorEnv
+
+    VectorEnv = SyncVectorEnv if vector == "sync" else AsyncVectorEnv
 
     N, kw = 3, {"wind": "random", "max_episode_seconds": 2.0}
     truth = {"start_at_rest": True}
     if method == "dob":
         truth["true_state"] = lambda e, i: i["state"]
-    venv = SyncVectorEnv(
+    venv = VectorEnv(
         [lambda: gym.make("esor_gym/PointMass-v0", **kw)] * N,
         autoreset_mode=AutoresetMode.SAME_STEP,
     )
@@ -766,6 +770,7 @@ def test_gymnasium_sync_vector_env_behind_the_batched_shield(method: str) -> Non
                 ends += 1
                 s.reset()
     assert ends >= 3
+    venv.close()
     with pytest.raises(ShieldError, match=r"declares no dt and no noise_bound: pass dt="):
         ModelShieldedVectorEnv(
             SyncVectorEnv(
