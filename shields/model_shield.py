@@ -568,7 +568,8 @@ class ModelShield:
         disturbance: ArrayLike | None = None,
         initial_state: ArrayLike | None = None,
     ) -> None:
-        """Start an episode from its first measurement (and, privileged, the true state).
+        """Start an episode from its first measurement (and, privileged, the true state), with
+        the per-episode counters (``n_steps``, ``n_interventions``, ...) at 0.
 
         ``initial_state``: the start the episode was asked for (an env's
         ``reset(options={"initial_state": ...})``; the wrappers pass it on), checked against a
@@ -580,6 +581,9 @@ class ModelShield:
         self._k = 0
         self._first = True
         self._ready = True
+        # the per-episode counters (the built-in and the batched shields' convention);
+        # n_uncertified_starts counts over the shield's life
+        self.n_steps = self.n_interventions = self.n_infeasible = self.n_nonfinite = 0
         xhat, _, e_x, _ = self._estimate(state, disturbance)
         vals = self._psi_fn(
             *(Interval(xhat[j] - e_x[j], xhat[j] + e_x[j]) for j in range(self.model.n))

@@ -598,8 +598,10 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         sinfo["u_ref"], sinfo["u_safe"] = a, a_safe
         sinfo["interventions"] = sh.n_interventions.copy()
         sinfo["infeasible"] = sh.n_infeasible.copy()
+        sinfo["nonfinite"] = sh.n_nonfinite.copy()
         sinfo["steps"] = sh.n_steps.copy()
         sinfo["certified"] = self.certificate.certified
+        sinfo["start_certified"] = sh.start_certified.copy()
         info["shield"] = sinfo
         done = terminated | truncated
         self._truth = self._privileged(info)  # a step's info holds every sub-env's row

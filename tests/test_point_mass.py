@@ -633,6 +633,13 @@ def test_batched_model_shield_makes_the_single_shields_decisions(method: str) ->
                 atol=1e-5 if method == "esor" else 1e-12,
             )
             assert (te, tr) == (term[i], trunc[i])
+            for key in ("steps", "nonfinite", "start_certified", "certified"):  # the counters
+                assert (
+                    inf["shield"][key]
+                    == np.asarray(info["shield"][key]).reshape(-1)[
+                        i if np.ndim(info["shield"][key]) else 0
+                    ]
+                )
             if te or tr:
                 ends += 1
                 s.reset()
