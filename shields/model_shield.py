@@ -834,6 +834,7 @@ class BatchModelShield:
         parts = [e for bc in model.barrier_chains for e in (bc.a, *bc.b, *bc.e)]
         grads = [sp.diff(e, xi) for e in parts for xi in x]
         self._values = sp.lambdify(x, parts + grads, modules="numpy", cse=True)
+        self._values_buf = np.empty((N, len(parts) + len(grads)))  # filled column by column
         self._n_parts = len(parts)
         self._nr, self._npart = rows.n_rows, 1 + m + p
         self._k = np.zeros(N, dtype=np.int64)
@@ -945,7 +946,9 @@ class BatchModelShield:
             ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
         xhat, dhat = self._method.estimate(state, disturbance)
         k = np.minimum(self._k, len(sh.state_error) - 1)
-        out = np.stack([np.broadcast_to(v, (N,)) for v in self._values(*xhat.T)], axis=1)
+        out = self._values_buf  # a constant part is a scalar: the assignment broadcasts it
+        for j, v in enumerate(self._values(*xhat.T)):
+            out[:, j] = v
         nr, npart = self._nr, self._npart
         V = out[:, : self._n_parts].reshape(N, nr, npart)
         G = np.abs(out[:, self._n_parts :]).reshape(N, nr, npart * n)
