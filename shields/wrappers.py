@@ -329,6 +329,31 @@ def _affine_maps(
     return to_input, to_action
 
 
+def _truth_functions(
+    shield: Any,
+    true_state: Callable[[Any, dict[str, Any]], Any] | None,
+    true_disturbance: Callable[[Any, dict[str, Any]], Any] | None,
+    rows: str,
+) -> tuple[Any, Any]:
+    """The functions a model wrapper calls for the truth, checked against its shield's method:
+    a privileged method needs ``true_state`` (the oracle also ``true_disturbance``); an
+    output-only one gets neither, even where the caller gave them."""
+    method, p = shield.method, shield.model.p
+    if shield.privileged and true_state is None:
+        raise ShieldError(
+            f"method {method!r} is privileged: pass true_state=lambda env, info: ... "
+            f"(the true state{rows})"
+        )
+    if shield.reads_disturbance and p and true_disturbance is None:
+        raise ShieldError(
+            f"method {method!r} reads the true disturbance: pass "
+            f"true_disturbance=lambda env, info: ... (the true disturbance{rows})"
+        )
+    if not shield.privileged:
+        return None, None
+    return true_state, true_disturbance
+
+
 def _privileged_args(
     true_state: Callable[[Any, dict[str, Any]], Any] | None,
     true_disturbance: Callable[[Any, dict[str, Any]], Any] | None,
@@ -398,15 +423,9 @@ class ModelSafetyShield(gym.Wrapper):
         self.shield = ModelShield(
             model, dt=float(dt), method=method, noise_bound=noise_bound, **settings
         )
-        if self.shield.privileged and true_state is None:
-            raise ShieldError(
-                f"method {method!r} is privileged: pass true_state=lambda env, info: ..."
-            )
-        if self.shield.reads_disturbance and model.p and true_disturbance is None:
-            raise ShieldError(
-                f"method {method!r} reads the true disturbance: pass "
-                "true_disturbance=lambda env, info: ..."
-            )
+        self._true_state, self._true_disturbance = _truth_functions(
+            self.shield, true_state, true_disturbance, ""
+        )
         self._outputs = outputs if outputs is not None else (lambda obs: obs)
         if (action_to_input is None) != (input_to_action is None):
             raise ShieldError("give both action_to_input= and input_to_action=, or neither")
@@ -419,9 +438,6 @@ class ModelSafetyShield(gym.Wrapper):
         self._to_action = input_to_action
         # the observers absorb the input the env receives, after the action's rounding
         self.shield.applied_input = lambda u: self._to_input(self._to_action(u))
-        # an output-only method is never handed the truth, even where the user gave it
-        self._true_state = true_state if self.shield.privileged else None
-        self._true_disturbance = true_disturbance if self.shield.privileged else None
         self._obs: Any = None
         self._info: dict[str, Any] = {}
 
@@ -534,26 +550,15 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
                 "period) and noise_bound= (0 for exact outputs)"
             )
         single = ModelShield(model, dt=float(dt), noise_bound=noise, **settings)
-        method = single.method
-        if single.privileged and true_state is None:
-            raise ShieldError(
-                f"method {method!r} is privileged: pass true_state=lambda env, info: ... "
-                "(the (N, n) true states)"
-            )
-        if single.reads_disturbance and model.p and true_disturbance is None:
-            raise ShieldError(
-                f"method {method!r} reads the true disturbance: pass "
-                "true_disturbance=lambda env, info: ... (the (N, p) disturbances)"
-            )
+        self._true_state, self._true_disturbance = _truth_functions(
+            single, true_state, true_disturbance, " (N rows)"
+        )
         self.shield = BatchModelShield(single, env.num_envs)
         self.certificate = single.certificate
         self._to_input, self._to_action = _affine_maps(
             env.single_action_space, model.input_low, model.input_high
         )
         self.shield.applied_input = lambda U: self._to_input(self._to_action(U))
-        # an output-only method is never handed the truth, even where the user gave it
-        self._true_state = true_state if self.shield.privileged else None
-        self._true_disturbance = true_disturbance if self.shield.privileged else None
         self._obs: Any = None
         self._truth: dict[str, Any] = {}  # the privileged keywords of the next filter
 
