@@ -293,7 +293,9 @@ class ModelShield:
         self._cell_low = tuple(float(v) for v in r.grid_low)
         self._cell_top = tuple(int(c) - 1 for c in r.counts)
         self._cell_strides = tuple(int(v) for v in r.strides)
-        self._qp = DenseQP(m, n_rows, box=True, check=False)
+        # free_check off: filter() runs that check itself before calling the QP, so DenseQP
+        # would only repeat it (and fail) on the steps that reach it.
+        self._qp = DenseQP(m, n_rows, box=True, check=False, free_check=False)
         self._P = np.eye(m)
         self._q = np.zeros(m)
         self._C = np.zeros((n_rows, m))
@@ -579,7 +581,6 @@ class ModelShield:
         moving = self._moving_start(initial_state)
         self._method.reset(y)
         self._k = 0
-        self._first = True
         self._ready = True
         # the per-episode counters (the built-in and the batched shields' convention);
         # n_uncertified_starts counts over the shield's life
@@ -751,12 +752,13 @@ class ModelShield:
         C, l = self._C, self._l
         self._q[:] = -ur
         ref_clipped = np.minimum(np.maximum(ur, self.u_low), self.u_high)
-        if not self._first and bool(((C * ref_clipped).sum(axis=1) >= l).all()):
+        if bool(((C * ref_clipped).sum(axis=1) >= l).all()):
             # DenseQP's free check, on the arrays at hand: the clipped reference meets every
-            # row, so it is the exact optimum (NaN rows compare false and go to the QP)
+            # row, so it is the exact optimum (NaN rows compare false and go to the QP), on
+            # every step, as the batched shield decides
             u, found, solve_time = ref_clipped, True, 0.0
         else:
-            if self._first:
+            if self._first:  # the QP's first solve hands it the whole problem
                 res = self._qp.solve(
                     P=self._P, q=self._q, C=C, l=l, u=self._u_inf, lb=self.u_low, ub=self.u_high
                 )
