@@ -595,11 +595,16 @@ class _DisturbedStates(_Privileged):
     """A privileged baseline that estimates each channel ``d_k`` on the state equation it enters,
     ``x_s' = F_s(x, u) + d_k`` with ``F = f + g u`` of the nominal model: the shared set-up of
     ``dob`` and ``ar`` (the channels' states, ``F`` compiled, the box's cells, the start at the
-    middle of each range)."""
+    middle of each range).
+
+    The observer runs as its batched form with one row (``_core``, set by the subclass): the
+    start on an episode's first state and the absorption of each period on the first read of
+    the next step are written once, in :class:`_BatchDisturbedStates`, for both shields.
+    """
 
     #: the error-schedule horizon: the transient from the start is tabulated this many steps
     _horizon: ClassVar[int] = 20_000
-    _obs: Any  #: the subclass's observer (its per-episode state)
+    _core: _BatchDisturbedStates  #: the observer, as a batch of one (set by the subclass)
 
     def __init__(self, shield: ModelShield, **settings: Any) -> None:
         super().__init__(shield)
@@ -619,8 +624,6 @@ class _DisturbedStates(_Privileged):
         self._F = sp.lambdify((*model.x, *model.u), nominal, modules="math", cse=True)
         self._mid = 0.5 * (sh.d_low + sh.d_high)
         self._half = 0.5 * (sh.d_high - sh.d_low)
-        self._x: FloatArray | None = None  # the state of this step (read by estimate)
-        self._F_last: FloatArray | None = None  # F(x(k), u(k)) of the period that just ended
 
     def _max(self, exprs: list[sp.Expr]) -> FloatArray:
         """``max |e|`` of each expression of ``(x, u, d)`` over the box (4096 cells), the
@@ -647,81 +650,102 @@ class _DisturbedStates(_Privileged):
         return np.minimum(rows, 2.0 * e0)
 
     def reset(self, y0: FloatArray) -> None:
-        self._x = None
-        self._F_last = None
+        self._core.restart(None)
 
     def estimate(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
         x = self._state(state)
-        if self._x is None:  # the episode's first state
-            self._start(x)
-        elif self._F_last is not None:  # the first read of a new step: absorb the period
-            self._advance(x, self._F_last)
-            self._F_last = None
-        self._x = x
-        sh = self.shield
-        return x, np.minimum(np.maximum(self._dhat(), sh.d_low), sh.d_high)
+        return x, self._core.read(x[None, :])[0]
 
     def peek(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
-        # reading a new step's state advances the observer (``_obs``): do it on a copy of it
+        # reading a new step's state advances the observer: do it on a copy of it
         twin = copy.copy(self)
-        twin._obs = copy.deepcopy(self._obs)
+        twin._core = self._core.copy()
         return twin.estimate(state, disturbance)
 
     def absorb(self, y: FloatArray, u: FloatArray) -> None:
-        if self._x is None:
-            raise ModelShieldError(f"method {self.name!r}: absorb before the step's estimate")
-        self._F_last = np.array(self._F(*self._x.tolist(), *u.tolist()), dtype=np.float64)
-
-    def _start(self, x: FloatArray) -> None:
-        raise NotImplementedError
-
-    def _advance(self, x: FloatArray, F: FloatArray) -> None:
-        raise NotImplementedError
-
-    def _dhat(self) -> FloatArray:
-        raise NotImplementedError
+        x = self._core.current(self.name)
+        # F on floats (math functions), the period's known part of the next read
+        F = np.array(self._F(*x[0].tolist(), *u.tolist()), dtype=np.float64)
+        self._core.hold(F[None, :])
 
 
 class _BatchDisturbedStates(_BatchPrivileged):
     """``dob`` or ``ar`` on columns: each sub-env's observer starts at its first state (the
-    middle of each range) and then absorbs its periods, as the single method's does."""
+    middle of each range) and then absorbs its periods. The single method runs this with one
+    row (``_DisturbedStates._core``), so the two cannot drift apart."""
 
     method: _DisturbedStates
+    _obs: Any  #: the subclass's observer of the N rows
 
     def __init__(self, method: _DisturbedStates, num_envs: int) -> None:
         super().__init__(method, num_envs)
-        model = self.model
-        self._F = sp.lambdify((*model.x, *model.u), method._nominal, modules="numpy", cse=True)
+        self._F: Any = None  # F on columns, compiled on the first absorb (the single method
+        # evaluates F on floats and never needs it)
         self._fresh = np.ones(num_envs, dtype=bool)  # sub-envs whose next state is a start
-        self._x: FloatArray | None = None
-        self._F_last: FloatArray | None = None
+        self._x: FloatArray | None = None  # the states of this step (read by absorb)
+        self._F_last: FloatArray | None = None  # F(x(k), u(k)) of the period that just ended
 
     def reset(self, rows: NDArray[np.bool_], Y: FloatArray) -> None:
-        self._fresh |= rows
+        self.restart(rows)
+
+    def restart(self, rows: NDArray[np.bool_] | None) -> None:
+        """The next read of ``rows`` (all if None) starts their observers afresh."""
+        if rows is None:  # a new episode everywhere: nothing of the last one is absorbed
+            self._fresh[:] = True
+            self._x = self._F_last = None
+        else:
+            self._fresh |= rows
 
     def estimate(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
         x = self._states(state)
-        if self._F_last is not None:  # the first read of a new step: absorb the period
-            self._advance(x, self._F_last)  # (a restarted row is overwritten just below)
+        return x, self.read(x)
+
+    def read(self, x: FloatArray) -> FloatArray:
+        """The clipped estimates ``(N, p)`` at the step's checked states ``x`` (N, n): the
+        first read of a step absorbs the period that ended at ``x``, and the rows marked by
+        :meth:`restart` start at ``x`` (after that absorption, which they overwrite)."""
+        if self._F_last is not None:
+            self._advance(x, self._F_last)
             self._F_last = None
         if self._fresh.any():
             self._start(x, None if self._fresh.all() else self._fresh.copy())
             self._fresh[:] = False
         self._x = x
         sh = self.shield
-        return x, np.minimum(np.maximum(self._dhat(), sh.d_low), sh.d_high)
+        return np.minimum(np.maximum(self._dhat(), sh.d_low), sh.d_high)
+
+    def current(self, name: str) -> FloatArray:
+        """The states of this step's read (refused before one)."""
+        if self._x is None:
+            raise ModelShieldError(f"method {name!r}: absorb before the step's estimate")
+        return self._x
+
+    def hold(self, F: FloatArray) -> None:
+        """The known parts ``F(x(k), u(k))`` (N, n) of the period the next read absorbs."""
+        self._F_last = F
 
     def absorb(self, Y: FloatArray, U: FloatArray, xhat: FloatArray) -> None:
-        if self._x is None:
-            raise ModelShieldError(f"method {self.method.name!r}: absorb before the estimate")
-        cols = self._F(*self._x.T, *U.T)
-        self._F_last = np.column_stack([np.broadcast_to(v, (self.num_envs,)) for v in cols])
+        x = self.current(self.method.name)
+        if self._F is None:
+            model = self.model
+            self._F = sp.lambdify(
+                (*model.x, *model.u), self.method._nominal, modules="numpy", cse=True
+            )
+        cols = self._F(*x.T, *U.T)
+        self.hold(np.column_stack([np.broadcast_to(v, (self.num_envs,)) for v in cols]))
+
+    def copy(self) -> _BatchDisturbedStates:
+        """A copy whose reads do not advance this one's observer (for ``peek``)."""
+        twin = copy.copy(self)
+        twin._obs = copy.deepcopy(self._obs)
+        twin._fresh = self._fresh.copy()
+        return twin
 
     @abstractmethod
     def _start(self, x: FloatArray, rows: NDArray[np.bool_] | None) -> None:
@@ -819,7 +843,7 @@ class DOBMethod(_DisturbedStates):
         )
         self.lam = math.exp(-self.k_b * sh.dt)
         self.disturbance_error = self._schedule(self._half, self.steady, self.lam)
-        self._obs = CBFDisturbanceObserver(self.k_b, sh.dt, batch_size=max(p, 1))
+        self._core = _BatchDOB(self, 1)
 
     def numbers(self) -> dict[str, float]:
         out = {"k_b": self.k_b}
@@ -827,19 +851,6 @@ class DOBMethod(_DisturbedStates):
             out[f"dob_bound[{dist.name}]"] = float(b)
             out[f"dob_hold_error[{dist.name}]"] = float(eps)
         return out
-
-    def _start(self, x: FloatArray) -> None:
-        if self.model.p:
-            self._obs.reset(x[self._states], self._mid)
-
-    def _advance(self, x: FloatArray, F: FloatArray) -> None:
-        if self.model.p:
-            self._obs.update(x[self._states], F[self._states])
-
-    def _dhat(self) -> FloatArray:
-        if not self.model.p:
-            return np.zeros(0)
-        return np.asarray(self._obs.dhat, dtype=np.float64)
 
     def batch(self, num_envs: int) -> BatchModelMethod:
         return _BatchDOB(self, num_envs)
@@ -883,7 +894,7 @@ class ARMethod(_DisturbedStates):
         rows = np.vstack([e0, np.minimum(self.gamma, 2.0 * e0)]) if model.p else np.zeros((2, 0))
         self.disturbance_error = rows
         self.state_error = np.zeros((2, n))
-        self._obs = PiecewiseConstantEstimator(n, self.gain, sh.dt)
+        self._core = _BatchAR(self, 1)
 
     def numbers(self) -> dict[str, float]:
         return {
@@ -892,17 +903,6 @@ class ARMethod(_DisturbedStates):
             "ar_phi": self.phi,
             "ar_l_known": self.l_known,
         }
-
-    def _start(self, x: FloatArray) -> None:
-        d0 = np.zeros(self.model.n)
-        d0[self._states] = self._mid
-        self._obs.reset(x, d0)
-
-    def _advance(self, x: FloatArray, F: FloatArray) -> None:
-        self._obs.update(x, F)
-
-    def _dhat(self) -> FloatArray:
-        return np.asarray(self._obs.dhat, dtype=np.float64)[self._states]
 
     def batch(self, num_envs: int) -> BatchModelMethod:
         return _BatchAR(self, num_envs)
