@@ -151,6 +151,30 @@ def _finite_vector(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
     return arr
 
 
+def _symbolic(what: str, fn: Callable[[Sequence[sp.Symbol]], Any], x: Sequence[sp.Symbol]) -> Any:
+    """``fn(x)`` on the state's SymPy symbols, with a failure turned into a :class:`ModelError`
+    that says how to write it (numpy's and math's functions do not take symbols)."""
+    try:
+        return fn(x)
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise ModelError(
+            f"{what} failed on the state's SymPy symbols ({type(exc).__name__}: {exc}); write "
+            "it with ordinary arithmetic and sympy functions (sympy.sin, sympy.sqrt, ...; "
+            "not numpy.sin or math.sin), with no branches on the state's value (if, max, "
+            "np.maximum): the shield differentiates it"
+        ) from None
+
+
+def _expressions(what: str, values: Any) -> list[sp.Expr]:
+    """``values`` as a list of SymPy expressions, or a :class:`ModelError` naming ``what``."""
+    try:
+        return [sp.sympify(v) for v in values]
+    except (TypeError, sp.SympifyError) as exc:
+        raise ModelError(
+            f"{what} must be a sequence of expressions, got {values!r}: {exc}"
+        ) from None
+
+
 def _is_zero(expr: sp.Expr) -> bool:
     return sp.simplify(expr) == 0
 
@@ -232,11 +256,23 @@ class ControlAffineModel:
         if np.any(self.state_low >= self.state_high):
             raise ModelError(f"need state_low < state_high, got {state_low!r}, {state_high!r}")
 
-        fx = [sp.sympify(v) for v in f(self.x)]
+        fx = _expressions("f(x)", _symbolic("f(x)", f, self.x))
         if len(fx) != n:
             raise ModelError(f"f must return {n} expressions (one per state), got {len(fx)}")
-        gx_rows = g(self.x)
-        gx = sp.Matrix([[sp.sympify(v) for v in row] for row in gx_rows])
+        gx_rows = _symbolic("g(x)", g, self.x)
+        try:
+            rows = [_expressions("a row of g(x)", row) for row in gx_rows]
+        except (TypeError, ModelError):
+            raise ModelError(
+                f"g must return {n} rows (one per state) of {m} entries (one per input), e.g. "
+                f"[[0], [1]] for n = 2, m = 1; got {gx_rows!r}"
+            ) from None
+        if len({len(row) for row in rows}) > 1:
+            raise ModelError(
+                f"g must return {n} rows of {m} entries (states x inputs); its rows have "
+                f"{[len(row) for row in rows]} entries"
+            )
+        gx = sp.Matrix(rows) if rows and rows[0] else sp.zeros(len(rows), 0)
         if gx.shape != (n, m):
             raise ModelError(f"g must return an {n} x {m} matrix (states x inputs), got {gx.shape}")
         E = sp.zeros(n, p)
@@ -275,7 +311,7 @@ class ControlAffineModel:
         if unknown:
             raise ModelError(f"f or g use symbols that are not states: {sorted(map(str, unknown))}")
 
-        ys = [sp.sympify(v) for v in outputs(self.x)]
+        ys = _expressions("outputs(x)", _symbolic("outputs(x)", outputs, self.x))
         if not ys:
             raise ModelError("the model needs at least one measured output")
         names = (
@@ -397,7 +433,13 @@ class ControlAffineModel:
     def _barrier(self, barrier: Barrier) -> BarrierChain:
         if not isinstance(barrier, Barrier):
             raise ModelError(f"barriers must be Barrier objects, got {barrier!r}")
-        h = sp.expand(sp.sympify(barrier.h(self.x)))
+        value = _symbolic(f"barrier {barrier.name!r}: h(x)", barrier.h, self.x)
+        try:
+            h = sp.expand(sp.sympify(value))
+        except (TypeError, sp.SympifyError):
+            raise ModelError(
+                f"barrier {barrier.name!r}: h(x) must return one expression, got {value!r}"
+            ) from None
         if h.free_symbols - set(self.x):
             raise ModelError(f"barrier {barrier.name!r} uses symbols that are not states")
         # The relative degree does not depend on the rates: L_g (L_f psi + alpha psi) = L_g L_f

@@ -53,3 +53,33 @@ def batch_mask(mask: Any, batch_size: int, ready: bool) -> Any:
     if not ready and not rows.all():
         raise ValueError("reset: the first reset of a batch must start every observer (no mask)")
     return rows
+
+
+def per_entry(name: str, value: Any, n: int, what: str = "output") -> Any:
+    """``value`` (one number, or ``n`` of them: one per ``what``) as a float array of shape
+    ``(n,)``, or ``ValueError`` naming the expected length (numpy's broadcast message names
+    neither the argument nor the fix)."""
+    expected = "one number" if n == 1 else f"a number or {n} numbers (one per {what})"
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {expected}, got {value!r}") from None
+    if arr.ndim > 1 or (arr.ndim == 1 and arr.shape != (n,)):
+        raise ValueError(f"{name} must be {expected}, got shape {arr.shape}")
+    return np.broadcast_to(arr, (n,)).copy()
+
+
+def flag(name: str, value: Any) -> bool:
+    """``value`` as a bool; anything but a bool (``"no"`` is truthy) raises ``TypeError``."""
+    if not isinstance(value, bool | np.bool_):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def count(name: str, value: Any, low: int) -> int:
+    """``value`` as an int >= ``low``, or ``ValueError`` (``TypeError`` for a non-integer)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name} must be an integer >= {low}, got {value!r}")
+    if value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value}")
+    return int(value)

@@ -128,7 +128,9 @@ class Certificate:
         """A readable account: what was certified and, if not, every violated condition."""
         what = " ".join(x for x in (self.plant, self.method, f"barrier={self.barrier}") if x)
         if self.certified:
-            return f"{what}: certified ({len(self.checks)} conditions hold)"
+            k = len(self.checks)
+            held = "1 condition holds" if k == 1 else f"{k} conditions hold"
+            return f"{what}: certified ({held})"
         lines = [f"{what}: not certified, {len(self.reasons)} condition(s) violated:"]
         lines += [f"  - {r}" for r in self.reasons]
         lines.append("  (certify='warn' runs it anyway, without the guarantee)")

@@ -37,6 +37,7 @@ import sympy as sp
 from numpy.typing import ArrayLike, NDArray
 
 from shields._registry import add
+from shields._validation import per_entry
 from shields.bounds import best_bandwidth, eso_error_schedule, eso_gains
 from shields.certificate import Check
 from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
@@ -207,7 +208,12 @@ class ESOMethod(ModelMethod):
         if omega_c is None:
             omegas: list[float | None] = [None] * len(chains)
         else:
-            arr = np.broadcast_to(np.asarray(omega_c, dtype=np.float64), (len(chains),))
+            try:
+                arr = per_entry("omega_c", omega_c, len(chains))
+            except ValueError as exc:
+                raise ModelShieldError(
+                    f"{exc} (outputs: {', '.join(model.output_names)})"
+                ) from None
             if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
                 raise ModelShieldError(f"omega_c must be > 0 per output, got {omega_c!r}")
             omegas = [float(v) for v in arr]
@@ -449,7 +455,7 @@ class _Privileged(ModelMethod):
                 f"method {self.name!r} is privileged: pass the true state (state=...)"
             )
         try:
-            x = np.asarray(state, dtype=np.float64).reshape(-1)
+            x = np.array(state, dtype=np.float64).reshape(-1)  # a copy: the info keeps it
         except (TypeError, ValueError):
             x = np.zeros(0)  # ragged or not numbers: refused below
         if x.shape != (self.model.n,) or not np.all(np.isfinite(x)):
@@ -532,7 +538,7 @@ class OracleMethod(_Privileged):
         if disturbance is None:
             raise ModelShieldError("the oracle needs the true disturbance (disturbance=...)")
         try:
-            d = np.asarray(disturbance, dtype=np.float64).reshape(-1)
+            d = np.array(disturbance, dtype=np.float64).reshape(-1)  # a copy, as the state
         except (TypeError, ValueError):
             d = np.zeros(0)  # ragged or not numbers: refused below
         if d.shape != (p,) or not np.all(np.isfinite(d)):

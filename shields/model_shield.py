@@ -61,6 +61,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from esor_gym.model import ControlAffineModel
+from shields._validation import count, flag, per_entry
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
 from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
 from shields.model_methods import (
@@ -218,19 +219,34 @@ class ModelShield:
             )
         if not model.barrier_chains:
             raise ModelShieldError(f"model {model.name!r} declares no barrier to keep")
-        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0.0):
+        if not (
+            isinstance(dt, int | float | np.floating | np.integer)
+            and not isinstance(dt, bool)
+            and math.isfinite(dt)
+            and dt > 0.0
+        ):
             raise ModelShieldError(f"dt must be a finite number > 0, got {dt!r}")
         k_b, ar_gain = _positive_setting("k_b", k_b), _positive_setting("ar_gain", ar_gain)
+        try:
+            start_at_rest = flag("start_at_rest", start_at_rest)
+            cells = count("cells", cells, 1)
+            # 0 rounds checks the first grid only; a negative count would check no cell at all
+            max_refinements = count("max_refinements", max_refinements, 0)
+        except (TypeError, ValueError) as exc:
+            raise ModelShieldError(str(exc)) from None
         self.model = model
         self.dt = float(dt)
         self.method = method
-        self.start_at_rest = bool(start_at_rest)
+        self.start_at_rest = start_at_rest
         self.privileged = MODEL_METHODS[method].privileged
         self.reads_disturbance = MODEL_METHODS[method].reads_disturbance
         self.timing = bool(timing)
         m, p = model.m, model.p
         self.n_outputs = len(model.chains)
-        nu = np.broadcast_to(np.asarray(noise_bound, dtype=np.float64), (self.n_outputs,)).copy()
+        try:
+            nu = per_entry("noise_bound", noise_bound, self.n_outputs)
+        except ValueError as exc:
+            raise ModelShieldError(f"{exc} (outputs: {', '.join(model.output_names)})") from None
         if not np.all(np.isfinite(nu)) or np.any(nu < 0.0):
             raise ModelShieldError(
                 f"noise_bound must be finite and >= 0 per output, got {noise_bound!r}"
@@ -307,6 +323,7 @@ class ModelShield:
         self.n_uncertified_starts = 0
         self.start_certified = True
         self._warned_start = False
+        self._warned_box = False
         self._ready = False
         self._rates_fn: Callable[..., Any] | None = None
         #: ``u -> the input the plant receives`` for a chosen ``u`` (e.g. after the env's
@@ -452,7 +469,7 @@ class ModelShield:
         total_volume = float(np.prod(width))
         failed_volume = 0.0
         checked = 0
-        worst: tuple[float, FloatArray] | None = None
+        worst: tuple[float, FloatArray, int] | None = None
         for rnd in range(max_refinements + 1):
             if len(clo) == 0:
                 break
@@ -485,8 +502,10 @@ class ModelShield:
                 psi_low.append(bc.alphas[-1] * np.maximum(tv[n_rows + r].lo, -lip))
             ok = np.zeros(len(clo), dtype=bool)
             best = np.full(len(clo), -np.inf)
+            binding = np.zeros(len(clo), dtype=np.intp)  # the row that fails at the best input
             for uv in verts:
                 low = np.full(len(clo), np.inf)
+                row_of_low = np.zeros(len(clo), dtype=np.intp)
                 for r in range(n_rows):
                     acc = tv[r] + psi_low[r]
                     for i in range(m):
@@ -495,13 +514,20 @@ class ModelShield:
                         acc = acc + parts[r * npart + 1 + m + k] * Interval(
                             self.d_low[k], self.d_high[k]
                         )
-                    low = np.minimum(low, acc.lo - margin[r])
+                    row_low = acc.lo - margin[r]
+                    row_of_low = np.where(row_low < low, r, row_of_low)
+                    low = np.minimum(low, row_low)
                 ok |= low >= 0.0
+                binding = np.where(low > best, row_of_low, binding)
                 best = np.maximum(best, low)
             bad_lo, bad_hi = clo[~ok], chi[~ok]
             if len(bad_lo) and (worst is None or best[~ok].min() < worst[0]):
                 i = int(np.argmin(best[~ok]))
-                worst = (float(best[~ok][i]), 0.5 * (bad_lo[i] + bad_hi[i]))
+                worst = (
+                    float(best[~ok][i]),
+                    0.5 * (bad_lo[i] + bad_hi[i]),
+                    int(binding[~ok][i]),
+                )
             if rnd == max_refinements or len(bad_lo) == 0:
                 failed_volume = (
                     float(np.prod(bad_hi - bad_lo, axis=1).sum()) if len(bad_lo) else 0.0
@@ -528,7 +554,11 @@ class ModelShield:
         numbers["invariance_failed_fraction"] = frac
         where = ""
         if worst is not None and frac > 0.0:
-            where = ", e.g. near x = (" + ", ".join(f"{v:.3g}" for v in worst[1]) + ")"
+            state = ", ".join(
+                f"{name} = {v:.3g}" for name, v in zip(model.state_names, worst[1], strict=True)
+            )
+            row = model.barrier_chains[worst[2]].name
+            where = f", e.g. near ({state}), where barrier {row!r} fails by {-worst[0]:.3g}"
         checks.append(
             Check(
                 "invariance",
@@ -682,10 +712,12 @@ class ModelShield:
     def _estimate(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """The method's estimates and the error bounds of this step."""
-        k = min(self._k, len(self.state_error) - 1)
+        """The method's estimates and the error bounds of this step (each schedule's own row:
+        a method's two schedules may differ in length, the last row holding from then on)."""
+        k = self._k
         xhat, dhat = self._method.estimate(state, disturbance)
-        return xhat, dhat, self.state_error[k], self.disturbance_error[k]
+        e_x = self.state_error[min(k, len(self.state_error) - 1)]
+        return xhat, dhat, e_x, self.disturbance_error[min(k, len(self.disturbance_error) - 1)]
 
     def filter(
         self,
@@ -699,16 +731,19 @@ class ModelShield:
 
         Returns ``(u_safe, info)``; the ESOs then absorb ``y`` with ``u_safe``.
         """
+        if not self._ready:
+            raise ModelShieldError("ModelShield.filter called before reset(y0)")
         model = self.model
         n, m, p = model.n, model.m, model.p
         yv = self._outputs(y)
-        ur = np.asarray(u_ref, dtype=np.float64).reshape(-1)
+        ur = np.array(u_ref, dtype=np.float64).reshape(-1)  # a copy: the info keeps it
         if ur.shape != (m,):
             raise ModelShieldError(f"u_ref must have {m} entries, got shape {np.shape(u_ref)}")
         nonfinite = not np.isfinite(ur).all()
         if nonfinite:
             ur = np.clip(np.zeros(m), self.u_low, self.u_high)
-        xhat, dhat, _, e_d = self._estimate(state, disturbance)
+        xhat, dhat, e_x, e_d = self._estimate(state, disturbance)
+        outside = bool(self._outside_box(xhat, e_x))
         k = min(self._k, len(self._first_order) - 1)
         rows = self._rows
         nr = rows.n_rows
@@ -716,9 +751,10 @@ class ModelShield:
         xs = xhat.tolist()  # Python floats: the compiled rows' arithmetic is cheaper on them
         try:
             out = np.array(rows.values(*xs), dtype=np.float64)
-        except (ArithmeticError, TypeError):
-            # a division by an exact 0, an overflow or a complex power: numpy's scalars give
-            # inf or nan there, as the rows' numpy evaluation always did (the QP then refuses)
+        except (ArithmeticError, TypeError, ValueError):
+            # a division by an exact 0, an overflow, a complex power or a math domain error:
+            # numpy's scalars give inf or nan there, as the rows' numpy evaluation always did
+            # (the rows are then refused below)
             with np.errstate(all="ignore"):
                 out = np.array(rows.values(*xhat), dtype=np.float64)
         V = out[: nr * npart].reshape(nr, npart)
@@ -757,6 +793,10 @@ class ModelShield:
             # row, so it is the exact optimum (NaN rows compare false and go to the QP), on
             # every step, as the batched shield decides
             u, found, solve_time = ref_clipped, True, 0.0
+        elif not (np.isfinite(C).all() and np.isfinite(l).all()):
+            # rows the model could not evaluate at the estimate (inf or nan): no input is
+            # provably safe there; the clipped reference goes on, flagged infeasible
+            u, found, solve_time = ref_clipped, False, 0.0
         else:
             if self._first:  # the QP's first solve hands it the whole problem
                 res = self._qp.solve(
@@ -789,10 +829,35 @@ class ModelShield:
             "state_estimate": xhat,
             "disturbance_estimate": dhat,
             "nonfinite_ref": nonfinite,
+            "outside_box": outside,
         }
         if self.timing:
             info["solve_time"] = solve_time
         return u, info
+
+    def _outside_box(self, xhat: FloatArray, e_x: FloatArray) -> Any:
+        """Whether the state is provably outside the model's box (the estimate farther out than
+        its error bound), per row of ``xhat`` (``(n,)`` or ``(N, n)``); warns once.
+
+        The certificate, the margins' Hessian and rate bounds all hold over the box only (an
+        assumption of the model, SPEC section 8): outside it the guarantee is void.
+        """
+        lo, hi = self.model.state_low, self.model.state_high
+        out = ((xhat < lo - e_x) | (xhat > hi + e_x)).any(axis=-1)
+        if not self._warned_box and np.any(out):
+            self._warned_box = True
+            x = xhat if xhat.ndim == 1 else xhat[int(np.flatnonzero(out)[0])]
+            j = int(np.flatnonzero((x < lo - e_x) | (x > hi + e_x))[0])
+            warnings.warn(
+                f"{self.model.name}: the state left the declared box ({self.model.state_names[j]}"
+                f" = {x[j]:.4g} outside [{lo[j]:.4g}, {hi[j]:.4g}] by more than its error bound):"
+                " the certificate and the margins hold in the box only. Add barriers that keep "
+                "the state inside it, or end the episode when it leaves "
+                "(info['shield']['outside_box'] flags such steps)",
+                UncertifiedWarning,
+                stacklevel=3,
+            )
+        return out
 
 
 class BatchModelShield:
@@ -820,7 +885,9 @@ class BatchModelShield:
             )
         if shield.model.m > 2:
             raise ModelShieldError(
-                f"the batched QP is exact for m <= 2 inputs; this model has {shield.model.m}"
+                f"the batched QP is exact for m <= 2 inputs; this model has {shield.model.m}: "
+                "shield each env with SafetyShield.from_model (its proxsuite QP takes any "
+                "number of inputs), in gymnasium's SyncVectorEnv if you need a vector env"
             )
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ModelShieldError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -940,7 +1007,7 @@ class BatchModelShield:
         sh, model = self.single, self.model
         N, n, m = self.num_envs, model.n, model.m
         Yv = self._outputs(Y)
-        ur = np.asarray(U_ref, dtype=np.float64)
+        ur = np.array(U_ref, dtype=np.float64)  # a copy: the info keeps it
         if ur.shape != (N, m):
             raise ModelShieldError(f"U_ref must have shape ({N}, {m}), got {ur.shape}")
         bad = ~np.all(np.isfinite(ur), axis=1)
@@ -948,6 +1015,7 @@ class BatchModelShield:
             ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
         xhat, dhat = self._method.estimate(state, disturbance)
         k = np.minimum(self._k, len(sh.state_error) - 1)
+        outside = sh._outside_box(xhat, sh.state_error[k])
         out = self._values_buf  # a constant part is a scalar: the assignment broadcasts it
         for j, v in enumerate(self._values(*xhat.T)):
             out[:, j] = v
@@ -964,7 +1032,7 @@ class BatchModelShield:
             r.sd_near[:, cell].T,
             sh.dt,
             dhat,
-            sh.disturbance_error[np.minimum(k, len(sh.disturbance_error) - 1)],
+            sh.disturbance_error[np.minimum(self._k, len(sh.disturbance_error) - 1)],
             sh.d_low,
             sh.d_high,
             m,
@@ -1000,6 +1068,7 @@ class BatchModelShield:
             "u_safe": U,
             "intervened": intervened,
             "feasible": found,
+            "outside_box": outside,
             "margin": margin,
             "state_estimate": xhat,
             "disturbance_estimate": dhat,

@@ -8,6 +8,7 @@ state from ``info["state"]`` (and the oracle ``info["disturbance"]``), and says 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, SupportsFloat
 
@@ -303,9 +304,11 @@ class ShieldedPolicy:
 
 
 def _affine_maps(
-    space: gym.Space, low: np.ndarray, high: np.ndarray
+    space: gym.Space, low: np.ndarray, high: np.ndarray, num_envs: int | None = None
 ) -> tuple[Callable[[Any], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
-    """The affine maps between a Box action space and the model's input box (both ways)."""
+    """The affine maps between a Box action space and the model's input box (both ways), for
+    one env's actions or, with ``num_envs``, a vector env's ``(N, m)`` rows; an action of
+    another shape or type is refused by name."""
     if not isinstance(space, gym.spaces.Box) or space.shape != low.shape:
         raise ShieldError(
             f"the env's action space {space} is not a Box of shape {low.shape}: pass "
@@ -319,14 +322,69 @@ def _affine_maps(
     scale = (high - low) / (a_hi - a_lo)
     dtype = space.dtype
 
+    m = low.shape[0]
+    shape = low.shape if num_envs is None else (num_envs, m)
+    # one input: a scalar per env passes too (a single env's number, a vector env's (N,))
+    loose = (() if num_envs is None else (num_envs,)) if m == 1 else None
+
     def to_input(action: Any) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64)
-        return low + (a.reshape(a.shape if a.ndim > 1 else low.shape) - a_lo) * scale
+        if action is None:
+            raise TypeError(f"action is None: pass a float array of shape {shape}")
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"action must be numbers of shape {shape}, got {action!r}") from None
+        if a.shape != shape:
+            if a.shape != loose:
+                raise ValueError(
+                    f"action must have shape {shape} (the env's action space), got {a.shape}"
+                )
+            a = a.reshape(shape)
+        return low + (a - a_lo) * scale
 
     def to_action(u: np.ndarray) -> np.ndarray:
         return (a_lo + (u - low) / scale).astype(dtype)
 
     return to_input, to_action
+
+
+def _control_period(given: Any, declared: Any, holder: str) -> float:
+    """The shield's period: the env's declared ``dt``, or ``dt=`` where it declares none. A
+    ``dt=`` that differs from the declared one is refused: the certificate and the observers
+    would describe a period the plant does not run at."""
+    if declared is None:
+        if given is None:
+            raise ShieldError(
+                f"the {holder} declares no dt: pass dt= (the control period the shield runs at)"
+            )
+        return float(given)
+    if given is not None and not math.isclose(float(given), float(declared), rel_tol=1e-12):
+        raise ShieldError(
+            f"dt={given!r} differs from the {holder}'s control period {declared!r}: the shield "
+            "must run at the plant's period; drop dt= (it is read from the env)"
+        )
+    return float(declared)
+
+
+def _check_settings(settings: dict[str, Any]) -> None:
+    """Refuse settings :class:`~shields.model_shield.ModelShield` does not take, naming the
+    valid ones (its own TypeError names neither the wrapper nor the alternatives)."""
+    import inspect
+
+    from shields.model_shield import ModelShield
+
+    valid = [
+        name
+        for name in inspect.signature(ModelShield.__init__).parameters
+        if name not in ("self", "model", "dt", "noise_bound")
+    ]
+    unknown = sorted(set(settings) - set(valid))
+    if unknown:
+        raise ShieldError(
+            f"unknown setting(s) {', '.join(map(repr, unknown))}; valid: {', '.join(valid)}, "
+            "and the wrapper's own (outputs, action_to_input, input_to_action, true_state, "
+            "true_disturbance, noise_bound, dt)"
+        )
 
 
 def _truth_functions(
@@ -411,9 +469,8 @@ class ModelSafetyShield(gym.Wrapper):
         gym.Wrapper.__init__(self, env)
         check_inner_wrappers(env)
         base = env.unwrapped
-        dt = getattr(base, "dt", None)
-        if dt is None:
-            raise ShieldError("the env has no dt attribute: the shield needs the control period")
+        dt = _control_period(settings.pop("dt", None), getattr(base, "dt", None), "env")
+        _check_settings(settings)
         if noise_bound is None:
             noise_bound = getattr(base, "noise_bound", None)
             if noise_bound is None:
@@ -466,6 +523,8 @@ class ModelSafetyShield(gym.Wrapper):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._obs is None:
             raise ShieldError("ModelSafetyShield.step called before reset()")
+        if action is None:
+            raise TypeError("action is None: pass the env's action (a float array)")
         u_ref = self._to_input(action)
         u, sinfo = self.shield.filter(
             self._outputs(self._obs), u_ref, **self._privileged(self._info)
@@ -510,9 +569,12 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
     of its plant's ``ControlAffineModel`` (the vector counterpart of :class:`ModelSafetyShield`).
 
     ``ModelShieldedVectorEnv(venv, model, method=..., **settings)``: the env's single action
-    space is a Box mapped affinely onto the model's input bounds; the observations are the
-    outputs; ``dt`` and ``noise_bound`` come from the env or its sub-envs (gymnasium's
-    ``SyncVectorEnv`` with ``autoreset_mode=SAME_STEP`` works), or are passed as ``dt=`` and
+    space is a Box mapped affinely onto the model's input bounds and the observations are the
+    outputs, unless ``outputs(obs) -> Y`` (the batch of observations to the ``(N, n_y)``
+    outputs) and ``action_to_input(actions) -> U`` with ``input_to_action(U) -> actions`` (on
+    ``(N, m)`` rows) say otherwise; ``dt`` and ``noise_bound`` come from the env or its sub-envs
+    (gymnasium's ``SyncVectorEnv`` with ``autoreset_mode=SAME_STEP`` works), or are passed as
+    ``dt=`` (only where the env declares none: a different one is refused) and
     ``noise_bound=``. Privileged methods take the true states through
     ``true_state(env, info) -> (N, n)`` and, the oracle, the disturbances through
     ``true_disturbance(env, info) -> (N, p)``, as the single wrapper does. Needs
@@ -526,6 +588,9 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         env: gym.vector.VectorEnv,
         model: Any,
         *,
+        outputs: Callable[[Any], Any] | None = None,
+        action_to_input: Callable[[Any], Any] | None = None,
+        input_to_action: Callable[[Any], Any] | None = None,
         true_state: Callable[[gym.vector.VectorEnv, dict[str, Any]], Any] | None = None,
         true_disturbance: Callable[[gym.vector.VectorEnv, dict[str, Any]], Any] | None = None,
         **settings: Any,
@@ -537,27 +602,40 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
             raise ShieldError(
                 "ModelShieldedVectorEnv needs a vector env with AutoresetMode.SAME_STEP"
             )
-        dt = settings.pop("dt", None)
-        if dt is None:
-            dt = _vector_attr(env, "dt")
+        given_dt = settings.pop("dt", None)
+        declared_dt = _vector_attr(env, "dt")
         noise = settings.pop("noise_bound", None)
         if noise is None:
             noise = _vector_attr(env, "noise_bound")
-        missing = [k for k, v in (("dt", dt), ("noise_bound", noise)) if v is None]
+        missing = [
+            k
+            for k, v in (
+                ("dt", given_dt if given_dt is not None else declared_dt),
+                ("noise_bound", noise),
+            )
+            if v is None
+        ]
         if missing:
             raise ShieldError(
                 f"the vector env declares no {' and no '.join(missing)}: pass dt= (the control "
                 "period) and noise_bound= (0 for exact outputs)"
             )
-        single = ModelShield(model, dt=float(dt), noise_bound=noise, **settings)
+        dt = _control_period(given_dt, declared_dt, "vector env")
+        _check_settings(settings)
+        single = ModelShield(model, dt=dt, noise_bound=noise, **settings)
         self._true_state, self._true_disturbance = _truth_functions(
             single, true_state, true_disturbance, " (N rows)"
         )
         self.shield = BatchModelShield(single, env.num_envs)
         self.certificate = single.certificate
-        self._to_input, self._to_action = _affine_maps(
-            env.single_action_space, model.input_low, model.input_high
-        )
+        self._outputs = outputs if outputs is not None else (lambda obs: obs)
+        if (action_to_input is None) != (input_to_action is None):
+            raise ShieldError("give both action_to_input= and input_to_action=, or neither")
+        if action_to_input is None or input_to_action is None:
+            action_to_input, input_to_action = _affine_maps(
+                env.single_action_space, model.input_low, model.input_high, env.num_envs
+            )
+        self._to_input, self._to_action = action_to_input, input_to_action
         self.shield.applied_input = lambda U: self._to_input(self._to_action(U))
         self._obs: Any = None
         self._truth: dict[str, Any] = {}  # the privileged keywords of the next filter
@@ -584,7 +662,7 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
                 merged = np.array(self._truth[key], dtype=np.float64)
                 merged[rows] = np.asarray(new, dtype=np.float64)[rows]
                 truth[key] = merged
-        self.shield.reset(obs, mask, initial_state=start, **truth)
+        self.shield.reset(self._outputs(obs), mask, initial_state=start, **truth)
         info["shield"] = {
             "certified": self.certificate.certified,
             "start_certified": self.shield.start_certified.copy(),
@@ -595,8 +673,11 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         if self._obs is None:
             raise ShieldError("ModelShieldedVectorEnv.step called before reset()")
-        a = np.asarray(actions, dtype=np.float64)
-        u, sinfo = self.shield.filter(self._obs, self._to_input(a), **self._truth)
+        if actions is None:
+            raise TypeError("actions is None: pass the vector env's (N, m) actions")
+        u_ref = self._to_input(actions)
+        a = np.array(actions, dtype=np.float64)  # a copy: callers reuse their action buffers
+        u, sinfo = self.shield.filter(self._outputs(self._obs), u_ref, **self._truth)
         a_safe = self._to_action(u)
         obs, reward, terminated, truncated, info = self.env.step(a_safe)
         sh = self.shield
@@ -611,6 +692,6 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         done = terminated | truncated
         self._truth = self._privileged(info)  # a step's info holds every sub-env's row
         if done.any():
-            sh.reset(obs, done, **self._truth)
+            sh.reset(self._outputs(obs), done, **self._truth)
         self._obs = obs
         return obs, reward, terminated, truncated, info

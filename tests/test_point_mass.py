@@ -412,7 +412,8 @@ def _run_cart(model: ControlAffineModel, seed: int) -> tuple[float, int, float, 
 def test_one_input_system_certificate_refuses_a_too_fast_rate() -> None:
     """alpha_1 = 0.5 asks for 0.5 m/s^2 of braking at 1 m/s, more than the 0.4 available: the
     certificate names the corner (p, v) = (2, 1); alpha_1 = 0.3 is certified."""
-    with pytest.raises(UncertifiedError, match=r"near x = \(2, 1\)"):
+    named = r"near \(p = 2, v = 1\), where barrier 'wall' fails"
+    with pytest.raises(UncertifiedError, match=named):
         ModelShield(_cart((0.5, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
     ModelShield(_cart((0.3, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
 
@@ -534,7 +535,8 @@ def test_acc_through_the_model_api_is_refused_like_the_builtin_headway_barrier()
         np.testing.assert_allclose(
             model.rhs(x, (u,), d), acc.rhs_function()(*x, u, d), rtol=1e-12, atol=1e-12
         )
-    with pytest.raises(UncertifiedError, match=r"not proven, e.g. near x = \((3\d|40)") as err:
+    named = r"not proven, e.g. near \(v_f = (3\d|40)[.\d]*, D = [-\d.e]+\), where barrier 'headway'"
+    with pytest.raises(UncertifiedError, match=named) as err:
         ModelShield(model, dt=0.01, start_at_rest=True, max_refinements=2)
     assert "every state of the safe set" in str(err.value)
     builtin = make_shield(env, certify="off", barrier="headway")

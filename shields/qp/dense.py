@@ -247,7 +247,7 @@ class DenseQP:
             if new[1] is not None:
                 self._q_list = new[1].tolist()
         info = self._info
-        if info.status != self._solved:
+        if info.status != self._solved or not self._rows_met():
             return self._failure(solve_time)
         return self._success(info.iter, solve_time)
 
@@ -374,9 +374,28 @@ class DenseQP:
         if first:
             self._bind_results()
         info = self._info
-        if info.status == self._solved:
+        if info.status == self._solved and self._rows_met():
             return self._success(info.iter, solve_time)
         return self._failure(solve_time)
+
+    def _rows_met(self) -> bool:
+        """Whether proxsuite's "solved" point meets every row to 1e-6 (relative above 1): a
+        nan or an infinite bound in the rows (unchecked data, ``check=False``) can be reported
+        solved; the failure path then classifies the problem exactly."""
+        m, n = self.m, self.n
+        if not m:
+            return True
+        x = self._rx.tolist()
+        C = memoryview(self._raw[2]).cast("d")
+        lo_r, hi_r = memoryview(self._raw[3]).cast("d"), memoryview(self._raw[4]).cast("d")
+        for i in range(m):
+            r = 0.0
+            for j in range(n):
+                r += C[i * n + j] * x[j]
+            lo, hi = lo_r[i], hi_r[i]
+            if not (lo - 1e-6 * max(1.0, abs(lo)) <= r <= hi + 1e-6 * max(1.0, abs(hi))):
+                return False
+        return True
 
     def _bind_results(self) -> None:
         """Keep views of proxsuite's result vectors and info (their storage never moves)."""

@@ -276,13 +276,32 @@ def _solve_batch(
     lb: FloatArray,
     ub: FloatArray,
 ) -> tuple[FloatArray, np.ndarray, FloatArray]:
-    """Unchecked batch solve: x (N, n), found (N,), one-sided multipliers (N, 2m + 2n)."""
+    """Unchecked batch solve: x (N, n), found (N,), one-sided multipliers (N, 2m + 2n).
+
+    A problem with data no point can be shown to meet (a nan anywhere in the rows or the box,
+    a non-finite coefficient, a lower bound of +inf or an upper bound of -inf: only -inf below
+    and +inf above mean "no bound") is infeasible, with ``x`` the box-clipped unconstrained
+    minimiser; the enumeration would drop such rows as absent.
+    """
     G, h, finite = _one_sided(C, l, u, lb, ub)
     x, lam, found = _enumerate_qp(P, q, G, h, finite)
+    broken = (
+        ~np.isfinite(C).all(axis=(1, 2))
+        | (np.isnan(l) | (l == np.inf) | np.isnan(u) | (u == -np.inf)).any(axis=1)
+        | (np.isnan(lb) | (lb == np.inf) | np.isnan(ub) | (ub == -np.inf)).any(axis=1)
+    )
+    if broken.any():
+        found &= ~broken
     if not np.all(found):
-        bad = ~found
-        x[bad] = _least_violation(P[bad], q[bad], C[bad], l[bad], u[bad], lb[bad], ub[bad])
-        lam[bad] = 0.0
+        bad = ~found & ~broken
+        if bad.any():
+            x[bad] = _least_violation(P[bad], q[bad], C[bad], l[bad], u[bad], lb[bad], ub[bad])
+        if broken.any():
+            Pinv, _ = _inv_small(P[broken])
+            free = -np.einsum("nij,nj->ni", Pinv, q[broken])
+            with np.errstate(invalid="ignore"):
+                x[broken] = np.clip(free, lb[broken], ub[broken])
+        lam[~found] = 0.0
     return x, found, lam
 
 

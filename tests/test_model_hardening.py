@@ -1,0 +1,320 @@
+"""The public model path refuses bad input by name and never runs silently outside its guarantee.
+
+Each case here was a bare numpy/sympy traceback, a silent wrong setting or a silent pass before:
+model functions written with numpy or math, settings of the wrong type or length, a control
+period that differs from the env's, unknown options, actions of the wrong shape, a state outside
+the declared box, error schedules of different lengths, arrays handed out in the info that the
+caller's buffers rewrote, and QP rows no point can be shown to meet.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from esor_gym.envs.point_mass import PointMassEnv, point_mass_model
+from esor_gym.model import Barrier, ControlAffineModel, Disturbance, ModelError
+from shields import SafetyShield
+from shields.certificate import UncertifiedWarning
+from shields.core import ShieldError
+from shields.model_methods import MODEL_METHODS, OracleMethod, _BatchOracle, register
+from shields.model_shield import BatchModelShield, ModelShield, ModelShieldError
+from shields.qp import DenseQP, solve_small_qp_batch
+from shields.wrappers import ModelShieldedVectorEnv
+
+
+def _cart(**overrides: Any) -> ControlAffineModel:
+    """A double integrator ``p'' = F + w`` with a wall at ``p = 4`` and no speed barrier."""
+    kw: dict[str, Any] = dict(
+        name="cart",
+        states=("p", "v"),
+        inputs=("F",),
+        f=lambda x: [x[1], 0],
+        g=lambda x: [[0], [1]],
+        outputs=lambda x: [x[0]],
+        disturbances=(Disturbance("w", 1, 0.1, 0.1),),
+        input_low=(-1.0,),
+        input_high=(1.0,),
+        state_low=(-5.0, -1.0),
+        state_high=(5.0, 1.0),
+        barriers=(Barrier("wall", lambda x: 4.0 - x[0], (0.3, 1.0)),),
+    )
+    kw.update(overrides)
+    return ControlAffineModel(**kw)
+
+
+# -- the model's own functions --------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("overrides", "needle"),
+    [
+        ({"f": lambda x: [x[1], np.sin(x[0])]}, r"f\(x\) failed .*sympy\.sin"),
+        ({"f": lambda x: [x[1], math.sin(x[0])]}, r"f\(x\) failed .*not numpy\.sin or math\.sin"),
+        (
+            {"barriers": (Barrier("wall", lambda x: np.maximum(4.0 - x[0], 0.0), (1.0, 1.0)),)},
+            r"barrier 'wall': h\(x\) failed .*no branches",
+        ),
+        (
+            {"barriers": (Barrier("wall", lambda x: max(4.0 - x[0], x[1]), (1.0, 1.0)),)},
+            r"barrier 'wall': h\(x\) failed",
+        ),
+        ({"g": lambda x: [0, 1]}, r"g must return 2 rows \(one per state\) of 1 entries"),
+        ({"g": lambda x: [[0, 1], [1]]}, r"its rows have \[2, 1\] entries"),
+    ],
+)
+def test_model_functions_written_wrongly_name_the_fix(
+    overrides: dict[str, Any], needle: str
+) -> None:
+    with pytest.raises(ModelError, match=needle):
+        _cart(**overrides)
+
+
+# -- the shield's settings ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        # a negative count used to check no cell at all, and certified the model
+        ({"max_refinements": -1}, "max_refinements must be an integer >= 0, got -1"),
+        ({"max_refinements": 2.5}, "max_refinements must be an integer"),
+        ({"cells": 0}, "cells must be an integer >= 1"),
+        ({"start_at_rest": "no"}, "start_at_rest must be True or False, got 'no'"),
+        ({"noise_bound": (0.001, 0.002)}, r"noise_bound must be one number, got shape \(2,\) \("),
+        ({"omega_c": (5.0, 6.0)}, r"omega_c must be one number, got shape \(2,\)"),
+        ({"dt": True}, "dt must be a finite number > 0"),
+    ],
+)
+def test_bad_shield_settings_are_refused_by_name(kwargs: dict[str, Any], needle: str) -> None:
+    settings: dict[str, Any] = {"dt": 0.01, "noise_bound": 0.0005, "start_at_rest": True}
+    settings.update(kwargs)
+    with pytest.raises(ModelShieldError, match=needle):
+        ModelShield(_cart(), **settings)
+
+
+def test_per_output_settings_name_the_outputs_and_numpy_floats_pass() -> None:
+    with pytest.raises(
+        ModelShieldError, match=r"one per output\), got shape \(3,\) \(outputs: px, py\)"
+    ):
+        ModelShield(point_mass_model(), dt=0.01, noise_bound=(0.001, 0.001, 0.001))
+    sh = ModelShield(_cart(), dt=np.float32(0.01), noise_bound=0.0005, start_at_rest=True)
+    assert sh.dt == pytest.approx(0.01)
+    assert sh.certificate.message().endswith("(1 condition holds)")
+
+
+def test_max_refinements_zero_still_checks_the_first_grid() -> None:
+    """0 rounds is the first grid alone: cells are checked, and the verdict is a real one
+    (this rate is refused with every refinement budget)."""
+    fast = _cart(barriers=(Barrier("wall", lambda x: 4.0 - x[0], (1.0, 1.0)),))
+    sh = ModelShield(
+        fast, dt=0.01, noise_bound=0.0005, start_at_rest=True, certify="off", max_refinements=0
+    )
+    assert sh.certificate.numbers["invariance_cells"] > 0
+    assert not sh.certificate.check("invariance").passed
+
+
+# -- the wrappers ---------------------------------------------------------------------------------
+def test_a_control_period_other_than_the_envs_is_refused() -> None:
+    env = PointMassEnv()
+    with pytest.raises(ShieldError, match=r"dt=0\.02 differs from the env's control period 0\.01"):
+        SafetyShield.from_model(env, env.model, start_at_rest=True, dt=0.02)
+    same = SafetyShield.from_model(env, env.model, start_at_rest=True, dt=0.01)  # no TypeError
+    assert same.shield.dt == 0.01
+    venv = gym.make_vec("esor_gym/PointMass-v0", 2, vectorization_mode="vector_entry_point")
+    with pytest.raises(ShieldError, match="differs from the vector env's control period"):
+        ModelShieldedVectorEnv(venv, venv.unwrapped.model, start_at_rest=True, dt=0.02)
+
+
+def test_unknown_settings_list_the_valid_ones() -> None:
+    env = PointMassEnv()
+    with pytest.raises(
+        ShieldError, match=r"unknown setting\(s\) 'start_at_reset'; valid: .*start_at_rest"
+    ):
+        SafetyShield.from_model(env, env.model, start_at_reset=True)
+    venv = gym.make_vec("esor_gym/PointMass-v0", 2, vectorization_mode="vector_entry_point")
+    with pytest.raises(ShieldError, match=r"unknown setting\(s\) 'omega'"):
+        ModelShieldedVectorEnv(venv, venv.unwrapped.model, omega=5.0)
+
+
+def test_actions_of_the_wrong_shape_or_type_are_refused() -> None:
+    env = PointMassEnv()
+    sh = SafetyShield.from_model(env, env.model, start_at_rest=True)
+    sh.reset(seed=0)
+    with pytest.raises(
+        ValueError, match=r"action must have shape \(2,\) \(the env's action space\), got \(3,\)"
+    ):
+        sh.step(np.zeros(3))
+    with pytest.raises(TypeError, match="action is None"):
+        sh.step(None)
+    with pytest.raises(TypeError, match=r"action must be numbers of shape \(2,\)"):
+        sh.step(["a", "b"])
+    sh.step(np.zeros(2, dtype=np.float32))  # the right one still passes
+    venv = ModelShieldedVectorEnv(
+        gym.make_vec("esor_gym/PointMass-v0", 3, vectorization_mode="vector_entry_point"),
+        point_mass_model(),
+        start_at_rest=True,
+    )
+    venv.reset(seed=0)
+    for bad in (np.zeros(3), np.zeros((4, 2)), np.zeros((3, 2, 1))):
+        with pytest.raises(ValueError, match=r"action must have shape \(3, 2\)"):
+            venv.step(bad)
+    with pytest.raises(TypeError, match="actions is None"):
+        venv.step(None)
+
+
+def test_vector_wrapper_takes_explicit_output_and_action_maps() -> None:
+    """The maps of the single wrapper, on batches: an env whose observation carries an extra
+    column and whose actions are in newtons (the model's units) decides as the default
+    wrapper does on the plain env."""
+    model = point_mass_model()
+
+    def make(**kw: Any) -> ModelShieldedVectorEnv:
+        venv = gym.make_vec("esor_gym/PointMass-v0", 3, vectorization_mode="vector_entry_point")
+        return ModelShieldedVectorEnv(venv, model, start_at_rest=True, **kw)
+
+    plain = make()
+    lo, hi = model.input_low, model.input_high
+    mapped = make(
+        outputs=lambda obs: np.asarray(obs)[:, :2],
+        action_to_input=lambda a: lo + (np.asarray(a, dtype=np.float64) + 1.0) * (hi - lo) / 2.0,
+        input_to_action=lambda u: (2.0 * (u - lo) / (hi - lo) - 1.0).astype(np.float32),
+    )
+    plain.reset(seed=4)
+    mapped.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        a = rng.uniform(-1, 1, (3, 2)).astype(np.float32)
+        *_, i1 = plain.step(a)
+        *_, i2 = mapped.step(a)
+        np.testing.assert_allclose(i2["shield"]["u_safe"], i1["shield"]["u_safe"], atol=1e-6)
+    with pytest.raises(ShieldError, match="give both action_to_input= and input_to_action="):
+        make(action_to_input=lambda a: a)
+
+
+# -- the box, the schedules, the info -------------------------------------------------------------
+def test_leaving_the_declared_box_is_flagged_and_warned_once() -> None:
+    """The cart has no speed barrier: pushed away from the wall, its speed leaves the box
+    (|v| <= 1). Every step whose estimate is out by more than its error bound is flagged; the
+    warning comes once; no step inside is flagged."""
+    sh = ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    sh.reset(np.array([0.0]))
+    p, v, flagged_inside, flagged_outside, steps_outside = 0.0, 0.0, 0, 0, 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(300):
+            u, info = sh.filter(np.array([p]), np.array([-1.0]))
+            outside = v < -1.0 - 0.05  # beyond any error bound of this episode's estimate
+            inside = -1.0 + 0.05 < v
+            flagged_inside += bool(info["outside_box"]) and inside
+            flagged_outside += bool(info["outside_box"]) and outside
+            steps_outside += outside
+            p, v = p + 0.01 * v + 0.5e-4 * float(u[0]), v + 0.01 * float(u[0])
+    box = [w for w in caught if "left the declared box" in str(w.message)]
+    assert steps_outside > 100 and flagged_outside == steps_outside
+    assert flagged_inside == 0
+    assert len(box) == 1 and issubclass(box[0].category, UncertifiedWarning)
+    assert "v = " in str(box[0].message) and "outside [-1, 1]" in str(box[0].message)
+
+
+@pytest.mark.filterwarnings("ignore::shields.certificate.UncertifiedWarning")
+def test_error_schedules_of_different_lengths_are_each_read_at_their_own_row() -> None:
+    """A registered method whose disturbance schedule (3 rows) is longer than its state
+    schedule (1 row): the margin grows with the disturbance rows, in the single and the
+    batched shield alike (both used to stay on row 0)."""
+
+    class Growing(OracleMethod):
+        name = "growing_schedule"
+
+        def __init__(self, shield: ModelShield, **settings: Any) -> None:
+            super().__init__(shield)
+            self.disturbance_error = np.array([[0.0, 0.0], [0.1, 0.1], [0.2, 0.2]])
+
+        def batch(self, num_envs: int) -> _BatchOracle:
+            return _BatchOracle(self, num_envs)
+
+    register(Growing)
+    try:
+        model = point_mass_model()
+        x, d = np.array([-1.0, 0.0, 0.9, 0.0]), np.zeros(2)  # heading for the obstacle
+        kw: dict[str, Any] = dict(dt=0.01, method="growing_schedule", certify="off")
+        sh = ModelShield(model, **kw)
+        batch = BatchModelShield(ModelShield(model, **kw), 1)
+        sh.reset(x[:2], state=x, disturbance=d)
+        batch.reset(x[None, :2], state=x[None], disturbance=d[None])
+        single_u, batch_u = [], []
+        for _ in range(4):
+            u, _ = sh.filter(x[:2], [1.0, 0.0], state=x, disturbance=d)
+            U, _ = batch.filter(
+                x[None, :2], np.array([[1.0, 0.0]]), state=x[None], disturbance=d[None]
+            )
+            single_u.append(float(u[0]))
+            batch_u.append(float(U[0, 0]))
+        # each row of the schedule asks for 0.1 of braking more, then the last row holds
+        assert np.diff(single_u) == pytest.approx([-0.1, -0.1, 0.0], abs=1e-9)
+        np.testing.assert_allclose(batch_u, single_u, atol=1e-9)
+    finally:
+        MODEL_METHODS.pop("growing_schedule")
+
+
+def test_filter_before_reset_is_refused() -> None:
+    sh = ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    with pytest.raises(ModelShieldError, match="filter called before reset"):
+        sh.filter([0.0], [1.0])
+
+
+def test_info_arrays_are_copies_of_the_callers_buffers() -> None:
+    """The caller's action, state and disturbance buffers may be refilled after the step
+    (SB3 reuses its action array): the info of the single shields and of the vector wrapper
+    keeps what they held when the step was taken."""
+    model = point_mass_model()
+    sh = ModelShield(model, dt=0.01, method="oracle")
+    state, dist, ref = (
+        np.array([-6.0, 0.2, 0.0, 0.0]),
+        np.array([0.05, -0.05]),
+        np.array([0.5, 0.0]),
+    )
+    sh.reset(state[:2], state=state, disturbance=dist)
+    _, info = sh.filter(state[:2], ref, state=state, disturbance=dist)
+    state[:], dist[:], ref[:] = 9.0, 9.0, 9.0
+    np.testing.assert_array_equal(info["state_estimate"], [-6.0, 0.2, 0.0, 0.0])
+    np.testing.assert_array_equal(info["disturbance_estimate"], [0.05, -0.05])
+    np.testing.assert_array_equal(info["u_ref"], [0.5, 0.0])
+    venv = ModelShieldedVectorEnv(
+        gym.make_vec("esor_gym/PointMass-v0", 2, vectorization_mode="vector_entry_point"),
+        model,
+        start_at_rest=True,
+    )
+    venv.reset(seed=0)
+    buf = np.array([[0.3, -0.2], [0.1, 0.4]])
+    *_, vinfo = venv.step(buf)
+    buf[:] = 0.9
+    np.testing.assert_array_equal(vinfo["shield"]["u_ref"], [[0.3, -0.2], [0.1, 0.4]])
+
+
+# -- the QP layer ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("bad", [math.inf, math.nan])
+def test_rows_no_point_can_meet_are_infeasible_in_both_backends(bad: float) -> None:
+    """``u0 + u1 >= +inf`` or ``>= nan``: both used to count as met (``found`` True at the
+    reference), the exact solver dropping the row as absent and proxsuite reporting solved."""
+    P, lb, ub = np.eye(2), -np.ones(2), np.ones(2)
+    C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    l, u = np.array([-5.0, -5.0, bad]), np.full(3, np.inf)
+    x, found = solve_small_qp_batch(
+        P[None], -np.array([[0.5, 0.5]]), C[None], l[None], u[None], lb[None], ub[None], check=False
+    )
+    assert not found[0] and np.all(np.isfinite(x))
+    qp = DenseQP(2, 3, box=True, check=False)
+    qp.solve(P=P, q=np.zeros(2), C=C, l=np.full(3, -5.0), u=u, lb=lb, ub=ub)
+    res = qp.solve(q=-np.array([0.5, 0.5]), C=C, l=l)
+    assert not res.found
+    # the same problem with a finite bound is solved by both, to the same point
+    l[2] = 1.5
+    x, found = solve_small_qp_batch(
+        P[None], -np.array([[0.5, 0.5]]), C[None], l[None], u[None], lb[None], ub[None], check=False
+    )
+    res = qp.solve(q=-np.array([0.5, 0.5]), C=C, l=l)
+    assert found[0] and res.found
+    np.testing.assert_allclose(res.x, [0.75, 0.75], atol=1e-8)
+    np.testing.assert_allclose(x[0], [0.75, 0.75], atol=1e-12)
