@@ -140,6 +140,36 @@ def shield_case(env_id: str, method: str = "esor", **settings: Any) -> Case:
     return Case(f"{env_id} + {method} shield", make)
 
 
+class _PassThrough(gym.Wrapper):
+    """``SafetyShield``'s step with the filter replaced by the identity: the action read as a
+    physical reference, the env's float32 action, an info record. Its cost over the plain step
+    is the part of the shielded step that is not the shield's decision."""
+
+    def __init__(self, env: gym.Env, u_max: float) -> None:
+        super().__init__(env)
+        self.u_max = u_max
+
+    def step(self, action: Any) -> Any:
+        from shields.wrappers import _reference
+
+        a = _reference(action, self.u_max) / self.u_max
+        obs, reward, terminated, truncated, info = self.env.step(np.array((a,), dtype=np.float32))
+        info["shield"] = {"u_ref": a, "u_safe": a, "intervened": False, "feasible": True}
+        return obs, reward, terminated, truncated, info
+
+
+def passthrough_case(env_id: str) -> Case:
+    """``env_id`` behind :class:`_PassThrough` (the floor under a shielded step's ratio)."""
+    from shields import make_shield
+
+    def make() -> tuple[gym.Env, Sequence[Any]]:
+        env = gym.make(env_id)
+        u_max = make_shield(env, "esor", **_uncertified(env_id)).u_max
+        return _PassThrough(env, u_max), _continuous_actions()
+
+    return Case(f"{env_id} + pass-through", make)
+
+
 def model_shield_cases() -> tuple[Case, Case]:
     """``esor_gym/PointMass-v0`` plain and behind ``SafetyShield.from_model`` (2-D actions)."""
     from shields import SafetyShield
@@ -152,19 +182,22 @@ def model_shield_cases() -> tuple[Case, Case]:
 
     def shielded() -> tuple[gym.Env, Sequence[Any]]:
         env = gym.make(env_id)
-        return SafetyShield.from_model(env, env.unwrapped.model, start_at_rest=True), actions
+        model = env.unwrapped.model  # type: ignore[attr-defined]
+        return SafetyShield.from_model(env, model, start_at_rest=True), actions
 
     return Case(env_id, plain), Case(env_id + " + model shield", shielded)
 
 
-def shield_ratios(n_steps: int, repeats: int) -> list[tuple[str, Result, Result]]:
-    """Shielded vs unshielded step of the environments, timed in the same run (the point mass
-    through the model API, with fewer repeats: its first build certifies the shield, 2.4 s)."""
-    out = []
+def shield_ratios(n_steps: int, repeats: int) -> list[tuple[str, Result, Result, Result | None]]:
+    """Shielded vs unshielded step of the environments, timed in the same run, with the
+    pass-through wrapper's step (:func:`passthrough_case`) for the built-in plants (the point
+    mass through the model API with fewer repeats: its first build certifies the shield)."""
+    out: list[tuple[str, Result, Result, Result | None]] = []
     for env_id in ("esor_gym/ACC-v0", "esor_gym/Segway-v0"):
         plain = run_case(env_case(env_id), n_steps, repeats)
+        through = run_case(passthrough_case(env_id), n_steps, repeats)
         shielded = run_case(shield_case(env_id), n_steps, repeats)
-        out.append((env_id, plain, shielded))
+        out.append((env_id, plain, shielded, through))
     plain_case, shielded_case = model_shield_cases()
     reps = max(1, min(repeats, 2))
     out.append(
@@ -172,6 +205,7 @@ def shield_ratios(n_steps: int, repeats: int) -> list[tuple[str, Result, Result]
             plain_case.name,
             run_case(plain_case, n_steps, reps),
             run_case(shielded_case, n_steps, reps),
+            None,
         )
     )
     return out
@@ -288,7 +322,10 @@ def qp_times(env_id: str, repeats: int, **shield_settings: Any) -> QPTimes:
         t0 = time.perf_counter()
         dense.solve(**mat)
         singles.append(time.perf_counter() - t0)
-    return QPTimes(n, m, *t, dense_p50=statistics.median(singles))
+    exact_t, shield_t, dense_t, prox_t, fresh_t = t
+    return QPTimes(
+        n, m, exact_t, shield_t, dense_t, prox_t, fresh_t, dense_p50=statistics.median(singles)
+    )
 
 
 # -- vectorised envs, batched shield, training, profile ----------------------------------------
@@ -315,7 +352,7 @@ def native_vec(env_id: str, n: int, shield: str | None = None) -> Callable[[Any]
     if shield is not None:
         venv = ShieldedVectorEnv(venv, shield, **_uncertified(env_id))
     venv.reset(seed=0)
-    return venv.step  # type: ignore[no-any-return]
+    return venv.step
 
 
 def dummy_vec(env_id: str, n: int, shield: str | None = None) -> Callable[[Any], Any]:
@@ -369,7 +406,8 @@ def model_shielded_vector_ratio(n_steps: int, n: int = 256) -> tuple[float, floa
     acts = np.random.default_rng(0).uniform(-1, 1, (64, n, 2)).astype(np.float32)
     steps = max(20, n_steps // n)
     venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
-    native = ModelShieldedVectorEnv(venv, venv.unwrapped.model, start_at_rest=True)
+    model = venv.unwrapped.model  # type: ignore[attr-defined]
+    native = ModelShieldedVectorEnv(venv, model, start_at_rest=True)
     native.reset(seed=0)
 
     def make() -> gym.Env:
@@ -480,12 +518,27 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(format_table(results))
     print("\nShielded step (ESOR, gym.make + SafetyShield) vs unshielded step, same run")
     print(
-        f"{'env':<22} {'plain [us]':>11} {'shielded [us]':>14} {'ratio':>7}  "
-        "goal <= 1.5 (ACC), <= 2 (Segway)"
+        "pass-through = the wrapper's step with the filter replaced by the identity; filter =\n"
+        "shielded - pass-through, the decision itself; the goal's budget for it = goal x plain -\n"
+        "pass-through"
     )
-    for env_id, plain, shielded in shield_ratios(args.steps // 4, args.repeats):
-        ratio = shielded.median / plain.median
-        print(f"{env_id:<22} {plain.median * 1e6:11.2f} {shielded.median * 1e6:14.2f} {ratio:7.2f}")
+    print(
+        f"{'env':<30} {'plain':>7} {'pass':>7} {'shielded':>9} {'ratio':>6} {'filter':>7} "
+        f"{'budget':>7}  [us]  goal <= 1.5 (ACC), <= 2 (Segway)"
+    )
+    for env_id, bare, shielded_step, through in shield_ratios(args.steps // 4, args.repeats):
+        ratio = shielded_step.median / bare.median
+        row = f"{env_id:<30} {bare.median * 1e6:7.2f} "
+        if through is None:
+            row += f"{'':>7} {shielded_step.median * 1e6:9.2f} {ratio:6.2f}"
+        else:
+            goal = 1.5 if "ACC" in env_id else 2.0
+            row += (
+                f"{through.median * 1e6:7.2f} {shielded_step.median * 1e6:9.2f} {ratio:6.2f} "
+                f"{(shielded_step.median - through.median) * 1e6:7.2f} "
+                f"{(goal * bare.median - through.median) * 1e6:7.2f}"
+            )
+        print(row)
     print("\nShield QP per step vs a fresh qpsolvers.solve_qp (proxqp) per step, recorded QPs")
     print(
         "mean per solve [us], median over repeats; shield = the shield's proxsuite path (builds\n"
@@ -515,7 +568,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"{env_id:<22} {n:4d} {native:11.0f} {dummy:12.0f} {native / dummy:7.1f}")
     native, dummy = shielded_vector_ratio(vec_budget)
     print("\nShielded vector ACC (ESOR, N = 256) vs 256 SafetyShield envs in DummyVecEnv")
-    print(f"{'batched [steps/s]':>18} {'DummyVecEnv [steps/s]':>22} {'ratio':>7}  goal >= 20")
+    print(f"{'batched [steps/s]':>18} {'DummyVecEnv [steps/s]':>22} {'ratio':>7}  goal >= 40")
     print(f"{native:18.0f} {dummy:22.0f} {native / dummy:7.1f}")
     native, dummy = model_shielded_vector_ratio(vec_budget)
     print("\nShielded vector PointMass (model shield, ESOR, N = 256) vs 256 envs in DummyVecEnv")
