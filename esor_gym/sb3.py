@@ -68,7 +68,19 @@ class SB3VecEnv(VecEnv):
         infos = self._split(info, self.info_keys)
         if dones.any():
             final_obs = info["final_obs"]
-            for i in np.flatnonzero(dones).tolist():
+            done_rows = np.flatnonzero(dones).tolist()
+            # A finished sub-env's row of ``info`` is its next episode's reset; SB3 (as
+            # DummyVecEnv) reports the step that ended the episode: its values are in
+            # final_info (the cost of a collision, for one).
+            final = info.get("final_info") or {}
+            for key in self.info_keys:
+                if key in final:
+                    rows = self._rows(final[key])
+                    mask = final.get("_" + key, dones)
+                    for i in done_rows:
+                        if mask[i]:
+                            infos[i][key] = rows[i]
+            for i in done_rows:
                 infos[i]["terminal_observation"] = final_obs[i]
                 infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         return obs, reward.astype(np.float32), dones, infos
@@ -78,9 +90,21 @@ class SB3VecEnv(VecEnv):
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         for key in keys:
             if key in info:
-                for d, v in zip(infos, info[key].tolist(), strict=True):
+                for d, v in zip(infos, self._rows(info[key]), strict=True):
                     d[key] = v
         return infos
+
+    def _rows(self, value: Any) -> list[Any]:
+        """A vector-info value as one entry per sub-env: an array's rows (as Python values), a
+        dict of them (``info["shield"]`` of the shielded vector envs) as one dict per sub-env
+        without its ``_key`` masks, anything else (a flag shared by all) repeated."""
+        N = self.num_envs
+        if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == N:
+            return value.tolist() if value.dtype != object else list(value)
+        if isinstance(value, dict):
+            cols = {k: self._rows(v) for k, v in value.items() if not str(k).startswith("_")}
+            return [{k: c[i] for k, c in cols.items()} for i in range(N)]
+        return [value] * N
 
     def close(self) -> None:
         self.venv.close()

@@ -47,12 +47,34 @@ from esor_gym.envs.acc import ACCEnv
 from esor_gym.envs.segway import SegwayEnv
 from esor_gym.integrate import rk4
 
-__all__ = ["ACCVectorEnv", "SegwayVectorEnv", "SignalBank"]
+__all__ = ["ACCVectorEnv", "SegwayVectorEnv", "SignalBank", "step_values"]
 
 FloatArray = NDArray[np.float64]
 
 #: The single env a vector env is made of (its prototype's type).
 EnvT = TypeVar("EnvT", bound=PlantEnv)
+
+
+def step_values(info: dict[str, Any], key: str) -> NDArray[Any]:
+    """``info[key]`` of the step just taken, one row per sub-env, the finished ones included.
+
+    With ``AutoresetMode.SAME_STEP`` the info row of a sub-env that terminated or was truncated
+    already belongs to its next episode (its reset); the finished episode's last values are in
+    ``info["final_info"]``. Reading ``info["h"]`` alone therefore misses exactly the step that
+    ended an episode, a collision for one. This takes those rows from ``final_info``, and works
+    when every sub-env finished at once (gymnasium's vector envs then hold only reset infos).
+    Raises ``KeyError`` if neither holds ``key``.
+    """
+    final = info.get("final_info")
+    if not final or key not in final:
+        return np.asarray(info[key])
+    last = np.asarray(final[key])
+    mask = np.asarray(final.get("_" + key, info.get("_final_info")), dtype=bool)
+    if key not in info:  # every row finished: the reset infos lack the key
+        return last.copy()
+    out = np.array(info[key])
+    out[mask] = last[mask]
+    return out
 
 
 class SignalBank:

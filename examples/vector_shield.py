@@ -7,6 +7,7 @@ import gymnasium as gym
 import numpy as np
 
 import esor_gym  # noqa: F401  (registers the environments)
+from esor_gym.vector import step_values
 from shields.batch import ShieldedVectorEnv
 
 venv = gym.make_vec(
@@ -22,5 +23,6 @@ rng = np.random.default_rng(0)
 worst = np.inf
 for _ in range(500):
     obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, (256, 1)))
-    worst = min(worst, float(info["h"].min()))
+    # the step that ended an episode is in info["final_info"] (same-step autoreset)
+    worst = min(worst, float(step_values(info, "h").min()))
 print(f"certified: {env.shield.certificate.certified}; worst h over 256 plants: {worst:.2f} m")

@@ -210,3 +210,76 @@ def test_sb3_ppo_trains_on_the_vector_env() -> None:
     model.learn(256)
     assert model.num_timesteps >= 256
     assert len(model.ep_info_buffer) >= 4  # episodes finished and were counted by VecMonitor
+
+
+def _to_goal(obs: np.ndarray) -> np.ndarray:
+    """Straight at the goal (6, 0) through the obstacle at the origin: plain point masses
+    collide and their episodes end on the colliding step."""
+    d = np.array([6.0, 0.0]) - obs
+    return np.clip(3.0 * d / np.linalg.norm(d, axis=-1, keepdims=True), -1, 1).astype(np.float32)
+
+
+def test_sb3_adapter_reports_the_step_that_ended_each_episode() -> None:
+    """A collision ends a point mass's episode; with same-step autoreset its row of ``info``
+    is already the next episode's reset (cost 0, h of the new start). SB3's DummyVecEnv of
+    single envs reports the colliding step; the adapter must too, or a safety callback never
+    sees a violation. 8 sub-envs, 1500 steps: the same dones and costs as the DummyVecEnv."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from esor_gym.sb3 import SB3VecEnv
+    from esor_gym.vector import step_values
+
+    N, steps, pm = 8, 1500, "esor_gym/PointMass-v0"
+    kw: dict[str, Any] = {"wind": "none", "noise_std": 0.0}  # noise: the vector env's own draws
+    raw = gym.make_vec(pm, N, vectorization_mode="vector_entry_point", **kw)
+    obs, _ = raw.reset(seed=0)
+    h_info, h_step, ends = np.inf, np.inf, 0
+    for _ in range(steps):
+        obs, _, term, trunc, info = raw.step(_to_goal(obs))
+        ends += int((term | trunc).sum())
+        h_info = min(h_info, float(info["h"].min()))
+        h_step = min(h_step, float(step_values(info, "h").min()))
+    assert ends > 10 and h_step < 0.0 <= h_info  # the collisions live in final_info only
+
+    def collect(venv: Any) -> tuple[int, float, float]:
+        venv.seed(0)
+        obs = venv.reset()
+        dones, cost, h = 0, 0.0, np.inf
+        for _ in range(steps):
+            obs, _, done, infos = venv.step(_to_goal(obs))
+            dones += int(done.sum())
+            cost += sum(i["cost"] for i in infos)
+            h = min(h, min(i["h"] for i in infos))
+        return dones, cost, h
+
+    adapter = SB3VecEnv(
+        gym.make_vec(pm, N, vectorization_mode="vector_entry_point", **kw),
+        info_keys=("cost", "h"),
+    )
+    dummy = DummyVecEnv([lambda: gym.make(pm, **kw)] * N)
+    got, want = collect(adapter), collect(dummy)
+    assert got[0] == want[0] == ends and got[1] == want[1] > 10.0
+    assert got[2] == pytest.approx(want[2], abs=1e-9) and got[2] == pytest.approx(h_step)
+
+
+def test_sb3_adapter_splits_the_shield_record_per_sub_env() -> None:
+    """``info["shield"]`` of the shielded vector envs is a dict of arrays: the adapter hands
+    each sub-env its own dict of values (it raised AttributeError before)."""
+    from esor_gym.sb3 import SB3VecEnv
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    pm = "esor_gym/PointMass-v0"
+    venv = gym.make_vec(pm, 3, vectorization_mode="vector_entry_point")
+    shielded = ModelShieldedVectorEnv(venv, venv.unwrapped.model, start_at_rest=True)
+    adapter = SB3VecEnv(shielded, info_keys=("cost", "shield"))
+    adapter.seed(0)
+    obs = adapter.reset()
+    for _ in range(5):
+        obs, _, _, infos = adapter.step(_to_goal(obs))
+    assert len(infos) == 3
+    for d in infos:
+        rec = d["shield"]
+        assert isinstance(rec["intervened"], bool) and len(rec["u_safe"]) == 2
+        assert rec["certified"] is True and rec["steps"] == 5
+        assert not any(k.startswith("_") for k in rec)
+    assert [d["shield"]["u_safe"] for d in infos] != [infos[0]["shield"]["u_safe"]] * 3
