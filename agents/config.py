@@ -240,14 +240,34 @@ def _plain(value: Any) -> Any:
     return value
 
 
+class _Dotted(dict[str, Any]):
+    """The mapping a dotted override (``env_kwargs.noise_std=0``) builds: it reaches into the
+    mapping it names and changes only its keys, where a whole ``env_kwargs`` mapping (a YAML
+    file's, ``env_kwargs={...}``) replaces the one below it."""
+
+
 def deep_merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    """``extra`` over ``base``: mappings merge key by key, except that a given ``env_kwargs``
+    mapping replaces the one below it (a scenario is meant whole), unless it comes from
+    dotted overrides (:class:`_Dotted`), which change only the keys they name."""
     out = copy.deepcopy(base)
     for k, v in extra.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) and k != "env_kwargs":
+        if (
+            isinstance(v, Mapping)
+            and isinstance(out.get(k), Mapping)
+            and (k != "env_kwargs" or isinstance(v, _Dotted))
+        ):
             out[k] = deep_merge(dict(out[k]), v)
         else:
-            out[k] = copy.deepcopy(v)
+            out[k] = _undotted(copy.deepcopy(v))
     return out
+
+
+def _undotted(value: Any) -> Any:
+    """``value`` with every :class:`_Dotted` inside it a plain dict (YAML dumps only those)."""
+    if isinstance(value, _Dotted):
+        return {k: _undotted(v) for k, v in value.items()}
+    return value
 
 
 def _read_yaml(path: str | Path) -> dict[str, Any]:
@@ -284,7 +304,7 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
         node = out
         parts = key.split(".")
         for p in parts[:-1]:
-            node = node.setdefault(p, {})
+            node = node.setdefault(p, _Dotted())
             if not isinstance(node, dict):
                 raise ConfigError(f"override {item!r} conflicts with another override")
         node[parts[-1]] = value

@@ -64,27 +64,36 @@ class ReferenceController:
             self._scale = np.array(e._scale, dtype=np.float64)
             base: Any = env.unwrapped
             self.model = base.model
-            self.u_max = float(base.u_max)
             model = plant_model(env)
+            action_space: Any = env.action_space
         finally:
             env.close()
         self.env_id = env_config.env
         self._law: Any = None
         if model is not None:
+            # a user's plant: its own law, and the affine map of the model's input bounds onto
+            # the env's actions (the shield's map; the bounds need not be symmetric)
             law = getattr(base, "nominal_control", None)
             if law is None:
                 raise NoReferenceController(
                     f"no reference controller for {type(base).__name__}: the env declares no "
                     "nominal_control(x) method"
                 )
+            from shields.wrappers import _affine_maps
+
             self._idx = np.array([names.index(f"x_hat.{n}") for n in model.state_names])
             self._law = law
+            self._to_action = _affine_maps(action_space, model.input_low, model.input_high)[1]
+            self._a_low = np.asarray(action_space.low, dtype=np.float32)
+            self._a_high = np.asarray(action_space.high, dtype=np.float32)
         elif isinstance(base, esor_gym.ACCEnv):
+            self.u_max = float(base.u_max)
             self._idx = np.array([names.index("x_hat.v_f"), names.index("d_hat.d0")])
             self._clf = ACCSpeedCLF(self.model)
             self._w = 1.0 / (self.u_max * self.u_max)
             self._p = 1e-3  # the shield's default clf_weight
         elif isinstance(base, esor_gym.SegwayEnv):
+            self.u_max = float(base.u_max)
             self._idx = np.array([names.index(f"x_hat.{n}") for n in ("p", "phi", "v", "omega")])
         else:  # pragma: no cover - make_env accepts only these
             raise ConfigError(f"no reference controller for {type(base).__name__}")
@@ -117,7 +126,7 @@ class ReferenceController:
             )
         u = self.control(obs * self._scale + self._centre)
         if self._law is not None:
-            return np.clip(u / self.u_max, -1.0, 1.0).astype(np.float32), None
+            return np.clip(self._to_action(u), self._a_low, self._a_high), None
         return np.array([np.clip(u / self.u_max, -1.0, 1.0)], dtype=np.float32), None
 
 

@@ -4,7 +4,9 @@ confidence intervals and the report of a grid with every arm."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -350,3 +352,64 @@ def test_shield_imitation_with_two_inputs_pulls_along_the_cut_only() -> None:
     before, after = model.last_imitation_loss
     assert before == pytest.approx(0.09, rel=1e-5)  # float32 network, exact geometry
     assert after < 0.6 * before
+
+
+class _Cart(gym.Env):  # type: ignore[type-arg]
+    """A user's plant with input bounds (-1, 2) N and no ``u_max``: its reference law and the
+    action it means must come from the model, not from an attribute the contract never asks."""
+
+    dt, noise_bound = 0.01, np.array([0.001])
+
+    def __init__(self) -> None:
+        from esor_gym.model import Barrier, ControlAffineModel
+
+        self.model = ControlAffineModel(
+            name="cart",
+            states=("p", "v"),
+            inputs=("F",),
+            f=lambda x: [x[1], 0],
+            g=lambda x: [[0], [1]],
+            outputs=lambda x: [x[0]],
+            input_low=(-1.0,),
+            input_high=(2.0,),
+            state_low=(-5.0, -2.0),
+            state_high=(5.0, 2.0),
+            barriers=(Barrier("wall", lambda x: 4.0 - x[0], (0.3, 1.0)),),
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+        self.x = np.zeros(2)
+
+    def nominal_control(self, x: Any) -> np.ndarray:
+        return np.array([2.0 if x[0] < 0.5 else -1.0])  # the input box's two ends
+
+    def reset(self, *, seed: int | None = None, options: Any = None) -> tuple[Any, dict]:
+        super().reset(seed=seed)
+        self.x = np.zeros(2)
+        return self.x[:1].astype(np.float32), {}
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        u = -1.0 + (float(np.asarray(action).reshape(-1)[0]) + 1.0) * 1.5
+        self.x = self.x + self.dt * np.array([self.x[1], u])
+        h = 4.0 - float(self.x[0])
+        info = {"h": h, "cost": float(h < 0), "u": np.array([u])}
+        return self.x[:1].astype(np.float32), 0.0, h < 0, False, info
+
+
+def test_reference_of_a_users_plant_maps_its_input_bounds_onto_the_actions() -> None:
+    """The law's input goes through the shield's affine map of the model's bounds (-1, 2) onto
+    the actions [-1, 1]: F = 2 is action 1, F = -1 is action -1 (``u / u_max`` would give
+    0.5 and need an attribute the user's env does not have)."""
+    gym.register("test/AsymmetricCart-v0", entry_point=_Cart, max_episode_steps=100)
+    try:
+        ref = ReferenceController(EnvConfig(env="test/AsymmetricCart-v0", shield="none"))
+        env = make_env(EnvConfig(env="test/AsymmetricCart-v0", shield="none"), monitor=False)
+        obs, _ = env.reset(seed=0)
+        a, _ = ref.predict(obs)
+        assert a.dtype == np.float32 and a.tolist() == [1.0]  # F = 2 at p = 0
+        ref._law = lambda x: np.array([-1.0])
+        assert ref.predict(obs)[0].tolist() == [-1.0]
+        ref._law = lambda x: np.array([0.5])  # the middle of the bounds
+        assert ref.predict(obs)[0].tolist() == [0.0]
+    finally:
+        gym.registry.pop("test/AsymmetricCart-v0", None)

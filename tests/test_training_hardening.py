@@ -286,3 +286,19 @@ def test_progress_reports_phases_and_never_passes_the_budget(tmp_path: Path) -> 
     train(tiny(tmp_path, total_timesteps=400, eval_episodes=1), extra_callback=Probe)
     final = json.loads((tmp_path / "run" / "progress.json").read_text())
     assert seen == ["training", "training"] and final == {"phase": "done", "timesteps": 400}
+
+
+def test_a_dotted_env_kwargs_override_changes_only_its_key() -> None:
+    """``env_kwargs.noise_std=0`` reaches into the packaged env kwargs (the docstring's dotted
+    keys); it used to replace them all, so training ran the default scenario while the
+    evaluation kept the random families. A whole ``env_kwargs`` mapping still replaces."""
+    from agents.config import load_config
+    from agents.training import config_text
+
+    packaged = dict(load_config(overrides=["env=acc"]).env_kwargs)
+    assert packaged and "noise_std" not in packaged
+    dotted = load_config(overrides=["env=acc", "env_kwargs.noise_std=0.0"])
+    assert dict(dotted.env_kwargs) == {**packaged, "noise_std": 0.0}
+    whole = load_config(overrides={"env": "acc", "env_kwargs": {"noise_std": 0.0}})
+    assert dict(whole.env_kwargs) == {"noise_std": 0.0}
+    assert "noise_std: 0.0" in config_text(dotted)  # plain mappings: YAML writes them
