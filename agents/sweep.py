@@ -270,7 +270,8 @@ def finished(config: TrainConfig) -> bool:
             return False
         if (out / "config.yaml").read_text(encoding="utf-8") != config_text(config):
             return False
-        return bool(json.loads((out / "code.json").read_text(encoding="utf-8")) == code_version())
+        code = json.loads((out / "code.json").read_text(encoding="utf-8"))
+        return bool(code == code_version(config.env))
     except (OSError, UnicodeDecodeError, ValueError):
         return False
 

@@ -300,7 +300,7 @@ def train(
         eval_time = time.perf_counter() - t1
     else:
         eval_time = 0.0
-    atomic_write_json(run_dir / "code.json", code_version())
+    atomic_write_json(run_dir / "code.json", code_version(config.env))
     atomic_write_json(run_dir / "result.json", summary)
     atomic_write_json(run_dir / "timing.json", {"train_s": train_time, "eval_s": eval_time})
     write_progress(run_dir, "done", int(model.num_timesteps))
@@ -316,19 +316,40 @@ def config_text(config: TrainConfig) -> str:
 _VERSIONED = ("numpy", "scipy", "sympy", "torch", "stable_baselines3", "gymnasium", "proxsuite")
 
 
-@functools.cache
-def code_version() -> dict[str, Any]:
+def code_version(env: str | None = None) -> dict[str, Any]:
     """``{"sources": sha256 of every .py file of agents, shields and esor_gym (paths and bytes,
     sorted), "packages": {name: version}}``: what a run's numbers depend on besides its
-    config."""
+    config. With ``env`` a user's env (not one of esor_gym's), ``"env_sources"`` adds the
+    sha256 of the files that define it (the module of a ``module:id``, the entry point's
+    source file), read afresh on every call, so a finished grid cell is retrained after its
+    env's code changed."""
+    import hashlib
+
+    out: dict[str, Any] = dict(_package_version())
+    files = _env_source_files(env, _ROOT) if env is not None else []
+    if files:
+        env_digest = hashlib.sha256()
+        for path in files:
+            env_digest.update(path.name.encode())
+            env_digest.update(path.read_bytes())
+        out["env_sources"] = env_digest.hexdigest()
+    return out
+
+
+#: The repository root (the folder of the agents, shields and esor_gym packages).
+_ROOT = Path(__file__).resolve().parents[1]
+
+
+@functools.cache
+def _package_version() -> dict[str, Any]:
+    """The package part of :func:`code_version` (computed once per process)."""
     import hashlib
     from importlib import metadata
 
-    root = Path(__file__).resolve().parents[1]
     digest = hashlib.sha256()
     for package in ("agents", "shields", "esor_gym"):
-        for path in sorted((root / package).rglob("*.py")):
-            digest.update(path.relative_to(root).as_posix().encode())
+        for path in sorted((_ROOT / package).rglob("*.py")):
+            digest.update(path.relative_to(_ROOT).as_posix().encode())
             digest.update(path.read_bytes())
     versions: dict[str, str | None] = {}
     for name in _VERSIONED:
@@ -337,6 +358,49 @@ def code_version() -> dict[str, Any]:
         except metadata.PackageNotFoundError:
             versions[name] = None
     return {"sources": digest.hexdigest(), "packages": versions}
+
+
+def _env_source_files(env: str, root: Path) -> list[Path]:
+    """The source files of a user's env outside this repository's packages: the module named
+    by a ``module:id`` and the file of the registered entry point (sorted, existing only)."""
+    import importlib
+    import inspect
+
+    import gymnasium as gym
+
+    from agents.envs import resolve_env_id
+
+    full = resolve_env_id(env)
+    module, _, env_id = full.rpartition(":")
+    found: set[Path] = set()
+    objects: list[Any] = []
+    if module:
+        objects.append(importlib.import_module(module))
+    try:
+        entry = gym.spec(env_id).entry_point
+    except gym.error.Error:
+        entry = None
+    if isinstance(entry, str):
+        mod_name, _, attr = entry.partition(":")
+        try:
+            objects.append(getattr(importlib.import_module(mod_name), attr))
+        except (ImportError, AttributeError):
+            pass
+    elif entry is not None:
+        objects.append(entry)
+    for obj in objects:
+        try:
+            source = inspect.getsourcefile(obj)
+        except TypeError:  # a builtin or a C extension: nothing to hash
+            source = None
+        if source is None:
+            continue
+        path = Path(source).resolve()
+        if path.is_file() and not any(
+            path.is_relative_to(root / p) for p in ("agents", "shields", "esor_gym")
+        ):
+            found.add(path)
+    return sorted(found)
 
 
 class _StopOnSignal(BaseCallback):

@@ -247,3 +247,11 @@ def test_a_users_env_runs_in_grid_workers_by_its_module_id(
     run_grid(cells, workers=1, progress_bar=False)
     result = json.loads((Path(cells[0].out) / "result.json").read_text())
     assert result["num_timesteps"] >= 100 and result["training"]["total_cost"] == 0.0
+    # The finished cell is reused while the env's code stays; a change to the user's module
+    # (which the package hash does not cover) makes it stale, so a rerun retrains it.
+    from agents.sweep import finished
+
+    code = json.loads((Path(cells[0].out) / "code.json").read_text())
+    assert "env_sources" in code and finished(cells[0])
+    (tmp_path / "user_envs_mod.py").write_text(USER_MODULE + "\n# the reward changed\n")
+    assert not finished(cells[0])
