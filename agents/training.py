@@ -171,11 +171,13 @@ def train(
                 f"episode counters cannot continue from the checkpoint's {start[1]} decisions; "
                 "restore the file, or start again with --overwrite"
             )
-        if start[1] >= config.total_timesteps:
+        if start[1] >= config.total_timesteps and (run_dir / "result.json").exists():
             raise ConfigError(
                 f"checkpoint {start[0].name} already has {start[1]} steps >= total_timesteps "
                 f"{config.total_timesteps}; raise total_timesteps to train further"
             )
+        # A checkpoint at the budget without result.json: the run stopped after training (in
+        # its final evaluation, say); resuming skips the learning and finishes the run.
     elif latest_checkpoint(ckpt_dir, check=False) is not None or (run_dir / "result.json").exists():
         if not overwrite:
             raise ConfigError(
@@ -262,12 +264,13 @@ def train(
     done = 0 if start is None else start[1]
     t0 = time.perf_counter()
     try:
-        with stop.handling():
-            model.learn(
-                total_timesteps=config.total_timesteps - done,
-                callback=CallbackList(callbacks),
-                reset_num_timesteps=start is None,
-            )
+        if done < config.total_timesteps:
+            with stop.handling():
+                model.learn(
+                    total_timesteps=config.total_timesteps - done,
+                    callback=CallbackList(callbacks),
+                    reset_num_timesteps=start is None,
+                )
     finally:
         safety.close()
     train_time = time.perf_counter() - t0
@@ -275,7 +278,8 @@ def train(
         saved = ckpt.save()
         venv.close()
         raise TrainingInterrupted(str(run_dir), _steps_of(saved), stop.signal_name)
-    ckpt.save()
+    if done < config.total_timesteps:  # else the resumed checkpoint is the last one
+        ckpt.save()
     model.save(run_dir / "final_model.zip")
     venv.close()
 

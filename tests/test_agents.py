@@ -240,6 +240,34 @@ def test_resume_continues_from_checkpoint(tmp_path: Path) -> None:
     assert (run / "logs" / "segment_0").is_dir() and (run / "logs" / "segment_1").is_dir()
 
 
+def test_a_run_stopped_in_its_final_evaluation_resumes_to_finish_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Killed after training, in the evaluation: the checkpoint holds the whole budget and
+    result.json is missing. --resume then skips the learning and finishes the run (it used to
+    refuse: "already has ... steps >= total_timesteps"); a finished run still refuses."""
+    import agents.training
+
+    cfg = tiny_config(tmp_path, "acc", "ppo", eval_episodes=1, total_timesteps=64)
+
+    def killed(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(agents.training, "evaluate_settings", killed)
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg)
+    run = tmp_path / "run"
+    assert not (run / "result.json").exists() and (run / "final_model.zip").is_file()
+    episodes, steps = read_episodes(run), sorted((run / "checkpoints").glob("model_*.zip"))
+    result = train(resume_config(run, []), resume=True)
+    assert (run / "result.json").is_file() and "evaluation" in result.summary
+    assert read_episodes(run) == episodes  # nothing was trained again
+    assert result.num_timesteps == int(steps[-1].stem.split("_")[1]) >= 64
+    with pytest.raises(ConfigError, match="raise total_timesteps"):
+        train(resume_config(run, []), resume=True)
+
+
 def test_evaluate_settings_same_seeds(tmp_path: Path) -> None:
     class Full:
         def predict(self, obs, deterministic=True):
