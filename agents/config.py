@@ -189,7 +189,9 @@ class TrainConfig:
 
     def env_config(self, **overrides: Any) -> EnvConfig:
         """The :class:`~agents.envs.EnvConfig` of this run (with ``overrides``)."""
-        fields = {f.name for f in dataclasses.fields(EnvConfig)}
+        # observer_kwargs is the evaluation's (agents.evaluation.evaluation_configs), not a
+        # run setting: a run's own features come from its shield or the default observer
+        fields = {f.name for f in dataclasses.fields(EnvConfig)} - {"observer_kwargs"}
         return EnvConfig(**{**{k: getattr(self, k) for k in fields}, **overrides})
 
     def to_dict(self) -> dict[str, Any]:

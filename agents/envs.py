@@ -265,6 +265,10 @@ class EnvConfig:
             ``-w ((u_safe - u_ref) / u_max)^2`` per control period (:class:`InterventionPenalty`),
             so that a policy trained behind the shield learns to need it less; 0 (default) is
             off, and it needs a shield.
+        observer_kwargs: the ESO settings (:data:`OBSERVER_KEYS`) of the features' observer
+            where no ``esor`` shield supplies them (no shield, or a privileged one): an
+            evaluation without the training shield passes the training shield's, so the policy
+            sees the features it was trained on.
     """
 
     env: str = "esor_gym/ACC-v0"
@@ -274,6 +278,7 @@ class EnvConfig:
     features: str = "estimates"
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     intervention_penalty: float = 0.0
+    observer_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "env", resolve_env_id(self.env))
@@ -289,11 +294,16 @@ class EnvConfig:
             or self.action_repeat < 1
         ):
             raise ConfigError(f"action_repeat must be an integer >= 1, got {self.action_repeat!r}")
-        for name in ("shield_kwargs", "env_kwargs"):
+        for name in ("shield_kwargs", "env_kwargs", "observer_kwargs"):
             if not isinstance(getattr(self, name), Mapping):
                 raise ConfigError(f"{name} must be a mapping, got {getattr(self, name)!r}")
         if self.shield == "none" and self.shield_kwargs:
             raise ConfigError("shield_kwargs given but shield is 'none'")
+        bad = sorted(set(self.observer_kwargs) - set(OBSERVER_KEYS))
+        if bad:
+            raise ConfigError(
+                f"observer_kwargs {bad} are not ESO settings; valid: {', '.join(OBSERVER_KEYS)}"
+            )
         w = self.intervention_penalty
         if isinstance(w, bool) or not isinstance(w, int | float) or not math.isfinite(w) or w < 0:
             raise ConfigError(f"intervention_penalty must be a finite number >= 0, got {w!r}")
@@ -341,7 +351,7 @@ def make_env(
             raise ConfigError(f"bad shield_kwargs: {exc}") from None
         if config.intervention_penalty > 0:
             env = InterventionPenalty(env, config.intervention_penalty)
-    env = EstimateObservation(env, features=config.features)
+    env = EstimateObservation(env, features=config.features, observer_kwargs=config.observer_kwargs)
     env = ActionRepeat(env, config.action_repeat)
     if monitor:
         from stable_baselines3.common.monitor import Monitor
@@ -380,9 +390,14 @@ def _model_entries(
     return table, tuple(model.state_names), dist_names
 
 
+#: The shield settings that shape the ESO's estimates (the features): the bandwidth, and for a
+#: model-API plant the declared start and the grid of its bounds.
+OBSERVER_KEYS: tuple[str, ...] = ("omega_c", "start_at_rest", "cells")
+
+
 def _observer_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
-    """Of a shield's settings, those an observer-only model shield takes (no ``certify``)."""
-    return {k: v for k, v in settings.items() if k in ("start_at_rest", "omega_c", "cells")}
+    """Of a shield's settings, those an observer-only shield takes (no ``certify``)."""
+    return {k: v for k, v in settings.items() if k in OBSERVER_KEYS}
 
 
 def _obs_names(base: Any, model: ControlAffineModel | None) -> tuple[str, ...]:
@@ -426,8 +441,15 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``obs_names`` names the entries.
     """
 
-    def __init__(self, env: gym.Env, features: str = "estimates") -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, features=features)
+    def __init__(
+        self,
+        env: gym.Env,
+        features: str = "estimates",
+        observer_kwargs: Mapping[str, Any] | None = None,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, features=features, observer_kwargs=observer_kwargs
+        )
         gym.Wrapper.__init__(self, env)
         if features not in FEATURES:
             raise ConfigError(f"unknown features {features!r}; valid: {', '.join(FEATURES)}")
@@ -462,16 +484,23 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 self.observer = wrapper.shield
             elif model is not None:
                 # An observer only (it filters nothing): its certificate does not apply.
+                own = shield_defaults(base.spec.id if base.spec else "", env)
                 self.observer = ModelShield(
                     model,
                     dt=float(base.dt),
                     noise_bound=base.noise_bound,
                     certify="off",
-                    **_observer_settings(shield_defaults(base.spec.id if base.spec else "", env)),
+                    **_observer_settings({**own, **dict(observer_kwargs or {})}),
                 )
                 self._observer_only = True
             else:
-                self.observer = make_shield(env, "esor", certify="off")
+                given = dict(observer_kwargs or {})
+                self.observer = make_shield(
+                    env,
+                    "esor",
+                    certify="off",
+                    **({"omega_c": given["omega_c"]} if "omega_c" in given else {}),
+                )
                 self._observer_only = True
             names += [f"x_hat.{n}" for n in state_names] + [f"d_hat.{n}" for n in dist_names]
             keys += [*state_names, *dist_names]

@@ -196,8 +196,16 @@ def evaluation_configs(
     """The env config of each test-time shield setting: the training env with the evaluation's
     env kwargs (default :data:`EVAL_ENV_KWARGS`), the training shield's kwargs for the same
     method and none for the others."""
+    from agents.envs import OBSERVER_KEYS
+
     extra = EVAL_ENV_KWARGS.get(env_config.env, {}) if env_kwargs is None else dict(env_kwargs)
     kwargs = {**dict(env_config.env_kwargs), **extra}
+    # the features the policy was trained on: an esor training shield's ESO settings (or the
+    # training observer's) reach the observer of every other test-time setting
+    if env_config.shield == "esor":
+        observer = {k: v for k, v in env_config.shield_kwargs.items() if k in OBSERVER_KEYS}
+    else:
+        observer = dict(env_config.observer_kwargs)
     return [
         (
             s,
@@ -208,6 +216,7 @@ def evaluation_configs(
                 action_repeat=env_config.action_repeat,
                 features=env_config.features,
                 env_kwargs=kwargs,
+                observer_kwargs=observer if s != "esor" or s != env_config.shield else {},
             ),
         )
         for s in shields

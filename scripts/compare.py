@@ -20,10 +20,16 @@ from agents.errors import AgentsError
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    import yaml
+
+    from agents.compare import PRESETS
+
+    names = ", ".join(yaml.safe_load(PRESETS.read_text(encoding="utf-8")))
     ap.add_argument(
         "--preset",
         default="quick",
-        help="quick, penalty, tiny or paper (agents/configs/presets.yaml)",
+        help=f"{names} (agents/configs/presets.yaml); a grid on an env of your own: "
+        "scripts/sweep.py --envs module:id",
     )
     ap.add_argument("--out", default="results/compare")
     ap.add_argument("--workers", type=int, default=2, help="local worker processes")

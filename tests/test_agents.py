@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -266,6 +267,38 @@ def test_a_run_stopped_in_its_final_evaluation_resumes_to_finish_it(
     assert result.num_timesteps == int(steps[-1].stem.split("_")[1]) >= 64
     with pytest.raises(ConfigError, match="raise total_timesteps"):
         train(resume_config(run, []), resume=True)
+
+
+@pytest.mark.filterwarnings("ignore::shields.certificate.UncertifiedWarning")
+@pytest.mark.parametrize("env_id", ["acc", "point_mass"])
+def test_evaluation_without_the_shield_sees_the_training_features(env_id: str) -> None:
+    """A run trained behind an esor shield with its own bandwidth: the shield-removed
+    evaluation's observer-only ESO runs with that bandwidth too, so on the same episode and
+    inputs (small ones: the shield never intervenes) the features are identical. With the
+    default bandwidth they differed by 0.08 (point mass) and 0.21 (ACC), in scaled units."""
+    from agents.evaluation import evaluation_configs
+
+    settings = {"omega_c": 3.0, "certify": "warn"}  # the point mass is certified at its own
+    train_cfg = EnvConfig(env=env_id, shield="esor", shield_kwargs=settings)
+    evals = dict(evaluation_configs(train_cfg, ["none", "esor"], env_kwargs={}))
+    assert dict(evals["none"].observer_kwargs) == {"omega_c": 3.0}
+    runs = {}
+    for name, cfg in [("train", replace(train_cfg, env_kwargs={})), *evals.items()]:
+        env = make_env(cfg, monitor=False)
+        obs, _ = env.reset(seed=3)
+        rng = np.random.default_rng(0)
+        feats, interventions = [obs], 0
+        for _ in range(60):
+            action = (0.1 * rng.uniform(-1, 1, env.action_space.shape)).astype(np.float32)
+            obs, *_, info = env.step(action)
+            feats.append(obs)
+            interventions += bool(info.get("shield", {}).get("intervened", False))
+        assert interventions == 0
+        runs[name] = np.array(feats)
+    np.testing.assert_array_equal(runs["none"], runs["train"])
+    np.testing.assert_array_equal(runs["esor"], runs["train"])
+    with pytest.raises(ConfigError, match="not ESO settings"):
+        EnvConfig(env=env_id, shield="none", observer_kwargs={"certify": "warn"})
 
 
 def test_evaluate_settings_same_seeds(tmp_path: Path) -> None:
