@@ -213,14 +213,24 @@ def plant_model(env: gym.Env) -> ControlAffineModel | None:
     return model if isinstance(model, ControlAffineModel) else None
 
 
+def _info_truth(env: gym.Env, info: dict[str, Any], key: str) -> Any:
+    if key not in info:
+        raise ConfigError(
+            f"a privileged shield reads the true {key} from the env's info[{key!r}] at every "
+            f"reset and step, and {type(env.unwrapped).__name__}'s info has none (keys: "
+            f"{sorted(info)}); add it, or use method 'esor' (outputs only)"
+        )
+    return info[key]
+
+
 def _info_state(env: gym.Env, info: dict[str, Any]) -> Any:
     """The true state an ``esor_gym`` env documents in ``info["state"]`` (privileged only)."""
-    return info["state"]
+    return _info_truth(env, info, "state")
 
 
 def _info_disturbance(env: gym.Env, info: dict[str, Any]) -> Any:
     """The true disturbance an ``esor_gym`` env documents in ``info["disturbance"]``."""
-    return info["disturbance"]
+    return _info_truth(env, info, "disturbance")
 
 
 def shield_env(env: gym.Env, method: str, **settings: Any) -> SafetyShield | ModelSafetyShield:
@@ -299,6 +309,11 @@ class EnvConfig:
                 raise ConfigError(f"{name} must be a mapping, got {getattr(self, name)!r}")
         if self.shield == "none" and self.shield_kwargs:
             raise ConfigError("shield_kwargs given but shield is 'none'")
+        if "method" in self.shield_kwargs:
+            raise ConfigError(
+                f"shield_kwargs.method: the method is the config's shield= ('{self.shield}'); "
+                f"set shield={self.shield_kwargs['method']} instead"
+            )
         bad = sorted(set(self.observer_kwargs) - set(OBSERVER_KEYS))
         if bad:
             raise ConfigError(

@@ -344,6 +344,11 @@ class _NoCostEnv(gym.Env):
         return obs, r, te, tr, {"u": info["u"]}
 
 
+def test_the_method_is_set_by_shield_not_by_shield_kwargs() -> None:
+    with pytest.raises(ConfigError, match="set shield=dob instead"):
+        EnvConfig(env="point_mass", shield="esor", shield_kwargs={"method": "dob"})
+
+
 def test_user_envs_are_checked_against_the_contract() -> None:
     with pytest.raises(ConfigError, match="registered Gymnasium env whose plant"):
         EnvConfig(env="nobody/Nothing-v0")
@@ -360,6 +365,12 @@ def test_user_envs_are_checked_against_the_contract() -> None:
         env.reset(seed=0)
         with pytest.raises(ConfigError, match="lacks 'cost' or 'h'"):
             env.step(np.zeros(2, np.float32))
+        # a privileged baseline on an env whose info holds no true state: named, not KeyError
+        env = make_env(EnvConfig(env="test/NoCost-v0", shield="dob"), monitor=False)
+        with pytest.raises(
+            ConfigError, match=r"reads the true state from the env's info\['state'\]"
+        ):
+            env.reset(seed=0)
         # no packaged defaults for a user's env: the base defaults and the user's settings
         cfg = load_config(overrides={"env": "test/NoCost-v0", "algo": "ppo", "shield": "none"})
         assert cfg.env == "test/NoCost-v0" and cfg.action_repeat == 1
