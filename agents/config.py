@@ -92,8 +92,10 @@ class TrainConfig:
 
     Attributes:
         env, shield, shield_kwargs, action_repeat, features, env_kwargs,
-            intervention_penalty: the env
-            (:class:`agents.envs.EnvConfig`).
+            intervention_penalty, observer_kwargs: the env
+            (:class:`agents.envs.EnvConfig`; ``observer_kwargs``, the ESO settings of the
+            features where no ``esor`` shield supplies them, is set by a grid for its unshielded
+            and privileged arms, so that every arm sees the features of the same ESO).
         shield_imitation: with ``algo=ppo`` behind a shield, the weight of a supervised step
             of the policy's mean action towards the shield's corrections after each PPO update
             (:class:`agents.imitation.ShieldImitationPPO`); 0 (default) is off.
@@ -129,6 +131,7 @@ class TrainConfig:
     features: str = "estimates"
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     intervention_penalty: float = 0.0
+    observer_kwargs: Mapping[str, Any] = field(default_factory=dict)
     shield_imitation: float = 0.0
     seed: int = 0
     total_timesteps: int = 10_000
@@ -189,9 +192,7 @@ class TrainConfig:
 
     def env_config(self, **overrides: Any) -> EnvConfig:
         """The :class:`~agents.envs.EnvConfig` of this run (with ``overrides``)."""
-        # observer_kwargs is the evaluation's (agents.evaluation.evaluation_configs), not a
-        # run setting: a run's own features come from its shield or the default observer
-        fields = {f.name for f in dataclasses.fields(EnvConfig)} - {"observer_kwargs"}
+        fields = {f.name for f in dataclasses.fields(EnvConfig)}
         return EnvConfig(**{**{k: getattr(self, k) for k in fields}, **overrides})
 
     def to_dict(self) -> dict[str, Any]:

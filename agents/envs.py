@@ -314,10 +314,11 @@ class EnvConfig:
                 f"shield_kwargs.method: the method is the config's shield= ('{self.shield}'); "
                 f"set shield={self.shield_kwargs['method']} instead"
             )
-        bad = sorted(set(self.observer_kwargs) - set(OBSERVER_KEYS))
+        valid = observer_keys(self.env)
+        bad = sorted(set(self.observer_kwargs) - set(valid))
         if bad:
             raise ConfigError(
-                f"observer_kwargs {bad} are not ESO settings; valid: {', '.join(OBSERVER_KEYS)}"
+                f"observer_kwargs {bad} are not ESO settings of this env; valid: {', '.join(valid)}"
             )
         w = self.intervention_penalty
         if isinstance(w, bool) or not isinstance(w, int | float) or not math.isfinite(w) or w < 0:
@@ -408,6 +409,13 @@ def _model_entries(
 #: The shield settings that shape the ESO's estimates (the features): the bandwidth, and for a
 #: model-API plant the declared start and the grid of its bounds.
 OBSERVER_KEYS: tuple[str, ...] = ("omega_c", "start_at_rest", "cells")
+
+
+def observer_keys(env_id: str) -> tuple[str, ...]:
+    """:data:`OBSERVER_KEYS` an env's ESO takes: the bandwidth alone for the ACC and the Segway
+    (their shields have no declared start or grid), all of them for a model-API plant."""
+    full = resolve_env_id(env_id)
+    return ("omega_c",) if full in ENV_IDS[:2] else OBSERVER_KEYS
 
 
 def _observer_settings(settings: Mapping[str, Any]) -> dict[str, Any]:

@@ -195,32 +195,38 @@ def evaluation_configs(
 ) -> list[tuple[str, EnvConfig]]:
     """The env config of each test-time shield setting: the training env with the evaluation's
     env kwargs (default :data:`EVAL_ENV_KWARGS`), the training shield's kwargs for the same
-    method and none for the others."""
-    from agents.envs import OBSERVER_KEYS
+    method and none for the others, and the ESO settings the training features came from (the
+    training ``esor`` shield's, or its observer's) for the ESO of every other setting."""
+    from agents.envs import observer_keys
 
     extra = EVAL_ENV_KWARGS.get(env_config.env, {}) if env_kwargs is None else dict(env_kwargs)
     kwargs = {**dict(env_config.env_kwargs), **extra}
-    # the features the policy was trained on: an esor training shield's ESO settings (or the
-    # training observer's) reach the observer of every other test-time setting
+    # The features the policy was trained on: the ESO settings of the training shield (esor) or
+    # of the training observer reach the ESO of every test-time setting.
+    keys = observer_keys(env_config.env)
     if env_config.shield == "esor":
-        observer = {k: v for k, v in env_config.shield_kwargs.items() if k in OBSERVER_KEYS}
+        eso = {k: v for k, v in env_config.shield_kwargs.items() if k in keys}
     else:
-        observer = dict(env_config.observer_kwargs)
-    return [
-        (
-            s,
-            EnvConfig(
-                env=env_config.env,
-                shield=s,
-                shield_kwargs=env_config.shield_kwargs if s == env_config.shield else {},
-                action_repeat=env_config.action_repeat,
-                features=env_config.features,
-                env_kwargs=kwargs,
-                observer_kwargs=observer if s != "esor" or s != env_config.shield else {},
-            ),
+        eso = dict(env_config.observer_kwargs)
+
+    def arm(s: str) -> EnvConfig:
+        if s == env_config.shield:
+            shield_kwargs, observer = env_config.shield_kwargs, env_config.observer_kwargs
+        elif s == "esor":  # its own ESO makes the features
+            shield_kwargs, observer = eso, {}
+        else:
+            shield_kwargs, observer = {}, eso
+        return EnvConfig(
+            env=env_config.env,
+            shield=s,
+            shield_kwargs=shield_kwargs,
+            action_repeat=env_config.action_repeat,
+            features=env_config.features,
+            env_kwargs=kwargs,
+            observer_kwargs=observer,
         )
-        for s in shields
-    ]
+
+    return [(s, arm(s)) for s in shields]
 
 
 def evaluate_run(

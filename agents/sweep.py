@@ -25,7 +25,7 @@ from typing import Any
 from agents._io import atomic_write_text
 from agents.callbacks import PHASES
 from agents.config import TrainConfig, deep_merge, load_config
-from agents.envs import ENV_ALIASES, resolve_env_id
+from agents.envs import ENV_ALIASES, observer_keys, resolve_env_id
 from agents.errors import ConfigError
 
 __all__ = [
@@ -145,6 +145,16 @@ def make_grid(
     for env, arm, seed in itertools.product(envs, arm_list, seeds):
         env_id = resolve_env_id(env)
         base = deep_merge(dict(overrides or {}), per_env.get(env_id, {}))
+        if arm["shield"] != "esor" and base.get("shield_kwargs"):
+            # The grid's shared shield settings: the ESO's reach this arm's observer (every arm
+            # sees the features of the same ESO), the rest are the esor shield's; an unshielded
+            # arm takes none (EnvConfig refuses them), a privileged one keeps those it takes.
+            shared = dict(base["shield_kwargs"])
+            keys = observer_keys(env_id)
+            eso = {k: v for k, v in shared.items() if k in keys}
+            base["observer_kwargs"] = {**eso, **dict(base.get("observer_kwargs") or {})}
+            if arm["shield"] == "none":
+                base.pop("shield_kwargs")
         base = deep_merge(base, arm["overrides"])
         base = deep_merge(base, arm["env_overrides"].get(env_id, {}))
         cfg = load_config(

@@ -255,3 +255,25 @@ def test_a_users_env_runs_in_grid_workers_by_its_module_id(
     assert "env_sources" in code and finished(cells[0])
     (tmp_path / "user_envs_mod.py").write_text(USER_MODULE + "\n# the reward changed\n")
     assert not finished(cells[0])
+
+
+def test_a_grids_shared_shield_settings_reach_every_arms_features(tmp_path: Path) -> None:
+    """``--methods esor none --set shield_kwargs.omega_c=3``: the unshielded arm used to be
+    refused (shield_kwargs with shield 'none'); now its observer takes the ESO setting and
+    drops the rest, so both arms see the features of the same ESO, and so does each run's
+    evaluation without its training shield."""
+    from agents.evaluation import evaluation_configs
+
+    cells = make_grid(
+        envs=["point_mass", "acc"], methods=["esor", "none"], algos=["ppo"], seeds=[0],
+        out=tmp_path, overrides={"shield_kwargs": {"omega_c": 3.0, "certify": "warn"}},
+    )  # fmt: skip
+    by = {(c.env, c.shield): c for c in cells}
+    for env in ("esor_gym/PointMass-v0", "esor_gym/ACC-v0"):
+        shielded, plain = by[(env, "esor")], by[(env, "none")]
+        assert dict(shielded.shield_kwargs) == {"omega_c": 3.0, "certify": "warn"}
+        assert dict(plain.shield_kwargs) == {} and dict(plain.observer_kwargs) == {"omega_c": 3.0}
+        for cfg in (shielded, plain):
+            arms = dict(evaluation_configs(cfg.env_config(), ["none", "esor"]))
+            assert dict(arms["none"].observer_kwargs) == {"omega_c": 3.0}
+            assert arms["esor"].shield_kwargs.get("omega_c") == 3.0
