@@ -233,12 +233,19 @@ def evaluate_run(
     run_dir: str | os.PathLike[str],
     *,
     model_path: str | os.PathLike[str] | None = None,
-    episodes: int = 10,
-    seed: int = 10_000,
-    shields: Iterable[str] = ("none", "esor"),
+    episodes: int | None = None,
+    seed: int | None = None,
+    shields: Iterable[str] | None = None,
     out_dir: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
-    """Load a run's model (``final_model.zip`` by default) and :func:`evaluate_settings` it."""
+    """Load a run's model (``final_model.zip`` by default) and :func:`evaluate_settings` it.
+
+    ``episodes``, ``seed`` and ``shields`` default to the run's own evaluation settings
+    (``eval_episodes`` (10 if the run had none), ``eval_seed``, ``eval_shields``), so that the
+    defaults reproduce the run's evaluation. The files go to ``out_dir``, by default
+    ``RUN_DIR/evaluate``: the run's own ``eval.json``, which its ``result.json`` summarises,
+    is never overwritten.
+    """
     from agents.config import algo_class
     from agents.errors import CheckpointNotFoundError
     from agents.training import load_run_config
@@ -247,7 +254,7 @@ def evaluate_run(
     path = Path(model_path) if model_path is not None else Path(run_dir) / "final_model.zip"
     if not path.is_file():
         raise CheckpointNotFoundError(f"model file {str(path)!r} not found")
-    shields = tuple(shields)
+    shields = tuple(cfg.eval_shields if shields is None else shields)
     for s in shields:
         EnvConfig(env=cfg.env, shield=s)  # bad test-time methods fail before loading the model
     model = algo_class(cfg.algo).load(path, device="cpu")
@@ -255,8 +262,8 @@ def evaluate_run(
         model,
         cfg.env_config(),
         shields=shields,
-        episodes=episodes,
-        seed=seed,
+        episodes=(cfg.eval_episodes or 10) if episodes is None else episodes,
+        seed=cfg.eval_seed if seed is None else seed,
         env_kwargs=cfg.eval_env_kwargs,
-        out_dir=run_dir if out_dir is None else out_dir,
+        out_dir=Path(run_dir) / "evaluate" if out_dir is None else out_dir,
     )

@@ -3,7 +3,9 @@
     python scripts/evaluate.py runs/acc-ppo --episodes 20
     python scripts/evaluate.py runs/acc-ppo --model runs/acc-ppo/checkpoints/model_20000.zip
 
-Writes ``eval.json`` and ``eval.csv`` (atomically) into ``--out`` (default: the run directory).
+Writes ``eval.json`` and ``eval.csv`` (atomically) into ``--out`` (default: ``RUN_DIR/evaluate``;
+the run's own ``eval.json``, which its ``result.json`` summarises, stays as it is). Episodes,
+seed and test-time settings default to the run's own evaluation.
 """
 
 from __future__ import annotations
@@ -20,10 +22,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("run_dir", help="a run directory written by scripts/train.py")
     ap.add_argument("--model", help="model zip (default: RUN_DIR/final_model.zip)")
-    ap.add_argument("--episodes", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=10_000, help="seed of the first episode")
-    ap.add_argument("--shields", nargs="+", default=["none", "esor"], help="test-time settings")
-    ap.add_argument("--out", help="output folder (default: RUN_DIR)")
+    ap.add_argument("--episodes", type=int, help="default: the run's eval_episodes")
+    ap.add_argument("--seed", type=int, help="seed of the first episode (default: the run's)")
+    ap.add_argument("--shields", nargs="+", help="test-time settings (default: the run's)")
+    ap.add_argument("--out", help="output folder (default: RUN_DIR/evaluate)")
     args = ap.parse_args(argv)
     try:
         report = evaluate_run(

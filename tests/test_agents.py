@@ -301,6 +301,25 @@ def test_evaluation_without_the_shield_sees_the_training_features(env_id: str) -
         EnvConfig(env=env_id, shield="none", observer_kwargs={"certify": "warn"})
 
 
+def test_evaluate_run_reproduces_the_runs_evaluation_without_overwriting_it(
+    tmp_path: Path,
+) -> None:
+    """``scripts/evaluate.py RUN`` defaults to the run's own test-time settings, so it gives
+    the run's numbers, and writes RUN/evaluate/ (the run's eval.json, which result.json
+    summarises, used to be overwritten with other settings: 10 episodes from seed 10000)."""
+    from agents.evaluation import evaluate_run
+
+    cfg = tiny_config(tmp_path, "acc", "ppo", eval_episodes=2, eval_seed=7, total_timesteps=64)
+    result = train(cfg)
+    run = Path(cfg.out)
+    before = (run / "eval.json").read_text()
+    again = evaluate_run(run)
+    assert (run / "eval.json").read_text() == before
+    assert (run / "evaluate" / "eval.json").is_file()
+    assert again["summary"] == result.summary["evaluation"]
+    assert [e["seed"] for e in again["episodes"]][:2] == [7, 8]
+
+
 def test_evaluate_settings_same_seeds(tmp_path: Path) -> None:
     class Full:
         def predict(self, obs, deterministic=True):
