@@ -361,13 +361,14 @@ def _conclusion(
 
 
 def _certification_lines(cells: Sequence[TrainConfig]) -> list[str]:
-    """One line per env: is the training shield certified (SPEC section 7), and if not, why."""
+    """One line per env and training shield: is it certified (SPEC section 7), and if not, why
+    (every shielded method of the grid: one env's arms may differ)."""
     import gymnasium as gym
 
     from agents.envs import resolve_env_kwargs, shield_defaults, shield_env
 
     out = []
-    for c in {c.env: c for c in cells if c.shield != "none"}.values():
+    for c in {(c.env, c.shield): c for c in cells if c.shield != "none"}.values():
         env = gym.make(c.env, **resolve_env_kwargs(c.env_kwargs))
         settings = {**shield_defaults(c.env, env), **dict(c.shield_kwargs), "certify": "off"}
         cert = shield_env(env, c.shield, **settings).shield.certificate

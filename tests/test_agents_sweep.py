@@ -277,3 +277,18 @@ def test_a_grids_shared_shield_settings_reach_every_arms_features(tmp_path: Path
             arms = dict(evaluation_configs(cfg.env_config(), ["none", "esor"]))
             assert dict(arms["none"].observer_kwargs) == {"omega_c": 3.0}
             assert arms["esor"].shield_kwargs.get("omega_c") == 3.0
+
+
+def test_the_report_states_the_certificate_of_every_shielded_method(tmp_path: Path) -> None:
+    """A grid with two shielded methods on one env reports each one's certificate (it used
+    to report the last cell's only: an uncertified arm could go unmentioned)."""
+    from agents.compare import _certification_lines
+
+    cells = make_grid(
+        envs=["point_mass"], methods=["esor", "nominal"], algos=["ppo"], seeds=[0],
+        out=tmp_path, overrides={"shield_kwargs": {"certify": "warn"}},
+    )  # fmt: skip
+    lines = _certification_lines(cells)
+    assert len(lines) == 2
+    assert any("`esor` shield is certified" in ln for ln in lines)
+    assert any("`nominal` shield is **not certified**" in ln for ln in lines)
