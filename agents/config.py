@@ -117,6 +117,8 @@ class TrainConfig:
         eval_seed: seed of the first evaluation episode (episode i uses ``eval_seed + i``).
         eval_shields: shield settings at test time (``none`` and/or methods).
         eval_env_kwargs: env kwargs of the evaluation (``None``: randomised admissible ones).
+        eval_shield_kwargs: settings of a test-time method of its own, by method (e.g.
+            ``{"nominal": {"certify": "warn"}}``: test the uncertified baseline anyway).
         step_log: also write one CSV row per decision (``steps.csv``).
         tensorboard: log to TensorBoard (if it is installed).
         torch_threads: ``torch.set_num_threads`` in the training process.
@@ -147,6 +149,7 @@ class TrainConfig:
     eval_seed: int = 10_000
     eval_shields: tuple[str, ...] = ("none", "esor")
     eval_env_kwargs: Mapping[str, Any] | None = None
+    eval_shield_kwargs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     step_log: bool = False
     tensorboard: bool = True
     torch_threads: int = 1
@@ -168,6 +171,12 @@ class TrainConfig:
         object.__setattr__(self, "eval_shields", tuple(self.eval_shields))
         for s in self.eval_shields:
             EnvConfig(env=self.env, shield=s)
+        esk = self.eval_shield_kwargs
+        if not isinstance(esk, Mapping) or not all(isinstance(v, Mapping) for v in esk.values()):
+            raise ConfigError(
+                "eval_shield_kwargs must map test-time methods to settings, e.g. "
+                f"{{nominal: {{certify: warn}}}}, got {esk!r}"
+            )
         rs = self.reward_scale
         if isinstance(rs, bool) or not isinstance(rs, int | float) or not (0 < rs < math.inf):
             raise ConfigError(f"reward_scale must be a finite number > 0, got {rs!r}")

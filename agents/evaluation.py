@@ -17,6 +17,7 @@ import numpy as np
 
 from agents._io import atomic_write_csv, atomic_write_json
 from agents.envs import EnvConfig, make_env
+from agents.errors import ConfigError
 
 __all__ = [
     "ACC_FOLLOWABLE_LEAD",
@@ -166,16 +167,18 @@ def evaluate_settings(
     seed: int = 10_000,
     env_kwargs: Mapping[str, Any] | None = None,
     out_dir: str | os.PathLike[str] | None = None,
+    shield_kwargs: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Evaluate under each test-time shield setting; optionally write ``eval.json``/``eval.csv``.
 
     ``env_kwargs`` defaults to :data:`EVAL_ENV_KWARGS` for the env (randomised admissible
-    disturbances), on top of the training env kwargs. Returns ``{shield: summary}`` plus the
-    per-episode rows under ``"episodes"``.
+    disturbances), on top of the training env kwargs; ``shield_kwargs`` maps a test-time
+    method to settings of its own (:func:`evaluation_configs`). Returns ``{shield: summary}``
+    plus the per-episode rows under ``"episodes"``.
     """
     rows: list[EpisodeResult] = []
     summary: dict[str, Any] = {}
-    for s, cfg in evaluation_configs(env_config, shields, env_kwargs):
+    for s, cfg in evaluation_configs(env_config, shields, env_kwargs, shield_kwargs):
         res = evaluate(model, cfg, episodes=episodes, seed=seed)
         rows.extend(res)
         summary[s] = summarise(res)
@@ -192,11 +195,24 @@ def evaluation_configs(
     env_config: EnvConfig,
     shields: Iterable[str],
     env_kwargs: Mapping[str, Any] | None = None,
+    shield_kwargs: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[tuple[str, EnvConfig]]:
     """The env config of each test-time shield setting: the training env with the evaluation's
     env kwargs (default :data:`EVAL_ENV_KWARGS`), the training shield's kwargs for the same
     method and none for the others, and the ESO settings the training features came from (the
-    training ``esor`` shield's, or its observer's) for the ESO of every other setting."""
+    training ``esor`` shield's, or its observer's) for the ESO of every other setting.
+    ``shield_kwargs`` (a run's ``eval_shield_kwargs``) adds settings per test-time method,
+    e.g. ``{"nominal": {"certify": "warn"}}`` to test an uncertified baseline."""
+    shields = tuple(shields)
+    per_method = dict(shield_kwargs or {})
+    unknown = sorted(set(per_method) - set(shields))
+    if unknown:
+        raise ConfigError(
+            f"eval_shield_kwargs names {unknown}, which are not test-time settings "
+            f"(eval_shields: {', '.join(shields)})"
+        )
+    if "none" in per_method:
+        raise ConfigError("eval_shield_kwargs.none: the unshielded setting takes no settings")
     from agents.envs import observer_keys
 
     extra = EVAL_ENV_KWARGS.get(env_config.env, {}) if env_kwargs is None else dict(env_kwargs)
@@ -219,7 +235,7 @@ def evaluation_configs(
         return EnvConfig(
             env=env_config.env,
             shield=s,
-            shield_kwargs=shield_kwargs,
+            shield_kwargs={**dict(shield_kwargs), **dict(per_method.get(s, {}))},
             action_repeat=env_config.action_repeat,
             features=env_config.features,
             env_kwargs=kwargs,
@@ -266,4 +282,5 @@ def evaluate_run(
         seed=cfg.eval_seed if seed is None else seed,
         env_kwargs=cfg.eval_env_kwargs,
         out_dir=Path(run_dir) / "evaluate" if out_dir is None else out_dir,
+        shield_kwargs=cfg.eval_shield_kwargs,
     )

@@ -124,14 +124,27 @@ def validate(config: TrainConfig) -> None:
         from agents.evaluation import evaluation_configs
 
         try:
-            configs = evaluation_configs(env_cfg, config.eval_shields, config.eval_env_kwargs)
+            configs = evaluation_configs(
+                env_cfg, config.eval_shields, config.eval_env_kwargs, config.eval_shield_kwargs
+            )
         except ConfigError as exc:
             raise ConfigError(f"evaluation: {exc}") from None
-        for _, cfg in configs:
+        for s, cfg in configs:
             try:
                 make_env(cfg, monitor=False).close()
             except ConfigError as exc:
-                raise ConfigError(f"eval_env_kwargs: {exc}") from None
+                msg = str(exc)
+                if s != config.shield:  # its settings come from eval_shield_kwargs
+                    msg = msg.replace(
+                        "shield_kwargs.certify=warn to train with it anyway",
+                        f"eval_shield_kwargs.{s}.certify=warn to test it anyway",
+                    )
+                where = (
+                    "eval_env_kwargs"  # the evaluation's env settings are the bad ones
+                    if msg.startswith("bad env_kwargs")
+                    else f"evaluation with the test-time shield {s!r}"
+                )
+                raise ConfigError(f"{where}: {msg}") from None
 
 
 def train(
@@ -299,6 +312,7 @@ def train(
             seed=config.eval_seed,
             env_kwargs=config.eval_env_kwargs,
             out_dir=run_dir,
+            shield_kwargs=config.eval_shield_kwargs,
         )
         summary["evaluation"] = report["summary"]
         eval_time = time.perf_counter() - t1

@@ -302,3 +302,27 @@ def test_a_dotted_env_kwargs_override_changes_only_its_key() -> None:
     whole = load_config(overrides={"env": "acc", "env_kwargs": {"noise_std": 0.0}})
     assert dict(whole.env_kwargs) == {"noise_std": 0.0}
     assert "noise_std: 0.0" in config_text(dotted)  # plain mappings: YAML writes them
+
+
+@pytest.mark.filterwarnings("ignore::shields.certificate.UncertifiedWarning")
+def test_a_test_time_baseline_gets_settings_of_its_own() -> None:
+    """Testing an esor run also with the uncertified ``nominal`` baseline: the refusal names
+    the key that lets it run (it advised shield_kwargs.certify=warn, which never reached the
+    test-time shield), and ``eval_shield_kwargs.nominal.certify=warn`` runs it."""
+    from agents.config import load_config
+    from agents.evaluation import evaluation_configs
+    from agents.training import validate
+
+    over = ["env=point_mass", "shield=esor", "eval_shields=[none, nominal]", "eval_episodes=1"]
+    with pytest.raises(
+        ConfigError, match=r"test-time shield 'nominal'.*eval_shield_kwargs\.nominal\.certify=warn"
+    ):
+        validate(load_config(overrides=over))
+    cfg = load_config(overrides=[*over, "eval_shield_kwargs.nominal.certify=warn"])
+    validate(cfg)
+    arms = dict(
+        evaluation_configs(cfg.env_config(), cfg.eval_shields, None, cfg.eval_shield_kwargs)
+    )
+    assert arms["nominal"].shield_kwargs["certify"] == "warn" and not arms["none"].shield_kwargs
+    with pytest.raises(ConfigError, match="not test-time settings"):
+        validate(load_config(overrides=[*over, "eval_shield_kwargs.dob.certify=warn"]))
