@@ -16,9 +16,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from test_point_mass import _model
 
 from esor_gym.envs.point_mass import PointMassEnv, point_mass_model
-from esor_gym.model import Barrier, ControlAffineModel, Disturbance, ModelError
+from esor_gym.model import Barrier, ControlAffineModel, ModelError
 from shields import SafetyShield
 from shields.certificate import UncertifiedWarning
 from shields.core import ShieldError
@@ -29,23 +30,10 @@ from shields.wrappers import ModelShieldedVectorEnv
 
 
 def _cart(**overrides: Any) -> ControlAffineModel:
-    """A double integrator ``p'' = F + w`` with a wall at ``p = 4`` and no speed barrier."""
-    kw: dict[str, Any] = dict(
-        name="cart",
-        states=("p", "v"),
-        inputs=("F",),
-        f=lambda x: [x[1], 0],
-        g=lambda x: [[0], [1]],
-        outputs=lambda x: [x[0]],
-        disturbances=(Disturbance("w", 1, 0.1, 0.1),),
-        input_low=(-1.0,),
-        input_high=(1.0,),
-        state_low=(-5.0, -1.0),
-        state_high=(5.0, 1.0),
-        barriers=(Barrier("wall", lambda x: 4.0 - x[0], (0.3, 1.0)),),
-    )
-    kw.update(overrides)
-    return ControlAffineModel(**kw)
+    """test_point_mass's double integrator ``p'' = F + w`` (wall at ``p = 4``, no speed
+    barrier) at wall rates the certificate proves."""
+    wall = Barrier("wall", lambda x: 4.0 - x[0], (0.3, 1.0))
+    return _model(**{"barriers": (wall,), **overrides})
 
 
 # -- the model's own functions --------------------------------------------------------------------

@@ -361,15 +361,12 @@ class _Cart(gym.Env):  # type: ignore[type-arg]
     dt, noise_bound = 0.01, np.array([0.001])
 
     def __init__(self) -> None:
-        from esor_gym.model import Barrier, ControlAffineModel
+        from test_point_mass import _model
 
-        self.model = ControlAffineModel(
-            name="cart",
-            states=("p", "v"),
-            inputs=("F",),
-            f=lambda x: [x[1], 0],
-            g=lambda x: [[0], [1]],
-            outputs=lambda x: [x[0]],
+        from esor_gym.model import Barrier
+
+        self.model = _model(
+            disturbances=(),
             input_low=(-1.0,),
             input_high=(2.0,),
             state_low=(-5.0, -2.0),
