@@ -215,6 +215,13 @@ class SafetyCallback(BaseCallback):
         self._write_progress()
         self._acc[i] = _zero()
 
+    def unfinished(self) -> dict[str, float]:
+        """The episodes still running when training stopped, summed over the sub-envs: their
+        ``periods``, ``cost`` and ``interventions`` so far. ``episodes.csv`` holds finished
+        episodes only, so without these the last periods' violations would go uncounted."""
+        keys = ("periods", "cost", "interventions")
+        return {f"unfinished_{k}": float(sum(a[k] for a in self._acc)) for k in keys}
+
     def close(self) -> None:
         """Close the CSV files (idempotent)."""
         for fh in (self._ep_file, self._step_file):

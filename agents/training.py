@@ -299,7 +299,8 @@ def train(
     summary: dict[str, Any] = {
         "config": config.to_dict(),
         "num_timesteps": int(model.num_timesteps),
-        "training": training_summary(run_dir),
+        # the finished episodes' totals (episodes.csv) and the ones still running at the end
+        "training": {**training_summary(run_dir), **safety.unfinished()},
     }
     if config.eval_episodes > 0:
         write_progress(run_dir, "evaluating", int(model.num_timesteps))

@@ -320,6 +320,20 @@ def test_evaluate_run_reproduces_the_runs_evaluation_without_overwriting_it(
     assert [e["seed"] for e in again["episodes"]][:2] == [7, 8]
 
 
+def test_the_episodes_still_running_when_training_ends_are_counted(tmp_path: Path) -> None:
+    """ACC episodes are 200 decisions at action_repeat 10: a 300-decision run ends 100
+    decisions into its second episode. episodes.csv holds the first; the summary reports the
+    second's periods so far (they used to go uncounted, violations included)."""
+    cfg = tiny_config(tmp_path, "acc", "sac", eval_episodes=0, total_timesteps=300)
+    result = train(cfg)
+    training = result.summary["training"]
+    rows = read_episodes(tmp_path / "run")
+    assert [r["timesteps"] for r in rows] == [200]
+    assert training["unfinished_periods"] == 100 * 10  # 100 decisions of 10 periods
+    assert training["unfinished_cost"] >= 0.0 and training["unfinished_interventions"] >= 0.0
+    assert training["episodes"] == 1
+
+
 def test_evaluate_settings_same_seeds(tmp_path: Path) -> None:
     class Full:
         def predict(self, obs, deterministic=True):
