@@ -287,7 +287,12 @@ def train(
     finally:
         safety.close()
     train_time = time.perf_counter() - t0
-    if stop.signal_name is not None:  # a checkpoint of everything so far, then a clear stop
+    if stop.signal_name is not None:  # a checkpoint of what was trained, then a clear stop
+        if not config.off_policy:
+            # PPO trains whole rollouts: the steps of the one cut short trained nothing, so the
+            # checkpoint counts up to its start (a resumed run then ends where an
+            # uninterrupted one does, and its episode log is trimmed to that count)
+            model.num_timesteps = stop.rollout_start
         saved = ckpt.save()
         venv.close()
         raise TrainingInterrupted(str(run_dir), _steps_of(saved), stop.signal_name)
@@ -432,6 +437,9 @@ class _StopOnSignal(BaseCallback):
     def __init__(self) -> None:
         super().__init__()
         self.signal_name: str | None = None
+        #: the step count at the start of the current rollout (on-policy algorithms train on
+        #: whole rollouts: a stop inside one has trained on nothing after it)
+        self.rollout_start = 0
 
     @contextlib.contextmanager
     def handling(self) -> Iterator[None]:
@@ -450,6 +458,9 @@ class _StopOnSignal(BaseCallback):
         finally:
             for sig, h in previous.items():
                 signal.signal(sig, h)
+
+    def _on_rollout_start(self) -> None:
+        self.rollout_start = self.num_timesteps
 
     def _on_step(self) -> bool:
         return self.signal_name is None

@@ -65,12 +65,13 @@ def test_sigint_saves_a_checkpoint_and_the_run_resumes(tmp_path: Path) -> None:
         train(cfg, extra_callback=lambda: _Signal(250))
     run = tmp_path / "run"
     steps = sorted(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("model_*.zip"))
-    assert steps[-1] >= 250  # the decisions up to the signal are in the newest checkpoint
+    # PPO trains whole rollouts of 100: the one the signal cut short (200-250) trained
+    # nothing, so the checkpoint counts the 200 decisions trained on, and the resumed run ends
+    # at 600, where an uninterrupted one does (it used to count 250 and end at 650).
+    assert steps[-1] == 200
     assert [int(float(r["timesteps"])) for r in _episodes(run)] == [200]
     result = train(resume_config(run), resume=True)
-    # PPO trains whole rollouts of 100: from 250 it reaches 650 (the partial rollout at the
-    # signal was collected but not trained; its episode rows and counters are kept).
-    assert result.num_timesteps == 650
+    assert result.num_timesteps == 600
     rows = _episodes(run)
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
