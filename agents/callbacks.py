@@ -109,14 +109,10 @@ class SafetyCallback(BaseCallback):
             self.cum_cost = float(last["cum_cost"])
             self.cum_violated = int(float(last["cum_violated_episodes"]))
             self.recent_returns = [float(r["return"]) for r in rows[-20:]]
-        self._ep_file, self._ep_writer = _open_append(
-            ep_path, EPISODE_FIELDS, write_header=not rows
-        )
+        self._ep_file, self._ep_writer = _open_append(ep_path, EPISODE_FIELDS)
         if self.step_log:
             step_path = self.log_dir / "steps.csv"
-            self._step_file, self._step_writer = _open_append(
-                step_path, STEP_FIELDS, write_header=not step_path.exists()
-            )
+            self._step_file, self._step_writer = _open_append(step_path, STEP_FIELDS)
         self._acc = [_zero() for _ in range(self.training_env.num_envs)]
         self._write_progress()
 
@@ -304,9 +300,10 @@ class _RowWriter:
         self.fh.write(buf.getvalue())
 
 
-def _open_append(
-    path: Path, fields: tuple[str, ...], *, write_header: bool
-) -> tuple[TextIO, _RowWriter]:
+def _open_append(path: Path, fields: tuple[str, ...]) -> tuple[TextIO, _RowWriter]:
+    """Append to the CSV ``path``, with the header if the file is missing or empty (a resumed
+    run whose log was trimmed to the header alone must not get a second one)."""
+    write_header = not path.exists() or path.stat().st_size == 0
     fh = open(path, "a", encoding="utf-8", newline="")
     if write_header:
         fh.write(",".join(fields) + "\n")

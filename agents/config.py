@@ -262,14 +262,22 @@ def deep_merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]
     """``extra`` over ``base``: mappings merge key by key, except that a given ``env_kwargs``
     mapping replaces the one below it (a scenario is meant whole), unless it comes from
     dotted overrides (:class:`_Dotted`), which change only the keys they name."""
+    return _merge(base, extra, whole=False)
+
+
+def _merge(base: dict[str, Any], extra: Mapping[str, Any], *, whole: bool) -> dict[str, Any]:
+    """:func:`deep_merge`; ``whole``: inside ``env_kwargs``, where only dotted overrides reach
+    into a mapping (a mapping given as a value, ``env_kwargs.lead_profile={...}``, is meant
+    whole)."""
     out = copy.deepcopy(base)
     for k, v in extra.items():
+        inside = whole or k == "env_kwargs"
         if (
             isinstance(v, Mapping)
             and isinstance(out.get(k), Mapping)
-            and (k != "env_kwargs" or isinstance(v, _Dotted))
+            and (not inside or isinstance(v, _Dotted))
         ):
-            out[k] = deep_merge(dict(out[k]), v)
+            out[k] = _merge(dict(out[k]), v, whole=inside)
         else:
             out[k] = _undotted(copy.deepcopy(v))
     return out

@@ -282,5 +282,5 @@ def evaluate_run(
         seed=cfg.eval_seed if seed is None else seed,
         env_kwargs=cfg.eval_env_kwargs,
         out_dir=Path(run_dir) / "evaluate" if out_dir is None else out_dir,
-        shield_kwargs=cfg.eval_shield_kwargs,
+        shield_kwargs={k: v for k, v in cfg.eval_shield_kwargs.items() if k in shields},
     )

@@ -145,6 +145,7 @@ def make_grid(
     for env, arm, seed in itertools.product(envs, arm_list, seeds):
         env_id = resolve_env_id(env)
         base = deep_merge(dict(overrides or {}), per_env.get(env_id, {}))
+        shared: dict[str, Any] = {}
         if arm["shield"] != "esor" and base.get("shield_kwargs"):
             # The grid's shared shield settings: the ESO's reach this arm's observer (every arm
             # sees the features of the same ESO), the rest are the esor shield's; an unshielded
@@ -160,6 +161,9 @@ def make_grid(
         cfg = load_config(
             overrides={**base, "env": env_id, "algo": arm["algo"], "shield": arm["shield"]}
         )
+        if shared and "esor" in cfg.eval_shields and "esor" not in cfg.eval_shield_kwargs:
+            # the arm's test-time esor shield is the grid's esor shield, with its settings
+            cfg = cfg.replace(eval_shield_kwargs={**cfg.eval_shield_kwargs, "esor": shared})
         cfg = cfg.replace(seed=int(seed))
         cells.append(cfg.replace(out=str(Path(out) / cell_name(cfg))))
     names = [c.out for c in cells]

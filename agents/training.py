@@ -288,7 +288,7 @@ def train(
         safety.close()
     train_time = time.perf_counter() - t0
     if stop.signal_name is not None:  # a checkpoint of what was trained, then a clear stop
-        if not config.off_policy:
+        if stop.cut and not config.off_policy:
             # PPO trains whole rollouts: the steps of the one cut short trained nothing, so the
             # checkpoint counts up to its start (a resumed run then ends where an
             # uninterrupted one does, and its episode log is trimmed to that count)
@@ -440,6 +440,8 @@ class _StopOnSignal(BaseCallback):
         #: the step count at the start of the current rollout (on-policy algorithms train on
         #: whole rollouts: a stop inside one has trained on nothing after it)
         self.rollout_start = 0
+        #: whether the stop cut a rollout short (a signal during the last update does not)
+        self.cut = False
 
     @contextlib.contextmanager
     def handling(self) -> Iterator[None]:
@@ -463,7 +465,10 @@ class _StopOnSignal(BaseCallback):
         self.rollout_start = self.num_timesteps
 
     def _on_step(self) -> bool:
-        return self.signal_name is None
+        if self.signal_name is None:
+            return True
+        self.cut = True
+        return False
 
 
 def _steps_of(path: Path) -> int:

@@ -103,7 +103,12 @@ class SB3VecEnv(VecEnv):
             return value.tolist() if value.dtype != object else list(value)
         if isinstance(value, dict):
             cols = {k: self._rows(v) for k, v in value.items() if not str(k).startswith("_")}
-            return [{k: c[i] for k, c in cols.items()} for i in range(N)]
+            # a key a sub-env did not report (its "_key" mask False) is left out of its dict
+            masks = {k: value.get("_" + str(k)) for k in cols}
+            keep = {
+                k: np.ones(N, bool) if m is None else np.asarray(m, bool) for k, m in masks.items()
+            }
+            return [{k: c[i] for k, c in cols.items() if keep[k][i]} for i in range(N)]
         return [value] * N
 
     def close(self) -> None:

@@ -318,6 +318,16 @@ def test_evaluate_run_reproduces_the_runs_evaluation_without_overwriting_it(
     assert (run / "evaluate" / "eval.json").is_file()
     assert again["summary"] == result.summary["evaluation"]
     assert [e["seed"] for e in again["episodes"]][:2] == [7, 8]
+    # a subset of the run's test-time settings, with settings of its own for one left out
+    cfg2 = tiny_config(
+        tmp_path / "b", "acc", "ppo", eval_episodes=1, total_timesteps=64,
+        eval_shields=["none", "esor", "nominal"],
+        env_kwargs={"lead_speed_measured": True},
+        eval_shield_kwargs={"nominal": {"certify": "warn"}},
+    )  # fmt: skip
+    train(cfg2)
+    subset = evaluate_run(Path(cfg2.out), shields=("none", "esor"))
+    assert set(subset["summary"]) == {"none", "esor"}
 
 
 def test_the_episodes_still_running_when_training_ends_are_counted(tmp_path: Path) -> None:

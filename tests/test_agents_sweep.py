@@ -273,10 +273,14 @@ def test_a_grids_shared_shield_settings_reach_every_arms_features(tmp_path: Path
         shielded, plain = by[(env, "esor")], by[(env, "none")]
         assert dict(shielded.shield_kwargs) == {"omega_c": 3.0, "certify": "warn"}
         assert dict(plain.shield_kwargs) == {} and dict(plain.observer_kwargs) == {"omega_c": 3.0}
+        # the unshielded arm's test-time esor is the grid's esor shield, certify included
+        assert dict(plain.eval_shield_kwargs) == {"esor": {"omega_c": 3.0, "certify": "warn"}}
         for cfg in (shielded, plain):
-            arms = dict(evaluation_configs(cfg.env_config(), ["none", "esor"]))
+            arms = dict(
+                evaluation_configs(cfg.env_config(), ["none", "esor"], None, cfg.eval_shield_kwargs)
+            )
             assert dict(arms["none"].observer_kwargs) == {"omega_c": 3.0}
-            assert arms["esor"].shield_kwargs.get("omega_c") == 3.0
+            assert dict(arms["esor"].shield_kwargs) == {"omega_c": 3.0, "certify": "warn"}
 
 
 def test_the_report_states_the_certificate_of_every_shielded_method(tmp_path: Path) -> None:

@@ -306,3 +306,13 @@ def test_rows_no_point_can_meet_are_infeasible_in_both_backends(bad: float) -> N
     assert found[0] and res.found
     np.testing.assert_allclose(res.x, [0.75, 0.75], atol=1e-8)
     np.testing.assert_allclose(x[0], [0.75, 0.75], atol=1e-12)
+
+
+def test_a_row_without_bounds_does_not_make_the_problem_infeasible() -> None:
+    """Only rows that bind count: ``-inf <= inf * u <= inf`` constrains nothing."""
+    P, lb, ub = np.eye(2)[None], -np.ones((1, 2)), np.ones((1, 2))
+    C = np.array([[[1.0, 0.0], [np.inf, 1.0]]])
+    l, u = np.array([[-5.0, -np.inf]]), np.array([[np.inf, np.inf]])
+    x, found = solve_small_qp_batch(P, -np.array([[0.5, 0.5]]), C, l, u, lb, ub, check=False)
+    assert found[0]
+    np.testing.assert_allclose(x[0], [0.5, 0.5])

@@ -327,3 +327,56 @@ def test_a_test_time_baseline_gets_settings_of_its_own() -> None:
     assert arms["nominal"].shield_kwargs["certify"] == "warn" and not arms["none"].shield_kwargs
     with pytest.raises(ConfigError, match="not test-time settings"):
         validate(load_config(overrides=[*over, "eval_shield_kwargs.dob.certify=warn"]))
+
+
+def test_a_signal_in_the_first_rollout_resumes_to_a_finished_run(tmp_path: Path) -> None:
+    """A signal inside the first PPO rollout checkpoints 0 trained steps; the resume trims the
+    episode log to its header and must not write a second one (training_summary then failed
+    on a header row, after the whole budget had trained)."""
+    cfg = tiny(tmp_path, total_timesteps=300)
+    with pytest.raises(TrainingInterrupted):
+        train(cfg, extra_callback=lambda: _Signal(10))
+    run = tmp_path / "run"
+    assert sorted(p.name for p in (run / "checkpoints").glob("model_*.zip")) == ["model_0.zip"]
+    result = train(resume_config(run), resume=True)
+    assert result.num_timesteps == 300
+    lines = (run / "episodes.csv").read_text().splitlines()
+    assert sum(ln.startswith("episode,") for ln in lines) == 1 and len(lines) > 1
+
+
+class _SignalAfterCollecting(BaseCallback):
+    """Delivers a signal once the last rollout is collected, i.e. during its update."""
+
+    def __init__(self, total: int) -> None:
+        super().__init__()
+        self.total = total
+
+    def _on_rollout_end(self) -> None:
+        if self.num_timesteps >= self.total:
+            signal.raise_signal(signal.SIGINT)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_a_signal_during_the_last_update_keeps_the_trained_steps(tmp_path: Path) -> None:
+    """No rollout was cut: the last one was collected and trained, so the checkpoint counts
+    its steps (rolling back to its start would retrain it on a resume)."""
+    cfg = tiny(tmp_path, total_timesteps=300)
+    with pytest.raises(TrainingInterrupted):
+        train(cfg, extra_callback=lambda: _SignalAfterCollecting(300))
+    run = tmp_path / "run"
+    steps = sorted(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("model_*.zip"))
+    assert steps[-1] == 300
+
+
+def test_a_dotted_override_with_a_mapping_value_replaces_that_mapping() -> None:
+    """``env_kwargs.lead_profile={...}`` names the profile whole: the packaged profile's other
+    keys must not leak into it (they made a StopAndGo with RandomStopAndGo's keys)."""
+    from agents.config import load_config
+
+    cfg = load_config(
+        overrides=["env=acc", "env_kwargs.lead_profile={class: StopAndGo, v_high: 18.0}"]
+    )
+    assert dict(cfg.env_kwargs["lead_profile"]) == {"class": "StopAndGo", "v_high": 18.0}
+    assert cfg.env_kwargs["disturbance"] == "random"  # the packaged rest stays

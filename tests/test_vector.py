@@ -283,3 +283,38 @@ def test_sb3_adapter_splits_the_shield_record_per_sub_env() -> None:
         assert rec["certified"] is True and rec["steps"] == 5
         assert not any(k.startswith("_") for k in rec)
     assert [d["shield"]["u_safe"] for d in infos] != [infos[0]["shield"]["u_safe"]] * 3
+
+
+def test_sb3_adapter_leaves_out_the_keys_a_sub_env_did_not_report() -> None:
+    """A nested info dict carries gymnasium's ``_key`` masks: a sub-env whose row of a key is
+    masked out must not get the default-filled value (a still-running env was handed the
+    finished one's reset record, ``certified`` False)."""
+    from gymnasium.vector import SyncVectorEnv
+
+    from esor_gym.sb3 import SB3VecEnv
+
+    class Short(gym.Env):  # type: ignore[type-arg]
+        observation_space = gym.spaces.Box(-1, 1, (1,))
+        action_space = gym.spaces.Box(-1, 1, (1,))
+
+        def __init__(self, length: int) -> None:
+            self.length, self.k = length, 0
+
+        def reset(self, *, seed: int | None = None, options: Any = None) -> Any:
+            self.k = 0
+            return np.zeros(1, np.float32), {"shield": {"certified": True}}
+
+        def step(self, action: Any) -> Any:
+            self.k += 1
+            info = {"cost": float(self.k), "shield": {"intervened": True, "margin": 0.5}}
+            return np.zeros(1, np.float32), 0.0, self.k >= self.length, False, info
+
+    venv = SyncVectorEnv(
+        [lambda: Short(1), lambda: Short(3)], autoreset_mode=AutoresetMode.SAME_STEP
+    )
+    adapter = SB3VecEnv(venv, info_keys=("cost", "shield"))
+    adapter.reset()
+    _, _, dones, infos = adapter.step(np.zeros((2, 1)))
+    assert dones.tolist() == [True, False]
+    assert infos[0]["shield"] == {"intervened": True, "margin": 0.5} and infos[0]["cost"] == 1.0
+    assert infos[1]["shield"] == {"intervened": True, "margin": 0.5}  # no reset keys

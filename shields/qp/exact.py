@@ -285,8 +285,9 @@ def _solve_batch(
     """
     G, h, finite = _one_sided(C, l, u, lb, ub)
     x, lam, found = _enumerate_qp(P, q, G, h, finite)
+    binds = (l > -np.inf) | (u < np.inf) | np.isnan(l) | np.isnan(u)  # rows with a bound
     broken = (
-        ~np.isfinite(C).all(axis=(1, 2))
+        (~np.isfinite(C).all(axis=2) & binds).any(axis=1)
         | (np.isnan(l) | (l == np.inf) | np.isnan(u) | (u == -np.inf)).any(axis=1)
         | (np.isnan(lb) | (lb == np.inf) | np.isnan(ub) | (ub == -np.inf)).any(axis=1)
     )
