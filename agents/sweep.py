@@ -314,6 +314,13 @@ def run_grid(
             file=sys.stderr,
         )
     cells = todo
+    from agents.training import validate
+
+    for c in cells:  # every cell's envs, shields and evaluation, before any cell trains
+        try:
+            validate(c)
+        except ConfigError as exc:
+            raise ConfigError(f"cell {Path(c.out).name}: {exc}") from None
     for c in cells:  # start clean: progress files of an old run would mislead the bar
         for name in ("progress.json", "result.json"):
             (Path(c.out) / name).unlink(missing_ok=True)

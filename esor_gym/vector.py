@@ -69,7 +69,13 @@ def step_values(info: dict[str, Any], key: str) -> NDArray[Any]:
     if not final or key not in final:
         return np.asarray(info[key])
     last = np.asarray(final[key])
-    mask = np.asarray(final.get("_" + key, info.get("_final_info")), dtype=bool)
+    mask = final.get("_" + key, info.get("_final_info", info.get("_final_obs")))
+    if mask is None:
+        raise KeyError(
+            f"info['final_info'] holds {key!r} but no mask says which sub-envs finished "
+            f"('_{key}', '_final_info' or '_final_obs')"
+        )
+    mask = np.asarray(mask, dtype=bool)
     if key not in info:  # every row finished: the reset infos lack the key
         return last.copy()
     out = np.array(info[key])

@@ -677,6 +677,8 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
             raise TypeError("actions is None: pass the vector env's (N, m) actions")
         u_ref = self._to_input(actions)
         a = np.array(actions, dtype=np.float64)  # a copy: callers reuse their action buffers
+        if a.ndim == 1 and u_ref.shape == (a.shape[0], 1):
+            a = a[:, None]  # one input given as (N,): reported as (N, 1) rows, like u_safe
         u, sinfo = self.shield.filter(self._outputs(self._obs), u_ref, **self._truth)
         a_safe = self._to_action(u)
         obs, reward, terminated, truncated, info = self.env.step(a_safe)

@@ -296,3 +296,15 @@ def test_the_report_states_the_certificate_of_every_shielded_method(tmp_path: Pa
     assert len(lines) == 2
     assert any("`esor` shield is certified" in ln for ln in lines)
     assert any("`nominal` shield is **not certified**" in ln for ln in lines)
+
+
+def test_a_grid_refuses_a_bad_cell_before_any_cell_trains(tmp_path: Path) -> None:
+    """Every cell's envs, shields and evaluation are built before the first cell trains (a bad
+    evaluation setting used to surface in its worker, after other cells had trained)."""
+    cells = make_grid(
+        envs=["point_mass"], methods=["esor", "none"], algos=["ppo"], seeds=[0], out=tmp_path,
+        overrides={**OVERRIDES, "total_timesteps": 64, "eval_env_kwargs": {"bogus": 1}},
+    )  # fmt: skip
+    with pytest.raises(ConfigError, match=r"cell .*-ppo-esor-s0: eval_env_kwargs: bad env_kwargs"):
+        run_grid(cells, workers=1, progress_bar=False)
+    assert not list(tmp_path.rglob("result.json")) and not list(tmp_path.rglob("model_*.zip"))

@@ -318,3 +318,13 @@ def test_sb3_adapter_leaves_out_the_keys_a_sub_env_did_not_report() -> None:
     assert dones.tolist() == [True, False]
     assert infos[0]["shield"] == {"intervened": True, "margin": 0.5} and infos[0]["cost"] == 1.0
     assert infos[1]["shield"] == {"intervened": True, "margin": 0.5}  # no reset keys
+
+
+def test_step_values_refuses_final_info_without_a_mask() -> None:
+    from esor_gym.vector import step_values
+
+    info = {"h": np.array([1.0, 2.0]), "final_info": {"h": np.array([-1.0, 0.0])}}
+    with pytest.raises(KeyError, match="no mask says which sub-envs finished"):
+        step_values(info, "h")
+    info["_final_obs"] = np.array([True, False])
+    assert step_values(info, "h").tolist() == [-1.0, 2.0]
