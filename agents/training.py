@@ -386,7 +386,9 @@ def _package_version() -> dict[str, Any]:
 
 def _env_source_files(env: str, root: Path) -> list[Path]:
     """The source files of a user's env outside this repository's packages: the module named
-    by a ``module:id`` and the file of the registered entry point (sorted, existing only)."""
+    by a ``module:id`` and the file of the registered entry point, and, where either lives in a
+    package, every ``.py`` file of that top-level package (the helpers it imports); sorted,
+    existing only. Installed packages (site-packages) are covered by their versions."""
     import importlib
     import inspect
 
@@ -420,10 +422,17 @@ def _env_source_files(env: str, root: Path) -> list[Path]:
         if source is None:
             continue
         path = Path(source).resolve()
-        if path.is_file() and not any(
-            path.is_relative_to(root / p) for p in ("agents", "shields", "esor_gym")
-        ):
-            found.add(path)
+        if not path.is_file() or "site-packages" in path.parts:
+            continue
+        if any(path.is_relative_to(root / p) for p in ("agents", "shields", "esor_gym")):
+            continue
+        found.add(path)
+        module_name = obj.__name__ if inspect.ismodule(obj) else getattr(obj, "__module__", "")
+        top = str(module_name).split(".")[0]
+        package = importlib.import_module(top) if top else None
+        package_file = getattr(package, "__file__", None)
+        if package_file is not None and Path(package_file).name == "__init__.py":
+            found.update(p.resolve() for p in Path(package_file).parent.rglob("*.py"))
     return sorted(found)
 
 

@@ -308,3 +308,25 @@ def test_a_grid_refuses_a_bad_cell_before_any_cell_trains(tmp_path: Path) -> Non
     with pytest.raises(ConfigError, match=r"cell .*-ppo-esor-s0: eval_env_kwargs: bad env_kwargs"):
         run_grid(cells, workers=1, progress_bar=False)
     assert not list(tmp_path.rglob("result.json")) and not list(tmp_path.rglob("model_*.zip"))
+
+
+def test_a_user_envs_code_version_covers_its_packages_helpers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An env in a package of the user's: a change to a helper module it imports makes its
+    finished cells stale too (the version covered the env's module and entry point only)."""
+    from agents.training import code_version
+
+    pkg = tmp_path / "user_pkg_cv"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "helpers.py").write_text("GAIN = 1.0\n")
+    (pkg / "envs.py").write_text(USER_MODULE.replace("user/PointMass-v0", "userpkg/PointMass-v0")
+                                 + "from user_pkg_cv import helpers  # noqa: F401\n")  # fmt: skip
+    monkeypatch.syspath_prepend(str(tmp_path))
+    env_id = "user_pkg_cv.envs:userpkg/PointMass-v0"
+    before = code_version(env_id)["env_sources"]
+    assert code_version(env_id)["env_sources"] == before  # stable while nothing changes
+    (pkg / "helpers.py").write_text("GAIN = 2.0\n")
+    assert code_version(env_id)["env_sources"] != before
+    assert "env_sources" not in code_version("acc")  # the packaged envs: the package hash
