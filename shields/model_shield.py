@@ -429,6 +429,12 @@ class ModelShield:
             numbers[f"max_state_error[{name}]"] = float(self.max_state_error[k])
         for k, dist in enumerate(model.disturbances):
             numbers[f"max_disturbance_error[{dist.name}]"] = float(self.max_disturbance_error[k])
+            # the schedule's last row holds from then on; at or above the half range the
+            # estimate narrows nothing and the rows budget the whole declared range
+            numbers[f"steady_disturbance_error[{dist.name}]"] = float(self.disturbance_error[-1, k])
+            numbers[f"disturbance_half_range[{dist.name}]"] = float(
+                0.5 * (self.d_high[k] - self.d_low[k])
+            )
         checks += self._method.checks()
         # Invariance on cells of the box.
         e_x = self.max_state_error

@@ -316,3 +316,22 @@ def test_a_row_without_bounds_does_not_make_the_problem_infeasible() -> None:
     x, found = solve_small_qp_batch(P, -np.array([[0.5, 0.5]]), C, l, u, lb, ub, check=False)
     assert found[0]
     np.testing.assert_allclose(x[0], [0.5, 0.5])
+
+
+def test_the_certificate_reports_the_steady_disturbance_error_against_the_range() -> None:
+    """The numbers say how much the estimate narrows each declared range: the steady error
+    bound (the schedule's last row) next to the half range. On the point mass in random wind
+    the ESO's steady bound nearly equals it (the rows then budget almost the whole range);
+    the privileged DOB's is far below it."""
+    env = PointMassEnv(wind="random")
+    nums = {}
+    for method in ("esor", "dob"):
+        kw: dict[str, Any] = {"start_at_rest": True, "method": method}
+        if method == "dob":
+            kw["true_state"] = lambda e, i: i["state"]
+        nums[method] = SafetyShield.from_model(env, env.model, **kw).certificate.numbers
+    for n in nums.values():
+        assert n["disturbance_half_range[wx]"] == pytest.approx(0.2)
+        assert 0.0 < n["steady_disturbance_error[wx]"] <= n["max_disturbance_error[wx]"]
+    assert 0.15 < nums["esor"]["steady_disturbance_error[wx]"] <= 0.2
+    assert nums["dob"]["steady_disturbance_error[wx]"] < 0.05
