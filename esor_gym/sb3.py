@@ -104,11 +104,11 @@ class SB3VecEnv(VecEnv):
         if isinstance(value, dict):
             cols = {k: self._rows(v) for k, v in value.items() if not str(k).startswith("_")}
             # a key a sub-env did not report (its "_key" mask False) is left out of its dict
-            masks = {k: value.get("_" + str(k)) for k in cols}
-            keep = {
-                k: np.ones(N, bool) if m is None else np.asarray(m, bool) for k, m in masks.items()
-            }
-            return [{k: c[i] for k, c in cols.items() if keep[k][i]} for i in range(N)]
+            masks = {k: value["_" + str(k)] for k in cols if "_" + str(k) in value}
+            return [
+                {k: c[i] for k, c in cols.items() if k not in masks or masks[k][i]}
+                for i in range(N)
+            ]
         return [value] * N
 
     def close(self) -> None:

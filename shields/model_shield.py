@@ -339,6 +339,10 @@ class ModelShield:
         self.max_state_error = self.state_error.max(axis=0)
         p = self.model.p
         self.max_disturbance_error = self.disturbance_error.max(axis=0) if p else np.zeros(0)
+        # the box widened by each step's state-error bound: an estimate outside it means a
+        # state provably outside the box (rows of the state schedule)
+        self._box_low = self.model.state_low - self.state_error
+        self._box_high = self.model.state_high + self.state_error
 
     def _build_rows(self, cells: int) -> _Rows:
         model = self.model
@@ -748,9 +752,9 @@ class ModelShield:
         nonfinite = not np.isfinite(ur).all()
         if nonfinite:
             ur = np.clip(np.zeros(m), self.u_low, self.u_high)
-        xhat, dhat, e_x, e_d = self._estimate(state, disturbance)
-        outside = bool(self._outside_box(xhat, e_x))
+        xhat, dhat, _, e_d = self._estimate(state, disturbance)
         k = min(self._k, len(self._first_order) - 1)
+        outside = bool(self._outside_box(xhat, k))
         rows = self._rows
         nr = rows.n_rows
         npart = 1 + m + p
@@ -841,19 +845,22 @@ class ModelShield:
             info["solve_time"] = solve_time
         return u, info
 
-    def _outside_box(self, xhat: FloatArray, e_x: FloatArray) -> Any:
+    def _outside_box(self, xhat: FloatArray, k: Any) -> Any:
         """Whether the state is provably outside the model's box (the estimate farther out than
-        its error bound), per row of ``xhat`` (``(n,)`` or ``(N, n)``); warns once.
+        its error bound at step ``k``), per row of ``xhat`` (``(n,)`` with an int ``k``, or
+        ``(N, n)`` with ``(N,)`` steps); warns once.
 
         The certificate, the margins' Hessian and rate bounds all hold over the box only (an
         assumption of the model, SPEC section 8): outside it the guarantee is void.
         """
-        lo, hi = self.model.state_low, self.model.state_high
-        out = ((xhat < lo - e_x) | (xhat > hi + e_x)).any(axis=-1)
+        beyond = (xhat < self._box_low[k]) | (xhat > self._box_high[k])
+        out = beyond.any(axis=-1)
         if not self._warned_box and np.any(out):
             self._warned_box = True
-            x = xhat if xhat.ndim == 1 else xhat[int(np.flatnonzero(out)[0])]
-            j = int(np.flatnonzero((x < lo - e_x) | (x > hi + e_x))[0])
+            i = int(np.flatnonzero(out)[0]) if xhat.ndim == 2 else None
+            x, b = (xhat, beyond) if i is None else (xhat[i], beyond[i])
+            j = int(np.flatnonzero(b)[0])
+            lo, hi = self.model.state_low, self.model.state_high
             warnings.warn(
                 f"{self.model.name}: the state left the declared box ({self.model.state_names[j]}"
                 f" = {x[j]:.4g} outside [{lo[j]:.4g}, {hi[j]:.4g}] by more than its error bound):"
@@ -1021,7 +1028,7 @@ class BatchModelShield:
             ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
         xhat, dhat = self._method.estimate(state, disturbance)
         k = np.minimum(self._k, len(sh.state_error) - 1)
-        outside = sh._outside_box(xhat, sh.state_error[k])
+        outside = sh._outside_box(xhat, k)
         out = self._values_buf  # a constant part is a scalar: the assignment broadcasts it
         for j, v in enumerate(self._values(*xhat.T)):
             out[:, j] = v

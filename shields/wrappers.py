@@ -328,8 +328,6 @@ def _affine_maps(
     loose = (() if num_envs is None else (num_envs,)) if m == 1 else None
 
     def to_input(action: Any) -> np.ndarray:
-        if action is None:
-            raise TypeError(f"action is None: pass a float array of shape {shape}")
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError):

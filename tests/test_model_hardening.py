@@ -335,3 +335,23 @@ def test_the_certificate_reports_the_steady_disturbance_error_against_the_range(
         assert 0.0 < n["steady_disturbance_error[wx]"] <= n["max_disturbance_error[wx]"]
     assert 0.15 < nums["esor"]["steady_disturbance_error[wx]"] <= 0.2
     assert nums["dob"]["steady_disturbance_error[wx]"] < 0.05
+
+
+def test_the_batched_shield_flags_the_sub_env_that_left_the_box() -> None:
+    """The same cart, 3 columns, only the middle one pushed out of ``|v| <= 1``: only its
+    rows are flagged, and the one warning names its speed."""
+    sh = ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    batch = BatchModelShield(sh, 3)
+    p, v = np.zeros(3), np.zeros(3)
+    batch.reset(p[:, None])
+    push = np.array([[0.0], [-1.0], [0.0]])
+    flags = np.zeros(3, dtype=int)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(300):
+            u, info = batch.filter(p[:, None], push)
+            flags += info["outside_box"]
+            p, v = p + 0.01 * v + 0.5e-4 * u[:, 0], v + 0.01 * u[:, 0]
+    box = [w for w in caught if "left the declared box" in str(w.message)]
+    assert flags[0] == flags[2] == 0 and flags[1] > 100
+    assert len(box) == 1 and "v = -1.0" in str(box[0].message)
