@@ -407,8 +407,8 @@ def _model_entries(
 
 
 #: The shield settings that shape the ESO's estimates (the features): the bandwidth, and for a
-#: model-API plant the declared start and the grid of its bounds.
-OBSERVER_KEYS: tuple[str, ...] = ("omega_c", "start_at_rest", "cells")
+#: model-API plant the declared start, the grid of its bounds and how its ESOs take the drift.
+OBSERVER_KEYS: tuple[str, ...] = ("omega_c", "start_at_rest", "cells", "drift")
 
 
 def observer_keys(env_id: str) -> tuple[str, ...]:

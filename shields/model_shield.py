@@ -183,6 +183,10 @@ class ModelShield:
         omega_c: ESO bandwidth(s) [rad/s]; ``None`` chooses the best for the declared noise.
         start_at_rest: the declared start has the chain derivatives at 0 (else anywhere in the
             box, which widens the start-up transient).
+        drift: how the ESOs take a state-dependent drift ``L_f^r y``: ``"known"`` (evaluated
+            at the estimate, its error bounded in the known part), ``"estimated"`` (part of
+            the total disturbance) or ``None``: ``"known"`` where its bounds close
+            (:class:`~shields.model_methods.ESOMethod`).
         k_b: the ``dob`` baseline's observer gain [1/s].
         ar_gain: the ``ar`` baseline's adaptation gain [1/s].
         certify: ``"raise"``, ``"warn"`` or ``"off"`` (see :mod:`shields.certificate`).
@@ -201,6 +205,7 @@ class ModelShield:
         noise_bound: float | Sequence[float] = 0.0,
         omega_c: float | Sequence[float] | None = None,
         start_at_rest: bool = False,
+        drift: str | None = None,
         k_b: float = 10.0,
         ar_gain: float = 10.0,
         certify: str = "raise",
@@ -269,6 +274,7 @@ class ModelShield:
             tuple(nu.tolist()),
             None if omega_c is None else tuple(np.ravel(omega_c).tolist()),
             bool(start_at_rest),
+            drift,
             float(k_b),
             float(ar_gain),
             int(cells),
@@ -278,7 +284,12 @@ class ModelShield:
         cached = _BUILT.get(key)
         if cached is None:
             self._method: ModelMethod = MODEL_METHODS[method](
-                self, omega_c=omega_c, start_at_rest=start_at_rest, k_b=k_b, ar_gain=ar_gain
+                self,
+                omega_c=omega_c,
+                start_at_rest=start_at_rest,
+                drift=drift,
+                k_b=k_b,
+                ar_gain=ar_gain,
             )
             self._set_errors()
             self._psi_fn = interval_function(

@@ -132,7 +132,7 @@ class ACCModel:
         self,
         *,
         disturbance: tuple[Any, Any],
-        gap_max: float = 200.0,
+        gap_max: float = 1000.0,
         v_max: float = SPEED_LIMIT,
         alpha: float = 0.25,
         barrier: str = "headway",
@@ -142,7 +142,9 @@ class ACCModel:
         disturbances ``d0`` on ``v_f'`` and the lead speed ``v_l`` on ``D'`` (the gap is an
         unactuated channel: its ESO estimates ``v_l``) with the given :class:`Bound` pair, the
         force bound, a barrier at rate ``alpha`` and the box ``0 <= v_f <= v_max``,
-        ``0 <= D <= gap_max``.
+        ``0 <= D <= gap_max``. The default gap bound covers the suite's episodes (starts up to
+        254 m, and a 20 s episode behind a lead of up to 20 m/s); the shield flags a gap beyond
+        it (``info["shield"]["outside_box"]``).
 
         ``barrier="headway"``: the paper's ``D - tau_d v_f``. The generic model shield refuses
         it, as the built-in shield refuses the headway barrier: once the lead may brake, no

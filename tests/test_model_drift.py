@@ -1,0 +1,156 @@
+"""How the model shield's ESOs take a state-dependent drift ``L_f^r y`` (``drift=``).
+
+``"known"`` evaluates the drift at the estimate as a known part (its error bounded by the
+drift's rate over a period and its Lipschitz bound times the state error); ``"estimated"``
+leaves it in the ESO's total disturbance, whose rate then carries the drift's rate over the whole
+box. Both must be sound: the error bounds hold on simulated trajectories, step by step, for
+either mode. ``None`` keeps the mode with the smaller steady bounds.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from esor_gym.disturbances import paper_segway_disturbances
+from esor_gym.model import Barrier, ControlAffineModel, Disturbance
+from esor_gym.plants.segway import SegwayModel
+from shields.model_shield import ModelShield, ModelShieldError
+
+
+def _segway_model(**box: float) -> ControlAffineModel:
+    return SegwayModel().as_control_affine(disturbance=paper_segway_disturbances().bounds, **box)
+
+
+def _spring(k: float) -> ControlAffineModel:
+    """``p'' = -k p + F + d``: a drift ``-k p`` as stiff as ``k``."""
+    return ControlAffineModel(
+        name="spring",
+        states=("p", "v"),
+        inputs=("F",),
+        f=lambda x: [x[1], -k * x[0]],
+        g=lambda x: [[0], [1]],
+        outputs=lambda x: [x[0]],
+        input_low=(-1.0,),
+        input_high=(1.0,),
+        state_low=(-1.0, -1.5),
+        state_high=(1.0, 1.5),
+        disturbances=(Disturbance("d", 1, 0.2, 1.0),),
+        barriers=(Barrier("wall", lambda x: 1.0 - x[0], (0.3, 1.0)),),
+    )
+
+
+def _shield(model: ControlAffineModel, drift: str | None, **kw: Any) -> ModelShield:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # uncertified: only the ESO bounds are under test
+        return ModelShield(
+            model,
+            dt=0.01,
+            drift=drift,
+            certify="off",
+            max_refinements=0,
+            **kw,
+        )
+
+
+def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> None:
+    """The Segway's drift (gravity, the pendulum's centripetal terms, friction) varies at up to
+    ~100 rad/s^3 over the box: left in the total disturbance, the pitch ESO's steady
+    disturbance bound (start at rest) is 18.4 rad/s^2 against a declared half range of 2. As a
+    known part the ESO estimates the declared disturbance alone: 2.6, and the state bounds
+    shrink ~3x."""
+    model = _segway_model()
+    known = _shield(model, "known", start_at_rest=True)
+    estimated = _shield(model, "estimated", start_at_rest=True)
+    auto = _shield(model, None, start_at_rest=True)
+    assert (known._method.drift_mode, estimated._method.drift_mode) == ("known", "estimated")
+    assert auto._method.drift_mode == "known"
+    assert auto.certificate.numbers["drift_known"] == 1.0
+    np.testing.assert_array_equal(auto.state_error, known.state_error)
+    e_known, e_est = known.disturbance_error[-1], estimated.disturbance_error[-1]
+    assert 1.5 < e_known[1] < 3.5 and 15.0 < e_est[1] < 22.0  # measured 2.55 and 18.4
+    assert np.all(e_known < e_est / 5.0)
+    assert np.all(known.state_error[-1][1:] < estimated.state_error[-1][1:] / 2.5)
+    # the drift's error at the estimate is the known-part error delta, now nonzero on both
+    assert np.all(known._method.gain_error > estimated._method.gain_error)
+    # A start anywhere in the box (not at rest): the start-up transient's largest state error
+    # (0.97 rad/s on omega) enters the drift's error, and the known mode's bounds no longer
+    # close: refused by name, and None keeps the estimated drift.
+    with pytest.raises(ModelShieldError, match="do not close"):
+        _shield(model, "known")
+    assert _shield(model, None)._method.drift_mode == "estimated"
+
+
+def test_a_stiff_drift_stays_estimated_and_a_known_drift_that_cannot_close_is_refused() -> None:
+    """``-k p`` with k = 100: as a known part its error (k times the position error) feeds the
+    position error, and the bounds close wider (5.8 m/s against 1.4 for v): ``None`` keeps the
+    estimated drift. At k = 1e4 the known mode's fixed point diverges: refused by name, and
+    ``None`` falls back to the estimated drift. At k = 1 the known drift is the better one."""
+    soft, stiff, very = _spring(1.0), _spring(100.0), _spring(1.0e4)
+    assert _shield(soft, None, noise_bound=0.003)._method.drift_mode == "known"
+    chosen = _shield(stiff, None, noise_bound=0.003)
+    assert chosen._method.drift_mode == "estimated"
+    assert chosen.certificate.numbers["drift_known"] == 0.0
+    forced = _shield(stiff, "known", noise_bound=0.003)
+    assert np.all(forced.state_error[-1] > chosen.state_error[-1])
+    with pytest.raises(ModelShieldError, match=r"do not close.*drift='estimated'"):
+        _shield(very, "known", noise_bound=0.003)
+    assert _shield(very, None, noise_bound=0.003)._method.drift_mode == "estimated"
+    with pytest.raises(ModelShieldError, match=r"drift must be None .* 'known'"):
+        _shield(soft, "exact")
+
+
+def test_a_model_without_drift_has_no_drift_mode_to_choose() -> None:
+    """The point mass's chains have no drift: both settings give the same ESOs, and the
+    certificate reports no drift mode."""
+    from esor_gym.envs.point_mass import point_mass_model
+
+    model = point_mass_model()
+    a, b = _shield(model, "known"), _shield(model, None)
+    np.testing.assert_array_equal(a.state_error, b.state_error)
+    assert "drift_known" not in b.certificate.numbers
+
+
+@pytest.mark.parametrize("drift", ["known", "estimated"])
+def test_segway_error_bounds_hold_on_trajectories(drift: str) -> None:
+    """The Segway env (random turning disturbances of up to 2, 0.1 mm / 0.1 mrad noise) under
+    its nominal law, the model shield's ESOs following it as observers (``observe``): at every
+    step of 4 episodes the true state and disturbance lie within the step's error bounds of the
+    estimates the next ``filter`` would use."""
+    env = gym.make(
+        "esor_gym/Segway-v0", disturbance="random", noise_std=1.0e-4, max_episode_seconds=8.0
+    )
+    base = env.unwrapped
+    seg, u_max = base.model, float(base.u_max)
+    model = _segway_model()
+    sh = _shield(model, drift, start_at_rest=True, noise_bound=base.noise_bound)
+    assert sh._method.drift_mode == drift
+    worst = np.zeros(2)
+    for ep in range(4):
+        obs, info = env.reset(seed=ep)
+        sh.reset(obs)
+        k = 0
+        while True:
+            x, d = info["state"], info["disturbance"][2:]
+            assert np.all(np.abs(x) <= model.state_high)  # the box: the bounds' premise
+            xhat, dhat = sh.estimate()
+            e_x = sh.state_error[min(k, len(sh.state_error) - 1)]
+            e_d = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
+            assert np.all(np.abs(xhat - x) <= e_x), (ep, k)
+            assert np.all(np.abs(dhat - d) <= e_d), (ep, k)
+            worst = np.maximum(
+                worst, [np.max(np.abs(xhat - x) / e_x), np.max(np.abs(dhat - d) / e_d)]
+            )
+            a = np.float32(np.clip(seg.nominal_law(x) / u_max, -1.0, 1.0))
+            sh.observe(obs, [float(a) * u_max])  # what the env applies for the action
+            obs, _, terminated, truncated, info = env.step(np.array([a]))
+            k += 1
+            if terminated or truncated:
+                break
+    # the check saw real errors, not a stalled estimate (measured: the largest errors reach 18 %
+    # of the state bound and 26 % of the disturbance bound known, 9 % and 8 % estimated)
+    assert np.all(worst > 0.05)
