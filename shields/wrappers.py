@@ -427,6 +427,36 @@ def _privileged_args(
     return out
 
 
+def _with_rounding(
+    noise: Any, model: Any, space: gym.Space[Any] | None, outputs: Callable[[Any], Any] | None
+) -> Any:
+    """The outputs' noise bound widened by the observation's rounding, where the outputs are
+    the observation itself (no ``outputs=`` map) stored in a float type coarser than float64
+    (the esor_gym envs' float32): rounding to nearest moves each entry by at most half an ulp,
+    ``2^-24 |y|`` for float32, with ``|y|`` at most its largest value over the model's box plus
+    its noise. A user's ``outputs=`` map owns its arithmetic: its ``noise_bound`` must cover
+    the rounding of what it reads. Returned unchanged where the bound has the wrong shape (the
+    shield refuses it by name)."""
+    from shields._validation import per_entry
+    from shields.intervals import Interval, interval_function
+
+    dtype = getattr(space, "dtype", None)
+    if outputs is not None or dtype is None or not np.issubdtype(dtype, np.floating):
+        return noise
+    half_ulp = 0.5 * float(np.finfo(dtype).eps)
+    if half_ulp <= 0.5 * float(np.finfo(np.float64).eps):
+        return noise
+    try:
+        nu = per_entry("noise_bound", noise, len(model.output_exprs))
+    except ValueError:
+        return noise
+    box = [Interval(a, b) for a, b in zip(model.state_low, model.state_high, strict=True)]
+    y_max = np.array(
+        [float(v.abs_max()) for v in interval_function(model.x, model.output_exprs)(*box)]
+    )
+    return nu + half_ulp * (y_max + np.abs(nu))
+
+
 class ModelSafetyShield(gym.Wrapper):
     """A shield for any Gymnasium env whose plant is a :class:`esor_gym.model.ControlAffineModel`.
 
@@ -439,6 +469,11 @@ class ModelSafetyShield(gym.Wrapper):
       action space and the model's input bounds);
     * privileged methods only: ``true_state(env, info) -> x`` and, for the oracle,
       ``true_disturbance(env, info) -> d``, never guessed from an info layout.
+
+    The outputs' noise bound is the env's ``noise_bound`` (or ``noise_bound=``), widened by the
+    observation's rounding where the observation is the output and is stored as float32
+    (half an ulp of each output's largest value over the model's box); an ``outputs=`` map owns
+    its arithmetic, and its ``noise_bound`` must cover it.
 
     ``info["shield"]`` holds ``u_ref``/``u_safe`` (action units), ``intervened``, ``feasible``,
     ``slack``, ``margin``, the estimates, ``certified``, ``start_certified`` and the episode's
@@ -475,6 +510,7 @@ class ModelSafetyShield(gym.Wrapper):
                 raise ShieldError(
                     "the env declares no noise_bound: pass noise_bound= (0 for exact outputs)"
                 )
+        noise_bound = _with_rounding(noise_bound, model, env.observation_space, outputs)
         self.shield = ModelShield(
             model, dt=float(dt), method=method, noise_bound=noise_bound, **settings
         )
@@ -620,6 +656,7 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
             )
         dt = _control_period(given_dt, declared_dt, "vector env")
         _check_settings(settings)
+        noise = _with_rounding(noise, model, env.single_observation_space, outputs)
         single = ModelShield(model, dt=dt, noise_bound=noise, **settings)
         self._true_state, self._true_disturbance = _truth_functions(
             single, true_state, true_disturbance, " (N rows)"

@@ -166,6 +166,8 @@ def test_vector_wrapper_takes_explicit_output_and_action_maps() -> None:
     lo, hi = model.input_low, model.input_high
     mapped = make(
         outputs=lambda obs: np.asarray(obs)[:, :2],
+        # an outputs= map owns its rounding: the plain wrapper's bound, float32 rounding included
+        noise_bound=plain.shield.single.noise_bound,
         action_to_input=lambda a: lo + (np.asarray(a, dtype=np.float64) + 1.0) * (hi - lo) / 2.0,
         input_to_action=lambda u: (2.0 * (u - lo) / (hi - lo) - 1.0).astype(np.float32),
     )
@@ -179,6 +181,29 @@ def test_vector_wrapper_takes_explicit_output_and_action_maps() -> None:
         np.testing.assert_allclose(i2["shield"]["u_safe"], i1["shield"]["u_safe"], atol=1e-6)
     with pytest.raises(ShieldError, match="give both action_to_input= and input_to_action="):
         make(action_to_input=lambda a: a)
+
+
+def test_the_observations_float32_rounding_joins_the_noise_bound() -> None:
+    """The point mass's observations are float32: each output may be off by half an ulp,
+    2^-24 of at most 10 m (the box) plus the noise, on top of the declared 3 mm. Both wrappers
+    add it where the observation is the output; an ``outputs=`` map, and float64 observations,
+    keep the bound given."""
+    env = PointMassEnv()
+    declared = np.asarray(env.noise_bound, dtype=np.float64)
+    expected = declared + 2.0**-24 * (10.0 + declared)
+    shielded = SafetyShield.from_model(env, env.model, start_at_rest=True)
+    np.testing.assert_allclose(shielded.shield.noise_bound, expected, rtol=1e-12)
+    assert np.all(shielded.shield.noise_bound > declared)
+    mapped = SafetyShield.from_model(env, env.model, start_at_rest=True, outputs=lambda o: o)
+    np.testing.assert_array_equal(mapped.shield.noise_bound, declared)
+    venv = gym.make_vec("esor_gym/PointMass-v0", 2, vectorization_mode="vector_entry_point")
+    vec = ModelShieldedVectorEnv(venv, venv.unwrapped.model, start_at_rest=True)
+    np.testing.assert_allclose(vec.shield.single.noise_bound, expected, rtol=1e-12)
+
+    from shields.wrappers import _with_rounding
+
+    box64 = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+    np.testing.assert_array_equal(_with_rounding(declared, env.model, box64, None), declared)
 
 
 # -- the box, the schedules, the info -------------------------------------------------------------
