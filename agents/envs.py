@@ -40,7 +40,7 @@ from esor_gym.model import ControlAffineModel
 from shields import METHODS, SafetyShield, Shield, UncertifiedError, make_shield
 from shields.model_methods import MODEL_METHODS
 from shields.model_shield import ModelShield
-from shields.wrappers import ModelSafetyShield
+from shields.wrappers import ModelSafetyShield, with_rounding
 
 __all__ = [
     "ENV_ALIASES",
@@ -511,7 +511,8 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 self.observer = ModelShield(
                     model,
                     dt=float(base.dt),
-                    noise_bound=base.noise_bound,
+                    # the shield wrapper's bound (the float32 rounding included): the same ESOs
+                    noise_bound=with_rounding(base.noise_bound, model, env.observation_space),
                     certify="off",
                     **_observer_settings({**own, **dict(observer_kwargs or {})}),
                 )

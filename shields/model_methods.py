@@ -417,9 +417,17 @@ class ESOMethod(ModelMethod):
                 motion = np.minimum(drift_motion, Lb @ (sh.dt * x_speed))
                 return gain + motion + Lb @ e_max
 
+            def bounded_error(e_max: FloatArray) -> FloatArray:
+                """:func:`gain_error`, infinite where the box widened by ``e_max`` reaches a
+                pole or a domain edge of the gain or the drift (the bounds cannot close)."""
+                try:
+                    return gain_error(e_max)
+                except (ArithmeticError, ValueError):
+                    return np.full(len(chains), np.inf)
+
             closed = False
             for _ in range(200):
-                new = gain_error(self.state_error.max(axis=0))
+                new = bounded_error(self.state_error.max(axis=0))
                 if not np.all(np.isfinite(new)) or np.any(new > 1e12):
                     break
                 if np.all(new <= delta * (1.0 + 1e-9) + 1e-300):
@@ -428,7 +436,7 @@ class ESOMethod(ModelMethod):
                 delta = np.maximum(new, delta) * (1.0 + 1e-6)  # monotone, slightly ahead
                 self.state_error, ef = bounds(delta)
             # A certificate of the fixed point: delta bounds the error its own bounds allow.
-            if not closed or np.any(gain_error(self.state_error.max(axis=0)) > delta):
+            if not closed or np.any(bounded_error(self.state_error.max(axis=0)) > delta):
                 raise _NotClosed(
                     f"model {model.name!r}: the ESO bounds do not close with this "
                     "state-dependent known part (the known-part error and the state error feed "
@@ -453,7 +461,15 @@ class ESOMethod(ModelMethod):
                 for a, b, e in zip(model.state_low, model.state_high, e_max, strict=True)
             ]
             grads = [sp.diff(b, xi) for b in drifts for xi in model.x]
-            L = np.array([v.abs_max().max() for v in interval_function(model.x, grads)(*wide)])
+            try:
+                L = np.array([v.abs_max().max() for v in interval_function(model.x, grads)(*wide)])
+            except (ArithmeticError, ValueError):
+                raise _NotClosed(
+                    f"model {model.name!r}: the drift's slope is unbounded over the box widened "
+                    f"by the ESOs' largest state errors {np.round(e_max, 4).tolist()} (a pole "
+                    "or a domain edge of L_f^r y within reach): shrink the box or the errors "
+                    "(a start at rest, less noise), or move the pole away"
+                ) from None
             L = L.reshape(len(chains), model.n)
             self.disturbance_error = (ef + self.state_error @ L.T) @ np.abs(self._Rinv).T
         else:

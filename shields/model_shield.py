@@ -144,6 +144,65 @@ def robust_rows(
     return C, l, margin
 
 
+def _open_faces(
+    model: ControlAffineModel,
+    psi_fn: Callable[..., Any],
+    grad_fn: Callable[..., Any],
+    lo: FloatArray,
+    hi: FloatArray,
+    rounds: int = 6,
+) -> list[str]:
+    """The faces of the model's box that the safe set may reach, as ``"name <= high"`` or
+    ``"name >= low"``: where the state can leave the box without leaving the safe set, so that
+    the certificate must assume it does not.
+
+    Each face is covered by the grid cells ``(lo, hi)`` that touch it, flattened onto the face
+    (``psi_fn``: the HOCBF levels, ``grad_fn``: their gradients, level by level). A cell is
+    closed where some level is provably negative on it, or at most 0 with a provably negative
+    outward derivative (a barrier whose boundary lies on the face): just beyond it that level is
+    negative, so the barriers keep the state from crossing. A level that is 0 on the face but
+    not falling outward (the safe set touching the face at a point or tangentially) leaves the
+    cell open. The undecided cells are bisected up to ``rounds`` times. Enclosures
+    over-approximate: a face listed may be one the safe set only comes near.
+    """
+    out = []
+    n = model.n
+    width = model.state_high - model.state_low
+    for j, name in enumerate(model.state_names):
+        for side, bound in (("low", model.state_low[j]), ("high", model.state_high[j])):
+            edge = lo[:, j] if side == "low" else hi[:, j]
+            near = np.abs(edge - bound) <= 1e-9 * width[j]
+            flo, fhi = lo[near].copy(), hi[near].copy()
+            flo[:, j] = fhi[:, j] = bound
+            outward = 1.0 if side == "high" else -1.0
+            for rnd in range(rounds + 1):
+                X = [Interval(flo[:, i], fhi[:, i]) for i in range(n)]
+                vals = psi_fn(*X)
+                grads = grad_fn(*X)
+                maybe = np.ones(len(flo), dtype=bool)
+                for k, v in enumerate(vals):
+                    g = grads[k * n + j]
+                    falls = np.asarray(g.hi < 0.0 if outward > 0 else g.lo > 0.0)
+                    closed = (np.asarray(v.hi) < 0.0) | ((np.asarray(v.hi) <= 0.0) & falls)
+                    maybe &= ~closed
+                flo, fhi = flo[maybe], fhi[maybe]
+                if len(flo) == 0 or rnd == rounds:
+                    break
+                rel = (fhi - flo) / width
+                rel[:, j] = -1.0  # the face's own coordinate stays fixed
+                axis = np.argmax(rel, axis=1)
+                rows = np.arange(len(flo))
+                mid = 0.5 * (flo[rows, axis] + fhi[rows, axis])
+                lo1, hi1, lo2, hi2 = flo.copy(), fhi.copy(), flo.copy(), fhi.copy()
+                hi1[rows, axis] = mid
+                lo2[rows, axis] = mid
+                flo, fhi = np.vstack([lo1, lo2]), np.vstack([hi1, hi2])
+            if len(flo):
+                op = ">=" if side == "low" else "<="
+                out.append(f"{name} {op} {float(bound)!r}")  # exact: a rounded one is another box
+    return out
+
+
 def _applied(fn: Callable[[FloatArray], ArrayLike], u: FloatArray) -> FloatArray:
     """``fn(u)``, the input the plant receives for the chosen ``u`` (one row or ``(N, m)``),
     checked: the same shape, finite."""
@@ -185,8 +244,8 @@ class ModelShield:
             box, which widens the start-up transient).
         drift: how the ESOs take a state-dependent drift ``L_f^r y``: ``"known"`` (evaluated
             at the estimate, its error bounded in the known part), ``"estimated"`` (part of
-            the total disturbance) or ``None``: ``"known"`` where its bounds close
-            (:class:`~shields.model_methods.ESOMethod`).
+            the total disturbance) or ``None``: both derived, the one with the smaller steady
+            error bounds kept (:class:`~shields.model_methods.ESOMethod`).
         k_b: the ``dob`` baseline's observer gain [1/s].
         ar_gain: the ``ar`` baseline's adaptation gain [1/s].
         certify: ``"raise"``, ``"warn"`` or ``"off"`` (see :mod:`shields.certificate`).
@@ -490,6 +549,10 @@ class ModelShield:
         total_volume = float(np.prod(width))
         failed_volume = 0.0
         checked = 0
+        level_grads = interval_function(
+            model.x, [sp.diff(ps, xi) for ps in psi_all for xi in model.x]
+        )
+        open_faces = _open_faces(model, psi_fn, level_grads, clo, chi)
         worst: tuple[float, FloatArray, int] | None = None
         for rnd in range(max_refinements + 1):
             if len(clo) == 0:
@@ -573,6 +636,7 @@ class ModelShield:
         frac = failed_volume / total_volume if total_volume > 0 else 0.0
         numbers["invariance_cells"] = float(checked)
         numbers["invariance_failed_fraction"] = frac
+        numbers["open_box_faces"] = float(len(open_faces))
         where = ""
         if worst is not None and frac > 0.0:
             state = ", ".join(
@@ -598,8 +662,15 @@ class ModelShield:
             checks,
             numbers=numbers,
             assumptions=(
-                "the state stays in the declared box (barriers keep it there, or the episode "
-                "ends when it leaves)",
+                (
+                    "the state stays in the declared box where the safe set reaches its faces: "
+                    + ", ".join(open_faces)
+                    + " (no barrier keeps it there: the episode must end when it leaves, or add "
+                    "barriers)"
+                    if open_faces
+                    else "the state stays in the declared box (the barriers' safe set lies "
+                    "inside it)"
+                ),
                 "the episode starts inside the safe set, with the declared start",
                 "the model is exact up to the declared disturbances",
             ),

@@ -25,6 +25,7 @@ __all__ = [
     "SafetyShield",
     "ShieldedPolicy",
     "check_inner_wrappers",
+    "with_rounding",
 ]
 
 
@@ -427,8 +428,11 @@ def _privileged_args(
     return out
 
 
-def _with_rounding(
-    noise: Any, model: Any, space: gym.Space[Any] | None, outputs: Callable[[Any], Any] | None
+def with_rounding(
+    noise: Any,
+    model: Any,
+    space: gym.Space[Any] | None,
+    outputs: Callable[[Any], Any] | None = None,
 ) -> Any:
     """The outputs' noise bound widened by the observation's rounding, where the outputs are
     the observation itself (no ``outputs=`` map) stored in a float type coarser than float64
@@ -510,7 +514,7 @@ class ModelSafetyShield(gym.Wrapper):
                 raise ShieldError(
                     "the env declares no noise_bound: pass noise_bound= (0 for exact outputs)"
                 )
-        noise_bound = _with_rounding(noise_bound, model, env.observation_space, outputs)
+        noise_bound = with_rounding(noise_bound, model, env.observation_space, outputs)
         self.shield = ModelShield(
             model, dt=float(dt), method=method, noise_bound=noise_bound, **settings
         )
@@ -656,7 +660,7 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
             )
         dt = _control_period(given_dt, declared_dt, "vector env")
         _check_settings(settings)
-        noise = _with_rounding(noise, model, env.single_observation_space, outputs)
+        noise = with_rounding(noise, model, env.single_observation_space, outputs)
         single = ModelShield(model, dt=dt, noise_bound=noise, **settings)
         self._true_state, self._true_disturbance = _truth_functions(
             single, true_state, true_disturbance, " (N rows)"

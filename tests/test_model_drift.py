@@ -20,6 +20,7 @@ from esor_gym.disturbances import paper_segway_disturbances
 from esor_gym.model import Barrier, ControlAffineModel, Disturbance
 from esor_gym.plants.segway import SegwayModel
 from shields.model_shield import ModelShield, ModelShieldError
+from shields.wrappers import with_rounding
 
 
 def _segway_model(**box: float) -> ControlAffineModel:
@@ -127,7 +128,8 @@ def test_segway_error_bounds_hold_on_trajectories(drift: str) -> None:
     base = env.unwrapped
     seg, u_max = base.model, float(base.u_max)
     model = _segway_model()
-    sh = _shield(model, drift, start_at_rest=True, noise_bound=base.noise_bound)
+    noise = with_rounding(base.noise_bound, model, env.observation_space)  # float32 obs
+    sh = _shield(model, drift, start_at_rest=True, noise_bound=noise)
     assert sh._method.drift_mode == drift
     worst = np.zeros(2)
     for ep in range(4):
@@ -154,3 +156,58 @@ def test_segway_error_bounds_hold_on_trajectories(drift: str) -> None:
     # the check saw real errors, not a stalled estimate (measured: the largest errors reach 18 %
     # of the state bound and 26 % of the disturbance bound known, 9 % and 8 % estimated)
     assert np.all(worst > 0.05)
+
+
+def _linear_pitch_shield(dt: float, **kw: Any) -> Any:
+    """The Segway env at ``dt`` behind ``SafetyShield.from_model`` with the two linear pitch
+    HOCBFs at rates (3, 15) and the ESOs at 150 rad/s."""
+    from shields import SafetyShield
+
+    env = gym.make("esor_gym/Segway-v0", dt=dt, disturbance="random")
+    model = SegwayModel().as_control_affine(
+        disturbance=paper_segway_disturbances().bounds,
+        barrier="pitch_linear",
+        alphas=(3.0, 15.0),
+        omega_max=3.6,
+    )
+    return SafetyShield.from_model(
+        env, model, start_at_rest=True, omega_c=150.0, max_refinements=5, **kw
+    )
+
+
+def test_the_segway_with_linear_pitch_barriers_is_certified_at_5_ms_in_its_speed_box() -> None:
+    """Through the public API, with the drift a known part of the ESOs, the linear pitch HOCBFs
+    are proven at dt = 5 ms (the estimated drift leaves 0.04 % of the box unproven, dt = 10 ms
+    0.4 %). The proof assumes the speed stays in |v| <= 2, which no barrier keeps (the
+    certificate names the open faces), and the random turning disturbance breaks it under full
+    throttle and under a zero reference alike: holding the pitch against it takes acceleration,
+    the speed runs away (measured 19.7 m/s), every step outside is flagged (1,481 of 2,291)
+    and the Segway falls (at 11 s). A certified Segway still needs a barrier that keeps the
+    speed."""
+    from shields.certificate import UncertifiedError, UncertifiedWarning
+
+    shielded = _linear_pitch_shield(0.005)
+    cert = shielded.certificate
+    assert cert.certified and cert.numbers["drift_known"] == 1.0
+    assert cert.numbers["open_box_faces"] == 4.0
+    assert "p >= -10.0, p <= 10.0, v >= -2.0, v <= 2.0 (no barrier" in cert.assumptions[0]
+    with pytest.raises(UncertifiedError, match="not proven"):
+        _linear_pitch_shield(0.005, drift="estimated")
+    with pytest.raises(UncertifiedError, match="not proven"):
+        _linear_pitch_shield(0.01)
+    with pytest.warns(UncertifiedWarning, match="left the declared box"):
+        for action in (1.0, 0.0):
+            shielded.reset(seed=0)
+            outside, falls, steps = 0, 0, 0
+            v_max = 0.0
+            while steps < 4000:
+                *_, terminated, truncated, info = shielded.step(np.array([action], np.float32))
+                steps += 1
+                outside += bool(info["shield"]["outside_box"])
+                v_max = max(v_max, abs(float(info["state"][2])))
+                if info["h"] < 0.0:
+                    falls += 1
+                if terminated or truncated:
+                    break
+            assert v_max > 5.0 and outside > 100  # the speed leaves the box, flagged
+            assert falls > 0 and terminated and steps < 4000  # then it falls

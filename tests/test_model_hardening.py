@@ -200,10 +200,72 @@ def test_the_observations_float32_rounding_joins_the_noise_bound() -> None:
     vec = ModelShieldedVectorEnv(venv, venv.unwrapped.model, start_at_rest=True)
     np.testing.assert_allclose(vec.shield.single.noise_bound, expected, rtol=1e-12)
 
-    from shields.wrappers import _with_rounding
+    from shields.wrappers import with_rounding
 
     box64 = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
-    np.testing.assert_array_equal(_with_rounding(declared, env.model, box64, None), declared)
+    np.testing.assert_array_equal(with_rounding(declared, env.model, box64, None), declared)
+
+
+def test_the_certificate_names_the_box_faces_no_barrier_keeps() -> None:
+    """The certificate assumes the state stays in the box; it names the faces the safe set
+    reaches, where only that assumption keeps the state inside. The point mass's speed
+    barriers keep its speed faces (there the barrier's own boundary lies on the face); its
+    positions are open (the env ends an episode that leaves the box). The cart without a speed
+    barrier leaves its speed faces open too, and the position face away from its wall; the
+    wall at p = 4 closes the face p = 5."""
+    env = PointMassEnv()
+    cert = SafetyShield.from_model(env, env.model, start_at_rest=True).certificate
+    assert cert.numbers["open_box_faces"] == 4.0
+    assert cert.assumptions[0].startswith(
+        "the state stays in the declared box where the safe set reaches its faces: "
+        "px >= -10.0, px <= 10.0, py >= -10.0, py <= 10.0 (no barrier keeps it there"
+    )
+    cart = ModelShield(_cart(), dt=0.01, noise_bound=0.003, start_at_rest=True, max_refinements=4)
+    assert cart.certificate.certified
+    faces = cart.certificate.assumptions[0]
+    assert cart.certificate.numbers["open_box_faces"] == 3.0, faces
+    assert "faces: p >= -5.0, v >= -1.0, v <= 1.0 (no barrier" in faces  # not p <= 5: the wall
+
+
+def test_a_safe_set_touching_a_face_at_a_point_leaves_it_open() -> None:
+    """``h = (p - 1)^2 - q^2`` (a double cone whose vertex lies on the face ``p = 1`` and which
+    goes on beyond it): h is 0 at the vertex, but not falling outward, so the state can slide
+    through it and out of the box inside the safe set; the face is open. A level that is 0 on
+    a face with a negative outward slope (``4 - p`` on ``p = 4``) closes it."""
+    cone = ControlAffineModel(
+        name="cone",
+        states=("p", "q"),
+        inputs=("w", "u"),
+        f=lambda x: [0, 0],
+        g=lambda x: [[1, 0], [0, 1]],
+        outputs=lambda x: [x[0], x[1]],
+        input_low=(0.5, -1.0),
+        input_high=(1.0, 1.0),
+        state_low=(-1.0, -1.0),
+        state_high=(1.0, 1.0),
+        barriers=(Barrier("cone", lambda x: (x[0] - 1) ** 2 - x[1] ** 2, (1.0,)),),
+    )
+    sh = ModelShield(cone, dt=0.01, certify="off", max_refinements=0)
+    assert "p <= 1.0" in sh.certificate.assumptions[0]
+    flat = _cart(state_high=(4.0, 1.0))  # the wall's boundary on the face p = 4
+    faces = ModelShield(flat, dt=0.01, noise_bound=0.003, start_at_rest=True, certify="off",
+                        max_refinements=0).certificate.assumptions[0]  # fmt: skip
+    assert "p <= 4.0" not in faces and "p >= -5.0" in faces
+
+
+def test_a_drift_pole_within_reach_of_the_estimate_is_refused_by_name() -> None:
+    """``0.01 / (p + 3)`` in a stiff spring's drift: the box widened by the ESOs' state error
+    (3.5 m) reaches the pole; both drift modes say so instead of raising ZeroDivisionError."""
+    pole = _model(
+        f=lambda x: [x[1], -3000.0 * x[0] + 0.01 / (x[0] + 3.0)],
+        state_low=(-1.0, -1.0),
+        state_high=(1.0, 1.0),
+        barriers=(Barrier("wall", lambda x: 0.9 - x[0], (0.3, 1.0)),),
+    )
+    for drift in ("estimated", "known", None):
+        with pytest.raises(ModelShieldError, match=r"drift's slope is unbounded|do not close"):
+            ModelShield(pole, dt=0.01, noise_bound=0.003, drift=drift, certify="off",
+                        max_refinements=0)  # fmt: skip
 
 
 # -- the box, the schedules, the info -------------------------------------------------------------

@@ -170,14 +170,25 @@ class SegwayModel:
         omega_max: float = 3.0,
         p_max: float = 10.0,
         alphas: tuple[float, float] = (1.0, 1.0),
+        barrier: str = "pitch",
     ) -> Any:
         """This model through the public API (:class:`esor_gym.model.ControlAffineModel`):
         the same ``f`` and ``g`` (:meth:`fg_trig` on SymPy symbols), outputs ``(p, phi)``, the
         disturbances ``(d1, d2)`` on ``(v', omega')`` with the given :class:`Bound` pair, the
-        voltage bound, the pitch HOCBF ``pi/10 - phi^2`` and a box with ``|phi|`` up to 0.6 rad.
+        voltage bound, the pitch barrier and a box with ``|phi|`` up to 0.6 rad.
 
-        The generic model shield refuses it, as the built-in shield does: the HOCBF set is not
-        control invariant under 24 V (``tests/test_point_mass.py``).
+        ``barrier="pitch"``: the HOCBF ``pi/10 - phi^2``. The generic model shield refuses it,
+        as the built-in shield does: the HOCBF set is not control invariant under 24 V
+        (``tests/test_point_mass.py``); near ``phi = 0`` its last row reads ``-2 omega^2 +
+        alpha_1 alpha_2 pi/10``, which no input changes.
+
+        ``barrier="pitch_linear"``: the same set ``|phi| <= sqrt(pi/10)`` as two HOCBFs
+        ``sqrt(pi/10) -+ phi``, whose first levels bound ``|omega|`` by ``2 alpha_1
+        sqrt(pi/10)`` (give ``omega_max`` above it). At ``alphas=(3, 15)``, ``dt = 0.005`` and
+        ``omega_c = 150`` the generic certificate proves it, the drift a known part of the
+        ESOs, but it assumes ``|v| <= v_max``, which no barrier keeps: balancing a lean takes
+        acceleration, and under full throttle the speed leaves the box
+        (``tests/test_model_drift.py``).
         """
         import sympy as sp
 
@@ -186,6 +197,18 @@ class SegwayModel:
         def fg(x: Any) -> tuple[Any, Any, Any, Any]:
             return self.fg_trig(sp.sin(x[1]), sp.cos(x[1]), x[2], x[3])
 
+        if barrier == "pitch":
+            barriers: tuple[Barrier, ...] = (
+                Barrier("pitch", lambda x: PHI_SAFE_SQ - x[1] * x[1], alphas),
+            )
+        elif barrier == "pitch_linear":
+            limit = math.sqrt(PHI_SAFE_SQ)
+            barriers = (
+                Barrier("pitch+", lambda x: limit - x[1], alphas),
+                Barrier("pitch-", lambda x: limit + x[1], alphas),
+            )
+        else:
+            raise ValueError(f"unknown barrier {barrier!r}; valid: 'pitch', 'pitch_linear'")
         b1, b2 = disturbance
         u = self.params.u_max
         return ControlAffineModel(
@@ -202,7 +225,7 @@ class SegwayModel:
             input_high=(u,),
             state_low=(-p_max, -0.6, -v_max, -omega_max),
             state_high=(p_max, 0.6, v_max, omega_max),
-            barriers=(Barrier("pitch", lambda x: PHI_SAFE_SQ - x[1] * x[1], alphas),),
+            barriers=barriers,
         )
 
     def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any, Any, Any]]:
