@@ -190,14 +190,15 @@ class ESOMethod(ModelMethod):
       then carries the drift's rate over the box; ``dhat = R^-1 (fhat - b(xhat))``.
 
     Both give sound bounds. ``None`` (the default) derives both and keeps the one with the
-    smaller steady error bounds, relative to the box's widths and the disturbances' ranges (a
-    mode whose fixed point does not close drops out); the certificate's ``drift_known`` says
-    which. ``"known"`` wins where the drift varies fast along trajectories but little with the
-    state error (a slope, drag, a pendulum); ``"estimated"`` where the drift is stiff (a spring
-    ``-k p`` with ``k = 100``: the estimate's error times ``k`` outweighs the drift's rate).
-    On the Segway through the model API (``omega_c`` 20) the pitch ESO's steady disturbance
-    error bound is 2.6 known against 18.4 estimated; on the ACC's gap ESO (the lead speed)
-    0.33 against 0.84 m/s.
+    smaller steady error bounds, relative to the box's widths and the disturbances' ranges and
+    capped there (a mode whose fixed point does not close drops out); the certificate's
+    ``drift_known`` says which. ``"known"`` wins where the drift varies fast along
+    trajectories but little with the state error (a slope, drag, a pendulum); ``"estimated"``
+    where the drift is stiff (a spring ``-k p`` with ``k = 100``: the estimate's error times
+    ``k`` outweighs the drift's rate).
+    On the Segway through the model API (``omega_c`` 20, start at rest) the pitch ESO's steady
+    disturbance error bound is 1.6 known against 18.1 estimated; on the ACC's gap ESO (the
+    lead speed) 0.31 against 0.84 m/s.
     """
 
     name = "esor"
@@ -232,7 +233,8 @@ class ESOMethod(ModelMethod):
         self._Rinv = np.linalg.inv(R) if p else np.zeros((0, len(chains)))
         # The known part a_i(xhat) u. A state-dependent gain is evaluated at the estimate; its
         # error over a period, |a_i(x(t)) - a_i(xhat)| |u| <= sum_j |u_j|max |grad a_ij|max
-        # (e_x + dt |x'|max), enters the ESO bound as the known-part error delta_i. The bound
+        # (e_x + (t - t_k) |x'|max), enters the ESO bound as the known-part error delta_i (the
+        # growing part at half its largest value, see gain_error). The bound
         # on e_x depends on delta in turn: the two are solved by a fixed-point iteration.
         gains = [sp.simplify(v) for ch in chains for v in ch.a]
         self._gain_constant = all(not v.free_symbols for v in gains)
@@ -292,13 +294,16 @@ class ESOMethod(ModelMethod):
     _DERIVED = ("esos", "omegas", "_f0", "state_error", "gain_error", "disturbance_error")
 
     def _spread(self) -> float:
-        """The steady error bounds relative to the box's widths and the disturbances' ranges
-        (summed): the figure by which ``drift=None`` chooses its mode."""
+        """The steady error bounds relative to the box's widths and the disturbances' ranges,
+        each at most 1 (a bound beyond the range narrows nothing, however large), summed: the
+        figure by which ``drift=None`` chooses its mode."""
         model, sh = self.model, self.shield
-        total = float(np.sum(self.state_error[-1] / (model.state_high - model.state_low)))
+        rel = self.state_error[-1] / (model.state_high - model.state_low)
+        total = float(np.sum(np.minimum(rel, 1.0)))
         width = sh.d_high - sh.d_low
         if model.p:
-            total += float(np.sum(self.disturbance_error[-1] / np.where(width > 0, width, 1.0)))
+            rel_d = self.disturbance_error[-1] / np.where(width > 0, width, 1.0)
+            total += float(np.sum(np.minimum(rel_d, 1.0)))
         return total
 
     def _derive(
@@ -407,14 +412,18 @@ class ESOMethod(ModelMethod):
                 La = La.reshape(len(chains), m, model.n)
                 Lb = np.array([np.max(v.abs_max()) for v in drift_grad(*wide)])
                 Lb = Lb.reshape(len(chains), model.n)
-                step = e_max + sh.dt * x_speed
+                # An error growing at most linearly over the period, |m(s)| <= c s, moves the
+                # ESO like a constant error of c dt / 2: its effect is int K(dt - s) m(s) ds with
+                # the chain's kernel K >= 0 and non-increasing in s (Chebyshev's integral
+                # inequality), against int K = Gamma for a constant one (ESOGains' known gain).
+                step = e_max + 0.5 * sh.dt * x_speed
                 gain = np.einsum("imn,m,n->i", La, sh.u_abs, step)
                 if not self._drift_known:
                     return gain
                 # b(x(t)) - b(xhat_k) = [b(x(t)) - b(x_k)] + [b(x_k) - b(xhat_k)]: the first
-                # by the drift's rate or its Lipschitz bound over the period, the second by
-                # its Lipschitz bound over the estimate's error
-                motion = np.minimum(drift_motion, Lb @ (sh.dt * x_speed))
+                # grows at most at the drift's rate (or its slope times the state's speed), the
+                # second is bounded by its slope over the estimate's error
+                motion = 0.5 * np.minimum(drift_motion, Lb @ (sh.dt * x_speed))
                 return gain + motion + Lb @ e_max
 
             def bounded_error(e_max: FloatArray) -> FloatArray:

@@ -61,9 +61,9 @@ def _shield(model: ControlAffineModel, drift: str | None, **kw: Any) -> ModelShi
 def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> None:
     """The Segway's drift (gravity, the pendulum's centripetal terms, friction) varies at up to
     ~100 rad/s^3 over the box: left in the total disturbance, the pitch ESO's steady
-    disturbance bound (start at rest) is 18.4 rad/s^2 against a declared half range of 2. As a
-    known part the ESO estimates the declared disturbance alone: 2.6, and the state bounds
-    shrink ~3x."""
+    disturbance bound (start at rest) is 18.1 rad/s^2 against a declared half range of 2. As a
+    known part the ESO estimates the declared disturbance alone: 1.6, and the state bounds
+    shrink ~5x."""
     model = _segway_model()
     known = _shield(model, "known", start_at_rest=True)
     estimated = _shield(model, "estimated", start_at_rest=True)
@@ -73,14 +73,14 @@ def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> 
     assert auto.certificate.numbers["drift_known"] == 1.0
     np.testing.assert_array_equal(auto.state_error, known.state_error)
     e_known, e_est = known.disturbance_error[-1], estimated.disturbance_error[-1]
-    assert 1.5 < e_known[1] < 3.5 and 15.0 < e_est[1] < 22.0  # measured 2.55 and 18.4
+    assert 1.0 < e_known[1] < 2.5 and 15.0 < e_est[1] < 22.0  # measured 1.61 and 18.1
     assert np.all(e_known < e_est / 5.0)
-    assert np.all(known.state_error[-1][1:] < estimated.state_error[-1][1:] / 2.5)
+    assert np.all(known.state_error[-1][1:] < estimated.state_error[-1][1:] / 4.0)
     # the drift's error at the estimate is the known-part error delta, now nonzero on both
     assert np.all(known._method.gain_error > estimated._method.gain_error)
-    # A start anywhere in the box (not at rest): the start-up transient's largest state error
-    # (0.97 rad/s on omega) enters the drift's error, and the known mode's bounds no longer
-    # close: refused by name, and None keeps the estimated drift.
+    # A start anywhere in the box (not at rest, omega up to 3 rad/s at the start): the start-up
+    # transient's largest state error enters the drift's error, and the known mode's bounds no
+    # longer close: refused by name, and None keeps the estimated drift.
     with pytest.raises(ModelShieldError, match="do not close"):
         _shield(model, "known")
     assert _shield(model, None)._method.drift_mode == "estimated"
@@ -88,7 +88,7 @@ def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> 
 
 def test_a_stiff_drift_stays_estimated_and_a_known_drift_that_cannot_close_is_refused() -> None:
     """``-k p`` with k = 100: as a known part its error (k times the position error) feeds the
-    position error, and the bounds close wider (5.8 m/s against 1.4 for v): ``None`` keeps the
+    position error, and the bounds close wider (5.1 m/s against 1.4 for v): ``None`` keeps the
     estimated drift. At k = 1e4 the known mode's fixed point diverges: refused by name, and
     ``None`` falls back to the estimated drift. At k = 1 the known drift is the better one."""
     soft, stiff, very = _spring(1.0), _spring(100.0), _spring(1.0e4)
@@ -153,54 +153,54 @@ def test_segway_error_bounds_hold_on_trajectories(drift: str) -> None:
             k += 1
             if terminated or truncated:
                 break
-    # the check saw real errors, not a stalled estimate (measured: the largest errors reach 18 %
-    # of the state bound and 26 % of the disturbance bound known, 9 % and 8 % estimated)
+    # the check saw real errors, not a stalled estimate (measured: the largest errors reach 22 %
+    # of the state bound and 33 % of the disturbance bound known, 10 % and 8 % estimated)
     assert np.all(worst > 0.05)
 
 
-def _linear_pitch_shield(dt: float, **kw: Any) -> Any:
-    """The Segway env at ``dt`` behind ``SafetyShield.from_model`` with the two linear pitch
-    HOCBFs at rates (3, 15) and the ESOs at 150 rad/s."""
+def _linear_pitch_shield(alphas: tuple[float, float], **kw: Any) -> Any:
+    """The Segway env (10 ms, random turning disturbance) behind ``SafetyShield.from_model``
+    with the two linear pitch HOCBFs at ``alphas`` and the ESOs at 150 rad/s."""
     from shields import SafetyShield
 
-    env = gym.make("esor_gym/Segway-v0", dt=dt, disturbance="random")
+    env = gym.make("esor_gym/Segway-v0", disturbance="random")
     model = SegwayModel().as_control_affine(
         disturbance=paper_segway_disturbances().bounds,
         barrier="pitch_linear",
-        alphas=(3.0, 15.0),
+        alphas=alphas,
         omega_max=3.6,
     )
     return SafetyShield.from_model(
-        env, model, start_at_rest=True, omega_c=150.0, max_refinements=5, **kw
+        env, model, start_at_rest=True, omega_c=150.0, max_refinements=6, **kw
     )
 
 
-def test_the_segway_with_linear_pitch_barriers_is_certified_at_5_ms_in_its_speed_box() -> None:
-    """Through the public API, with the drift a known part of the ESOs, the linear pitch HOCBFs
-    are proven at dt = 5 ms (the estimated drift leaves 0.04 % of the box unproven, dt = 10 ms
-    0.4 %). The proof assumes the speed stays in |v| <= 2, which no barrier keeps (the
-    certificate names the open faces), and the random turning disturbance breaks it under full
-    throttle and under a zero reference alike: holding the pitch against it takes acceleration,
-    the speed runs away (measured 19.7 m/s), every step outside is flagged (1,481 of 2,291)
-    and the Segway falls (at 11 s). A certified Segway still needs a barrier that keeps the
-    speed."""
+def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -> None:
+    """Through the public API at the paper's 10 ms, with the drift a known part of the ESOs,
+    the linear pitch HOCBFs at rates (3, 12) are proven (with the estimated drift they are not;
+    at (3, 15) 0.1 % of the box is left unproven). The proof assumes the speed stays in
+    |v| <= 2, which no barrier keeps (the certificate names the open faces), and the random
+    turning disturbance breaks it under full throttle and under a zero reference alike:
+    holding the pitch against it takes acceleration, the speed runs away (measured 21 and
+    19 m/s), the steps outside are flagged (933 of 1,546 and 1,363 of 1,479) and the Segway
+    falls (at 15 and 14 s). A certified Segway still needs a barrier that keeps the speed."""
     from shields.certificate import UncertifiedError, UncertifiedWarning
 
-    shielded = _linear_pitch_shield(0.005)
+    shielded = _linear_pitch_shield((3.0, 12.0))
     cert = shielded.certificate
     assert cert.certified and cert.numbers["drift_known"] == 1.0
     assert cert.numbers["open_box_faces"] == 4.0
     assert "p >= -10.0, p <= 10.0, v >= -2.0, v <= 2.0 (no barrier" in cert.assumptions[0]
     with pytest.raises(UncertifiedError, match="not proven"):
-        _linear_pitch_shield(0.005, drift="estimated")
+        _linear_pitch_shield((3.0, 12.0), drift="estimated")
     with pytest.raises(UncertifiedError, match="not proven"):
-        _linear_pitch_shield(0.01)
+        _linear_pitch_shield((3.0, 15.0))
     with pytest.warns(UncertifiedWarning, match="left the declared box"):
         for action in (1.0, 0.0):
             shielded.reset(seed=0)
             outside, falls, steps = 0, 0, 0
             v_max = 0.0
-            while steps < 4000:
+            while steps < 2000:
                 *_, terminated, truncated, info = shielded.step(np.array([action], np.float32))
                 steps += 1
                 outside += bool(info["shield"]["outside_box"])
@@ -210,4 +210,4 @@ def test_the_segway_with_linear_pitch_barriers_is_certified_at_5_ms_in_its_speed
                 if terminated or truncated:
                     break
             assert v_max > 5.0 and outside > 100  # the speed leaves the box, flagged
-            assert falls > 0 and terminated and steps < 4000  # then it falls
+            assert falls > 0 and terminated and steps < 2000  # then it falls
