@@ -190,8 +190,8 @@ class ESOMethod(ModelMethod):
       then carries the drift's rate over the box; ``dhat = R^-1 (fhat - b(xhat))``.
 
     Both give sound bounds. ``None`` (the default) derives both and keeps the one with the
-    smaller steady error bounds, relative to the box's widths and the disturbances' ranges and
-    capped there (a mode whose fixed point does not close drops out); the certificate's
+    smaller steady error bounds, relative to the box's widths and the disturbances' ranges (the
+    latter capped there; a mode whose fixed point does not close drops out); the certificate's
     ``drift_known`` says which. ``"known"`` wins where the drift varies fast along
     trajectories but little with the state error (a slope, drag, a pendulum); ``"estimated"``
     where the drift is stiff (a spring ``-k p`` with ``k = 100``: the estimate's error times
@@ -295,15 +295,16 @@ class ESOMethod(ModelMethod):
 
     def _spread(self) -> float:
         """The steady error bounds relative to the box's widths and the disturbances' ranges,
-        each at most 1 (a bound beyond the range narrows nothing, however large), summed: the
-        figure by which ``drift=None`` chooses its mode."""
+        summed: the figure by which ``drift=None`` chooses its mode. A disturbance's term is at
+        most 1 (the estimate is clipped to the range, and the rows intersect its error interval
+        with the range: a larger bound costs nothing more) and 0 for a range of zero width;
+        the state errors enter the margins unclipped, and so count in full."""
         model, sh = self.model, self.shield
-        rel = self.state_error[-1] / (model.state_high - model.state_low)
-        total = float(np.sum(np.minimum(rel, 1.0)))
+        total = float(np.sum(self.state_error[-1] / (model.state_high - model.state_low)))
         width = sh.d_high - sh.d_low
         if model.p:
             rel_d = self.disturbance_error[-1] / np.where(width > 0, width, 1.0)
-            total += float(np.sum(np.minimum(rel_d, 1.0)))
+            total += float(np.sum(np.where(width > 0, np.minimum(rel_d, 1.0), 0.0)))
         return total
 
     def _derive(
@@ -401,9 +402,11 @@ class ESOMethod(ModelMethod):
             )
 
             def gain_error(e_max: FloatArray) -> FloatArray:
-                """The known-part error delta allowed by the state error bound ``e_max``:
-                ``|b(x(t)) - b(xhat)| + |a(x(t)) - a(xhat)| |u|`` over a period, the drift's
-                term only where it is part of the known part."""
+                """The known-part error delta allowed by the state error bound ``e_max``: the
+                effective constant error of ``|b(x(t)) - b(xhat)| + |a(x(t)) - a(xhat)| |u|``
+                over a period (its growing part at half its end value, below), the drift's
+                term only where it is part of the known part. The ESO bounds read it through
+                ``ESOGains.known``; it is not a pointwise bound."""
                 wide = [
                     Interval(a - e, b + e)
                     for a, b, e in zip(model.state_low, model.state_high, e_max, strict=True)
