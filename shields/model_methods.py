@@ -262,6 +262,7 @@ class ESOMethod(ModelMethod):
         self._drift = sp.lambdify(model.x, drifts, modules="math")
         constant = np.array([float(b) for b in drifts]) if self._drift_free else None
         self._drift_offset = constant if constant is not None and np.any(constant != 0.0) else None
+        self._no_drift = (0.0,) * len(chains)  # absorb's drift where it is not a known part
         # drift="known": a state-dependent drift is part of the known part instead, evaluated
         # at the estimate like the gain; the ESO's total disturbance is then R d alone, and
         # the drift's error at the estimate joins delta.
@@ -396,9 +397,8 @@ class ESOMethod(ModelMethod):
         self.state_error, ef = bounds(delta)
         if not self._gain_constant or self._drift_known:
             grad_fn = interval_function(model.x, [sp.diff(v, xi) for v in gains for xi in model.x])
-            known_drifts = drifts if self._drift_known else [sp.Integer(0)] * len(chains)
             drift_grad = interval_function(
-                model.x, [sp.diff(b, xi) for b in known_drifts for xi in model.x]
+                model.x, [sp.diff(b, xi) for b in drifts for xi in model.x]
             )
 
             def gain_error(e_max: FloatArray) -> FloatArray:
@@ -413,8 +413,6 @@ class ESOMethod(ModelMethod):
                 ]
                 La = np.array([v.abs_max().max() for v in grad_fn(*wide)])
                 La = La.reshape(len(chains), m, model.n)
-                Lb = np.array([np.max(v.abs_max()) for v in drift_grad(*wide)])
-                Lb = Lb.reshape(len(chains), model.n)
                 # An error growing at most linearly over the period, |m(s)| <= c s, moves the
                 # ESO like a constant error of c dt / 2: its effect is int K(dt - s) m(s) ds with
                 # the chain's kernel K >= 0 and non-increasing in s (Chebyshev's integral
@@ -423,6 +421,8 @@ class ESOMethod(ModelMethod):
                 gain = np.einsum("imn,m,n->i", La, sh.u_abs, step)
                 if not self._drift_known:
                     return gain
+                Lb = np.array([np.max(v.abs_max()) for v in drift_grad(*wide)])
+                Lb = Lb.reshape(len(chains), model.n)
                 # b(x(t)) - b(xhat_k) = [b(x(t)) - b(x_k)] + [b(x_k) - b(xhat_k)]: the first
                 # grows at most at the drift's rate (or its slope times the state's speed), the
                 # second is bounded by its slope over the estimate's error
@@ -509,9 +509,7 @@ class ESOMethod(ModelMethod):
         if not self.model.p:
             return xhat, np.zeros(0)
         f = np.array([eso.values()[eso.r] for eso in self.esos])
-        if self._drift_known:
-            pass
-        elif not self._drift_free:
+        if not (self._drift_free or self._drift_known):  # fhat estimates b(x) + R d
             f -= self._drift(*xhat)
         elif self._drift_offset is not None:
             f -= self._drift_offset
@@ -525,7 +523,7 @@ class ESOMethod(ModelMethod):
         z = [v for eso in self.esos for v in eso.values()[: eso.r]]
         xhat = self.model.state_from_chain(z)  # the estimate used for u
         a = self._gain(*xhat)
-        b = self._drift(*xhat) if self._drift_known else [0.0] * len(self.esos)
+        b = self._drift(*xhat) if self._drift_known else self._no_drift
         m = self.model.m
         for i, eso in enumerate(self.esos):
             eso.update(y[i], known=float(b[i] + sum(a[i * m + j] * u[j] for j in range(m))))
@@ -571,9 +569,7 @@ class _BatchESO(BatchModelMethod):
             return xhat, np.zeros((self.num_envs, 0))
         F = np.column_stack([eso.fhat for eso in self.esos])
         meth = self._eso_method
-        if meth._drift_known:
-            pass
-        elif not meth._drift_free:
+        if not (meth._drift_free or meth._drift_known):  # F estimates b(x) + R d
             F = F - np.column_stack(self._columns(self._drift(*xhat.T)))
         elif meth._drift_offset is not None:
             F = F - meth._drift_offset

@@ -144,6 +144,23 @@ def robust_rows(
     return C, l, margin
 
 
+def _bisect(
+    lo: FloatArray, hi: FloatArray, width: FloatArray, fixed: int | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Each cell ``[lo, hi]`` halved along its widest side relative to ``width`` (never along
+    coordinate ``fixed``): the two halves' corners, first halves first."""
+    rel = (hi - lo) / width
+    if fixed is not None:
+        rel[:, fixed] = -1.0
+    axis = np.argmax(rel, axis=1)
+    rows = np.arange(len(lo))
+    mid = 0.5 * (lo[rows, axis] + hi[rows, axis])
+    lo1, hi1, lo2, hi2 = lo.copy(), hi.copy(), lo.copy(), hi.copy()
+    hi1[rows, axis] = mid
+    lo2[rows, axis] = mid
+    return np.vstack([lo1, lo2]), np.vstack([hi1, hi2])
+
+
 def _open_faces(
     model: ControlAffineModel,
     psi_fn: Callable[..., Any],
@@ -188,15 +205,7 @@ def _open_faces(
                 flo, fhi = flo[maybe], fhi[maybe]
                 if len(flo) == 0 or rnd == rounds:
                     break
-                rel = (fhi - flo) / width
-                rel[:, j] = -1.0  # the face's own coordinate stays fixed
-                axis = np.argmax(rel, axis=1)
-                rows = np.arange(len(flo))
-                mid = 0.5 * (flo[rows, axis] + fhi[rows, axis])
-                lo1, hi1, lo2, hi2 = flo.copy(), fhi.copy(), flo.copy(), fhi.copy()
-                hi1[rows, axis] = mid
-                lo2[rows, axis] = mid
-                flo, fhi = np.vstack([lo1, lo2]), np.vstack([hi1, hi2])
+                flo, fhi = _bisect(flo, fhi, width, fixed=j)
             if len(flo):
                 op = ">=" if side == "low" else "<="
                 out.append(f"{name} {op} {float(bound)!r}")  # exact: a rounded one is another box
@@ -621,17 +630,7 @@ class ModelShield:
             if len(bad_lo) > 200_000:
                 failed_volume = float(np.prod(bad_hi - bad_lo, axis=1).sum())
                 break
-            # Bisect each failing cell along its widest side (relative to the box).
-            axis = np.argmax((bad_hi - bad_lo) / width, axis=1)
-            mid = 0.5 * (
-                bad_lo[np.arange(len(bad_lo)), axis] + bad_hi[np.arange(len(bad_lo)), axis]
-            )
-            lo1, hi1 = bad_lo.copy(), bad_hi.copy()
-            hi1[np.arange(len(bad_lo)), axis] = mid
-            lo2, hi2 = bad_lo.copy(), bad_hi.copy()
-            lo2[np.arange(len(bad_lo)), axis] = mid
-            clo = np.vstack([lo1, lo2])
-            chi = np.vstack([hi1, hi2])
+            clo, chi = _bisect(bad_lo, bad_hi, width)
             worst = None
         frac = failed_volume / total_volume if total_volume > 0 else 0.0
         numbers["invariance_cells"] = float(checked)
