@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 from shields.core import Shield, ShieldError, float32_action, privileged_inputs
 from shields.factory import make_shield
 from shields.methods import SHIELD_METHODS, BatchMethod
-from shields.pipeline import decide
+from shields.pipeline import ArrayOps, decide
 
 __all__ = [
     "BATCH_METHODS",
@@ -102,14 +102,10 @@ class BatchShield:
         self.certificate = shield.certificate
         self.start_certified = np.ones(N, dtype=bool)
         self.n_uncertified_starts = 0
-        # Preallocated per-step arrays (filled in place; info records are copies).
-        self._u = np.empty(N)
-        self._lo = np.empty(N)
-        self._hi = np.empty(N)
-        self._q = np.empty(N)
-        self._a = np.empty(N)
-        self._b = np.empty(N)
-        self._slack = np.zeros(N)
+        self._ops = ArrayOps(N)  # shields.pipeline's primitives, on columns
+        self._solver = None  # the closed forms only
+        self.record = False
+        self.records: list[dict[str, Any]] = []
         self._override = np.zeros(N, dtype=bool)
         self._ready = np.zeros(N, dtype=bool)
         self._n_outputs = ad.n_outputs
@@ -198,114 +194,9 @@ class BatchShield:
         self.n_nonfinite += nonfinite
         return decide(self, ycols, r, nonfinite, state, disturbance)
 
-    # -- the hooks of shields.pipeline.decide ----------------------------------------------------
-    def _apply_override(self, x: tuple[Any, ...], r: FloatArray) -> tuple[FloatArray, BoolArray]:
-        """``Shield._apply_override`` per sub-env (hysteresis per column)."""
-        ad = self.adapter
-        override = self._override
-        np.copyto(override, ad.viability_override(x, override))
-        self.n_overrides += override
-        return np.where(override, ad.backup_law(x), r), override
-
-    def _solve_interval(
-        self, lo: Any, hi: Any, r: FloatArray, clf_row: tuple[Any, Any] | None
-    ) -> tuple[FloatArray, BoolArray, FloatArray]:
-        """``Shield._solve_interval`` (exact backend) on arrays: ``(u, feasible, slack)``."""
-        umax = self.u_max
-        lo_c = np.maximum(lo, -umax)
-        hi_c = np.minimum(hi, umax)
-        infeasible = lo_c > hi_c
-        if clf_row is not None:
-            cu, e = clf_row
-            u_des = self.single._clf_argmin(r, (cu, e))
-        else:
-            u_des = r
-        u = np.minimum(np.maximum(u_des, lo_c), hi_c)
-        slack = np.maximum(cu * u - e, 0.0) if clf_row is not None else np.zeros(self.num_envs)
-        if infeasible.any():  # the documented backup (Shield._solve_interval)
-            backup = np.where(hi < -umax, -umax, hi_c)
-            u = np.where(infeasible, backup, u)
-            slack = np.where(infeasible, np.maximum(lo_c - u, u - hi), slack)
-        return u, ~infeasible, slack
-
-    def _finish(
-        self,
-        ycols: list[FloatArray],
-        r: FloatArray,
-        r_policy: FloatArray,
-        u: FloatArray,
-        feasible: BoolArray,
-        slack: FloatArray,
-        solve_time: float,
-        row: tuple[Any, ...],
-        x: tuple[Any, ...],
-        d_hat: list[Any],
-        terms: Any,
-        h_hat: Any,
-        margin: Any,
-        nonfinite: BoolArray,
-        override: Any,
-    ) -> tuple[FloatArray, dict[str, Any]]:
-        """``Shield._finish`` on columns: counters, info record (copies), observer update."""
-        self.n_infeasible += ~feasible
-        umax = self.u_max
-        intervened = np.abs(u - np.clip(r, -umax, umax)) > 1e-9 * umax
-        self.n_interventions += intervened
-        self.n_steps += 1
-        N = self.num_envs
-        if self.applied_input is not None:
-            u = self.applied_input(u)
-        info = {
-            "u_ref": r_policy.copy(),
-            "u_safe": u.copy(),
-            "intervened": intervened,
-            "feasible": feasible,
-            "slack": np.asarray(slack, dtype=np.float64).copy(),
-            "h_hat": np.broadcast_to(np.asarray(h_hat, dtype=np.float64), (N,)).copy(),
-            "margin": np.broadcast_to(np.asarray(margin, dtype=np.float64), (N,)).copy(),
-            "estimates": (
-                np.column_stack([np.broadcast_to(c, (N,)) for c in x]),
-                np.column_stack([np.broadcast_to(c, (N,)) for c in d_hat]),
-            ),
-            "nonfinite_ref": nonfinite,
-            "override": self._override.copy(),
-        }
-        if self.timing:  # one closed form serves the batch: each sub-env's share of it
-            info["solve_time"] = np.full(N, solve_time / N)
-        self._method.absorb(ycols, u, x, d_hat)  # after the info copies: x, d_hat may view it
-        return u.copy(), info
-
-    def _solve(
-        self, a: FloatArray, b: FloatArray, r: FloatArray, clf_row: tuple[Any, Any] | None
-    ) -> tuple[FloatArray, BoolArray, FloatArray]:
-        """``Shield._solve`` (exact backend) on arrays: ``(u, feasible, slack)``."""
-        umax = self.u_max
-        self._a[...] = a
-        self._b[...] = b
-        a, b = self._a, self._b
-        lo, hi, q, u, slack = self._lo, self._hi, self._q, self._u, self._slack
-        pos, neg = a > 0.0, a < 0.0
-        np.divide(b, a, out=q, where=pos | neg)
-        np.copyto(lo, -umax)
-        np.copyto(hi, umax)
-        np.maximum(lo, q, out=lo, where=pos)
-        np.minimum(hi, q, out=hi, where=neg)
-        infeasible = (lo > hi) | (~(pos | neg) & (b > 0.0))
-        if clf_row is None:
-            np.minimum(np.maximum(r, lo), hi, out=u)
-            slack[...] = 0.0
-        else:
-            cu, e = clf_row
-            u_clf = self.single._clf_argmin(r, (cu, e))
-            np.minimum(np.maximum(u_clf, lo), hi, out=u)
-            np.maximum(cu * u - e, 0.0, out=slack)
-        if infeasible.any():
-            ad = self.adapter
-            for i in np.flatnonzero(infeasible).tolist():  # rare: the documented backup
-                ai, bi = float(a[i]), float(b[i])
-                u[i] = ad.backup(ai, bi, float(r[i]))
-                slack[i] = bi - ai * u[i]
-        return u, ~infeasible, slack
+    def _clf_argmin(self, r: Any, clf_row: tuple[Any, Any]) -> Any:
+        """The single shield's CLF-QP minimiser (:func:`shields.core.clf_argmin`), on columns."""
+        return self.single._clf_argmin(r, clf_row)
 
     # -- checks --------------------------------------------------------------------------------
     def _check_y(self, y: Any) -> FloatArray:

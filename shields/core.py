@@ -59,7 +59,7 @@ from shields import _validation as check
 from shields.certificate import Certificate, Check, UncertifiedWarning
 from shields.methods import SHIELD_METHODS, ShieldError, ShieldMethod, method_class
 from shields.observers.eso import DiscreteESO
-from shields.pipeline import decide
+from shields.pipeline import FLOAT_OPS, decide, solve_interval, solve_row
 from shields.plants import PlantAdapter
 from shields.qp import DenseQP, solve_with_qpsolvers
 
@@ -148,6 +148,39 @@ class _Row:
     a: float
     b: float  # a u >= b
     clf: tuple[float, float] | None  # (cu, e): cu u - delta <= e
+
+
+class _ProxsuiteSolver:
+    """The proxsuite backend's QP for :func:`shields.pipeline.solve_row` and
+    :func:`~shields.pipeline.solve_interval`, on a non-empty interval (the solver object is
+    built once and warm-started, :class:`shields.qp.DenseQP`)."""
+
+    def __init__(self, shield: Shield, qp: DenseQP) -> None:
+        self.shield = shield
+        self.qp = qp
+
+    def row(
+        self, a: float, b: float, r: float, clf_row: tuple[float, float] | None
+    ) -> tuple[float, bool, float]:
+        """The row's QP: ``(u, feasible, slack)``, the backup input if the solver fails."""
+        sh = self.shield
+        res = self.qp.solve(**sh.qp_matrices(a, b, r, clf_row))
+        if not res.found:
+            u = sh.adapter.backup(a, b, r)
+            return u, False, b - a * u
+        u = min(max(float(res.x[0]) * sh.u_max, -sh.u_max), sh.u_max)
+        return u, True, float(res.x[1]) if clf_row is not None else 0.0
+
+    def interval(
+        self, lo_c: float, hi_c: float, r: float, clf_row: tuple[float, float] | None
+    ) -> tuple[float, bool, float] | None:
+        """The interval's QP (in the box); None if the solver fails (the closed form then)."""
+        sh = self.shield
+        res = self.qp.solve(**sh.qp_matrices(1.0, lo_c, r, clf_row, upper=hi_c))
+        if not res.found:
+            return None
+        u = min(max(float(res.x[0]) * sh.u_max, lo_c), hi_c)
+        return u, True, float(res.x[1]) if clf_row is not None else 0.0
 
 
 class Shield:
@@ -247,13 +280,17 @@ class Shield:
         self.applied_input: Callable[[float], float] | None = None
         self.bound_T = None if bound_T is None else check.positive("bound_T", bound_T)
         self._interval = interval
+        self._ops = FLOAT_OPS  # shields.pipeline's primitives, on floats
         self._method: ShieldMethod = method_cls(self)
         if interval:
             self._build_interval_constraint()
         self._qp: DenseQP | None = None
+        #: the iterative QP of shields.pipeline's closed forms (the proxsuite backend), or None
+        self._solver: _ProxsuiteSolver | None = None
         if qp_backend == "proxsuite":
             n = 2 if self.clf else 1
             self._qp = DenseQP(n, 2 if self.clf else 1, box=True, check=False)
+            self._solver = _ProxsuiteSolver(self, self._qp)
         self._ready = False
         self._half_dt = 0.5 * self.dt
         # The estimate's error widens the sampled-data look-up (the Segway's pitch rate).
@@ -449,124 +486,7 @@ class Shield:
             self.n_nonfinite += 1
         return decide(self, yv, r, nonfinite, state, disturbance)
 
-    # -- the hooks of shields.pipeline.decide ----------------------------------------------------
-    def _apply_override(self, x: tuple[float, ...], r: float) -> tuple[float, bool]:
-        """The viability backup's reference while its override holds (with hysteresis)."""
-        ad = self.adapter
-        override = ad.viability_override(x, self._override)
-        self._override = override
-        if override:
-            r = ad.backup_law(x)
-            self.n_overrides += 1
-        return r, override
-
-    def _finish(
-        self,
-        yv: list[float],
-        r: float,
-        r_policy: float,
-        u: float,
-        feasible: bool,
-        slack: float,
-        solve_time: float,
-        row: tuple[Any, ...],
-        x: tuple[float, ...],
-        d_hat: list[float],
-        terms: Any,
-        h_hat: float,
-        margin: float,
-        nonfinite: bool,
-        override: bool,
-    ) -> tuple[float, dict[str, Any]]:
-        """The step's common tail: counters, QP record, observer update, info record."""
-        if not feasible:
-            self.n_infeasible += 1
-        r_clip = min(max(r, -self.u_max), self.u_max)
-        intervened = abs(u - r_clip) > 1e-9 * self.u_max
-        if intervened:
-            self.n_interventions += 1
-        self.n_steps += 1
-        if self.record:
-            keys = ("lo", "hi") if terms is None else ("a", "b")
-            self.records.append(
-                {
-                    keys[0]: row[0],
-                    keys[1]: row[1],
-                    "u_ref": r,
-                    "clf": row[2],
-                    "u": u,
-                    "feasible": feasible,
-                }
-            )
-        if self.applied_input is not None:
-            u = self.applied_input(u)
-        self._method.absorb(yv, u, x, d_hat, terms)
-        info = {
-            "u_ref": r_policy,
-            "u_safe": u,
-            "intervened": intervened,
-            "feasible": feasible,
-            "slack": slack,
-            "h_hat": h_hat,
-            "margin": margin,
-            "estimates": (x, (d_hat[0], d_hat[1])),
-            "nonfinite_ref": nonfinite,
-            "override": override,
-        }
-        if self.timing:
-            info["solve_time"] = solve_time
-        return u, info
-
-    def _solve_interval(
-        self, lo: float, hi: float, r: float, clf_row: tuple[float, float] | None
-    ) -> tuple[float, bool, float]:
-        """The QP with the rows as an input interval: ``(u, feasible, slack)``.
-
-        Infeasible (``lo > hi`` after the box): full braking if the stopping rows alone cannot
-        be met (every piece of the barrier rises under it), else their bound (the reverse-speed
-        cap yields); ``slack`` is the violation.
-        """
-        umax = self.u_max
-        lo_c, hi_c = max(lo, -umax), min(hi, umax)
-        if lo_c > hi_c:
-            u = -umax if hi < -umax else hi_c
-            return u, False, max(lo_c - u, u - hi)
-        if self._qp is not None:
-            res = self._qp.solve(**self.qp_matrices(1.0, lo_c, r, clf_row, upper=hi_c))
-            if res.found:
-                u = min(max(float(res.x[0]) * umax, lo_c), hi_c)
-                return u, True, float(res.x[1]) if clf_row is not None else 0.0
-        if clf_row is None:
-            return min(max(r, lo_c), hi_c), True, 0.0
-        u = min(max(self._clf_argmin(r, clf_row), lo_c), hi_c)
-        cu, e = clf_row
-        return u, True, max(cu * u - e, 0.0)
-
     # -- QP ----------------------------------------------------------------------------------------
-    def _solve(
-        self, a: float, b: float, r: float, clf_row: tuple[float, float] | None
-    ) -> tuple[float, bool, float]:
-        """Solve the QP; return ``(u, feasible, slack)`` (slack: CLF relaxation or violation)."""
-        umax = self.u_max
-        lo, hi = -umax, umax
-        if a > 0.0:
-            lo = max(lo, b / a)
-        elif a < 0.0:
-            hi = min(hi, b / a)
-        elif b > 0.0:
-            lo, hi = 1.0, -1.0  # 0 u >= b > 0: infeasible
-        if lo > hi:
-            u = self.adapter.backup(a, b, r)
-            return u, False, b - a * u
-        if self._qp is not None:
-            return self._solve_proxsuite(a, b, r, clf_row)
-        if clf_row is None:
-            return min(max(r, lo), hi), True, 0.0
-        u = self._clf_argmin(r, clf_row)
-        u = min(max(u, lo), hi)
-        cu, e = clf_row
-        return u, True, max(cu * u - e, 0.0)
-
     def _clf_argmin(self, r: Any, clf_row: tuple[Any, Any]) -> Any:
         """Unconstrained minimiser of the CLF-QP objective; see :func:`clf_argmin`."""
         return clf_argmin(
@@ -614,17 +534,6 @@ class Shield:
             "ub": np.array([1.0, np.inf]),
         }
 
-    def _solve_proxsuite(
-        self, a: float, b: float, r: float, clf_row: tuple[float, float] | None
-    ) -> tuple[float, bool, float]:
-        assert self._qp is not None
-        res = self._qp.solve(**self.qp_matrices(a, b, r, clf_row))
-        if not res.found:
-            u = self.adapter.backup(a, b, r)
-            return u, False, b - a * u
-        u = min(max(float(res.x[0]) * self.u_max, -self.u_max), self.u_max)
-        return u, True, float(res.x[1]) if clf_row is not None else 0.0
-
     def record_matrices(self, record: dict[str, Any]) -> dict[str, np.ndarray]:
         """:meth:`qp_matrices` of a recorded step (``record=True``)."""
         if "lo" in record:  # the certified ACC barrier: an input interval
@@ -641,8 +550,8 @@ class Shield:
     def solve_record(self, record: dict[str, Any]) -> tuple[float, bool, float]:
         """Solve a recorded step's QP again with this shield's own backend (benchmarks)."""
         if "lo" in record:
-            return self._solve_interval(record["lo"], record["hi"], record["u_ref"], record["clf"])
-        return self._solve(record["a"], record["b"], record["u_ref"], record["clf"])
+            return solve_interval(self, record["lo"], record["hi"], record["u_ref"], record["clf"])
+        return solve_row(self, record["a"], record["b"], record["u_ref"], record["clf"])
 
     def solve_with_qpsolvers(self, record: dict[str, Any], **solver_options: Any) -> float:
         """Re-solve a recorded step's QP through qpsolvers (cross-check); returns u [N or V]."""

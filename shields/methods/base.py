@@ -248,7 +248,12 @@ class BatchMethod:
         return 0.0
 
     def absorb(
-        self, ycols: list[np.ndarray], u: np.ndarray, x: tuple[Any, ...], d_hat: list[Any]
+        self,
+        ycols: list[np.ndarray],
+        u: np.ndarray,
+        x: tuple[Any, ...],
+        d_hat: list[Any],
+        terms: Any = None,
     ) -> None:
         """:meth:`ShieldMethod.absorb` on columns."""
 

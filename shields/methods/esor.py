@@ -85,7 +85,12 @@ class BatchESOMethod(BatchMethod):
         return total + self.adapter.rigorous_extra(x, single.eso_state_error)
 
     def absorb(
-        self, ycols: list[np.ndarray], u: np.ndarray, x: tuple[Any, ...], d_hat: list[Any]
+        self,
+        ycols: list[np.ndarray],
+        u: np.ndarray,
+        x: tuple[Any, ...],
+        d_hat: list[Any],
+        terms: Any = None,
     ) -> None:
         known = self.adapter.known_parts(ycols, x, d_hat, u)
         for (out, eso), kv in zip(self._eso_outputs, known, strict=True):
