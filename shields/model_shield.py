@@ -50,6 +50,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -238,6 +239,96 @@ class _Rows:
     cell_width: FloatArray
     counts: NDArray[np.int64]
     strides: NDArray[np.int64]
+
+
+def _matvec(A: FloatArray, x: FloatArray) -> FloatArray:
+    """``A x`` for one ``(rows, k)`` matrix and ``(k,)`` vector, or for ``(N, rows, k)`` and
+    ``(N, k)`` stacks."""
+    return A @ x if x.ndim == 1 else np.einsum("...km,...m->...k", A, x)
+
+
+def _decide(
+    sh: ModelShield | BatchModelShield,
+    y: FloatArray,
+    ur: FloatArray,
+    nonfinite: Any,
+    xhat: FloatArray,
+    dhat: FloatArray,
+    e_d: FloatArray,
+    k: Any,
+    V: FloatArray,
+    G: FloatArray,
+    cell: Any,
+    outside: Any,
+) -> tuple[FloatArray, dict[str, Any]]:
+    """The step after the rows' values at the estimate, written once for one model shield
+    (``(m,)`` inputs, an int step ``k`` and ``cell``) and for N (``(N, m)``, ``(N,)`` steps and
+    cells): the robust rows, the free check, the QP (the shell's ``_solve_qp``), the counters,
+    the observers' update and the info record.
+
+    The free check: the reference clipped to the box is the exact optimum wherever it meets
+    every row (NaN rows compare false and go on). Rows the model could not evaluate at the
+    estimate (inf or nan) admit no provably safe input: the clipped reference goes on there,
+    flagged infeasible. The other steps solve the QP.
+    """
+    s = sh.single
+    m = s.model.m
+    C, l, margin = robust_rows(
+        V,
+        G,
+        s._first_order[k],
+        s._second_order[k],
+        s._rows.sd_near.T[cell],
+        s.dt,
+        dhat,
+        e_d,
+        s.d_low,
+        s.d_high,
+        m,
+    )
+    ref = np.minimum(np.maximum(ur, s.u_low), s.u_high)
+    free = (_matvec(C, ref) >= l).all(axis=-1)
+    if sh._all(free):  # the common step: the reference meets every row
+        U, found, solve_time = ref, free, 0.0
+    else:
+        evaluated = np.isfinite(C).all(axis=(-2, -1)) & np.isfinite(l).all(axis=-1)
+        U_qp, found, solve_time = sh._solve_qp(C, l, ur, ~free & evaluated)
+        found = found & (free | evaluated)
+        if U_qp is None:
+            U = ref
+        else:
+            clipped = np.minimum(np.maximum(U_qp, s.u_low), s.u_high)
+            U = np.where((free | ~evaluated)[..., None], ref, clipped)
+    intervened = np.abs(U - ref).max(axis=-1) > 1e-9
+    if sh.applied_input is not None:
+        U = _applied(sh.applied_input, U)
+    Cu = _matvec(C, U)
+    slack = np.zeros(found.shape)
+    if not sh._all(found):  # the violation of the rows, on infeasible steps only
+        slack = np.where(found, 0.0, np.maximum((l - Cu).max(axis=-1), 0.0))
+    effect = _matvec(V[..., 1 + m :], dhat) if s.model.p else 0.0
+    sh.n_steps += 1
+    sh.n_interventions += sh._flags(intervened)
+    sh.n_infeasible += sh._flags(~found)
+    sh.n_nonfinite += sh._flags(nonfinite)
+    sh._absorb(y, U, xhat)
+    sh._k += 1
+    info = {
+        "u_ref": ur,
+        "u_safe": U,
+        "intervened": sh._flags(intervened),
+        "feasible": sh._flags(found),
+        "slack": sh._numbers(slack),
+        "row_values": V[..., 0] + Cu + effect - margin,
+        "margin": margin,
+        "state_estimate": xhat,
+        "disturbance_estimate": dhat,
+        "nonfinite_ref": nonfinite,
+        "outside_box": outside,
+    }
+    if sh.timing:
+        info["solve_time"] = solve_time
+    return U, info
 
 
 class ModelShield:
@@ -707,10 +798,7 @@ class ModelShield:
         # n_uncertified_starts counts over the shield's life
         self.n_steps = self.n_interventions = self.n_infeasible = self.n_nonfinite = 0
         xhat, _, e_x, _ = self._estimate(state, disturbance)
-        vals = self._psi_fn(
-            *(Interval(xhat[j] - e_x[j], xhat[j] + e_x[j]) for j in range(self.model.n))
-        )
-        self.start_certified = not moving and all(float(v.lo) >= 0.0 for v in vals)
+        self.start_certified = not moving and bool(self._inside(xhat, e_x))
         if not self.start_certified:
             self.n_uncertified_starts += 1
             if not self._warned_start:
@@ -720,6 +808,17 @@ class ModelShield:
                     stacklevel=2,
                 )
                 self._warned_start = True
+
+    def _inside(self, xhat: FloatArray, e_x: FloatArray) -> Any:
+        """Whether every HOCBF level is provably non-negative on the box ``xhat -+ e_x`` (per
+        row of an ``(N, n)`` ``xhat``): the start check of the single and the batched shield."""
+        vals = self._psi_fn(
+            *(Interval(xhat[..., j] - e_x[j], xhat[..., j] + e_x[j]) for j in range(self.model.n))
+        )
+        ok: Any = True
+        for v in vals:
+            ok = ok & (v.lo >= 0.0)
+        return ok
 
     def rest_violation(self, x0: ArrayLike) -> FloatArray:
         """``max_i |z_i|`` over the chain derivatives ``z`` (the coordinates a start at rest has
@@ -861,70 +960,51 @@ class ModelShield:
         ):
             j = math.floor((xi - lo) * sc)
             cell += (0 if j < 0 else (top if j > top else j)) * st
-        C, l, margin = robust_rows(
-            V,
-            G,
-            self._first_order[k],
-            self._second_order[k],
-            rows.sd_near[:, cell],
-            self.dt,
-            dhat,
-            e_d,
-            self.d_low,
-            self.d_high,
-            m,
-        )
+        return _decide(self, yv, ur, nonfinite, xhat, dhat, e_d, k, V, G, cell, outside)
+
+    # -- the hooks of _decide --------------------------------------------------------------------
+    @property
+    def single(self) -> ModelShield:
+        """The shield whose constants :func:`_decide` reads (itself)."""
+        return self
+
+    def _solve_qp(
+        self, C: FloatArray, l: FloatArray, ur: FloatArray, need: Any
+    ) -> tuple[FloatArray | None, Any, float]:
+        """The QP through proxsuite where ``need`` holds (built once, warm-started):
+        ``(u, found, solve_time)``, ``u`` None where not needed."""
+        if not need:
+            return None, True, 0.0
         self._C[...] = C
         self._l[...] = l
-        C, l = self._C, self._l
         self._q[:] = -ur
-        ref_clipped = np.minimum(np.maximum(ur, self.u_low), self.u_high)
-        if bool(((C * ref_clipped).sum(axis=1) >= l).all()):
-            # DenseQP's free check, on the arrays at hand: the clipped reference meets every
-            # row, so it is the exact optimum (NaN rows compare false and go to the QP), on
-            # every step, as the batched shield decides
-            u, found, solve_time = ref_clipped, True, 0.0
-        elif not (np.isfinite(C).all() and np.isfinite(l).all()):
-            # rows the model could not evaluate at the estimate (inf or nan): no input is
-            # provably safe there; the clipped reference goes on, flagged infeasible
-            u, found, solve_time = ref_clipped, False, 0.0
+        if self._first:  # the QP's first solve hands it the whole problem
+            res = self._qp.solve(
+                P=self._P,
+                q=self._q,
+                C=self._C,
+                l=self._l,
+                u=self._u_inf,
+                lb=self.u_low,
+                ub=self.u_high,
+            )
+            self._first = False
         else:
-            if self._first:  # the QP's first solve hands it the whole problem
-                res = self._qp.solve(
-                    P=self._P, q=self._q, C=C, l=l, u=self._u_inf, lb=self.u_low, ub=self.u_high
-                )
-                self._first = False
-            else:
-                res = self._qp.solve(q=self._q, C=C, l=l)
-            u = np.minimum(np.maximum(res.x, self.u_low), self.u_high)
-            found, solve_time = res.found, res.solve_time
-        intervened = bool(np.abs(u - ref_clipped).max() > 1e-9)
-        if self.applied_input is not None:
-            u = _applied(self.applied_input, u)
-        self.n_steps += 1
-        self.n_interventions += intervened
-        self.n_infeasible += not found
-        self.n_nonfinite += nonfinite
-        self._method.absorb(yv, u)
-        self._k += 1
-        # the violation of the rows, for an infeasible QP only (the backup's slack)
-        slack = 0.0 if found else max(float((l - C @ u).max()), 0.0)
-        info = {
-            "u_ref": ur,
-            "u_safe": u,
-            "intervened": intervened,
-            "feasible": bool(found),
-            "slack": slack,
-            "row_values": V[:, 0] + C @ u + (V[:, 1 + m :] @ dhat if p else 0.0) - margin,
-            "margin": margin,
-            "state_estimate": xhat,
-            "disturbance_estimate": dhat,
-            "nonfinite_ref": nonfinite,
-            "outside_box": outside,
-        }
-        if self.timing:
-            info["solve_time"] = solve_time
-        return u, info
+            res = self._qp.solve(q=self._q, C=self._C, l=self._l)
+        return res.x, res.found, res.solve_time
+
+    def _absorb(self, y: FloatArray, u: FloatArray, xhat: FloatArray) -> None:
+        self._method.absorb(y, u)
+
+    @staticmethod
+    def _flags(v: Any) -> bool:
+        return bool(v)
+
+    _all = _flags  # one plant: a flag holds for all of it (cheaper than numpy's all)
+
+    @staticmethod
+    def _numbers(v: Any) -> float:
+        return float(v)
 
     def _outside_box(self, xhat: FloatArray, k: Any) -> Any:
         """Whether the state is provably outside the model's box (the estimate farther out than
@@ -964,8 +1044,10 @@ class BatchModelShield:
     (:func:`shields.qp.solve_small_qp_batch`, so ``m <= 2``; it gives the same solutions as
     the single shield's proxsuite QP, to the solver's tolerance).
 
-    Each sub-env has its own step count, so the error schedule restarts with each sub-env's
-    episode. Privileged methods take ``state=`` (``(N, n)``) and, the oracle,
+    The step after the rows' values is the single shield's (:func:`_decide`, on ``(N, m)``
+    rows): the same free check, the same handling of rows the model cannot evaluate, the same
+    info entries per sub-env. Each sub-env has its own step count, so the error schedule
+    restarts with each sub-env's episode. Privileged methods take ``state=`` (``(N, n)``) and, the oracle,
     ``disturbance=`` (``(N, p)``) in :meth:`reset` and :meth:`filter`.
     """
 
@@ -1015,6 +1097,12 @@ class BatchModelShield:
         #: as :attr:`ModelShield.applied_input`, on ``(N, m)`` rows (set by the vector wrapper)
         self.applied_input: Callable[[FloatArray], ArrayLike] | None = None
 
+    @property
+    def timing(self) -> bool:
+        """The single shield's ``timing``: the info's ``solve_time`` is the batch's one QP
+        solve [s] (0 on a step no sub-env needs one)."""
+        return self.single.timing
+
     def reset(
         self,
         Y0: ArrayLike,
@@ -1043,30 +1131,17 @@ class BatchModelShield:
         moving = np.zeros(N, dtype=bool)
         if initial_state is not None and sh.start_at_rest and sh._method.uses_start:
             x0 = np.asarray(initial_state, dtype=np.float64)
-            if x0.ndim not in (1, 2):
-                n = self.model.n
-                raise ModelShieldError(
-                    f"initial_state must be {n} or (N, {n}) finite numbers, got shape {x0.shape}"
-                )
-            if x0.ndim == 1:
-                x0 = np.broadcast_to(x0, (N, *x0.shape))
-            if x0.shape[0] != N:
+            if x0.ndim == 2 and x0.shape[0] != N:
                 raise ModelShieldError(f"initial_state must have {N} rows, got shape {x0.shape}")
-            moving = sh.rest_violation(x0) > 1e-12
+            # rest_violation checks the shape ((n,) for every sub-env, or (N, n)) and values
+            moving = np.broadcast_to(sh.rest_violation(x0) > 1e-12, (N,))
         self._method.reset(rows, Y)
         self._k[rows] = 0
         for a in (self.n_steps, self.n_interventions, self.n_infeasible, self.n_nonfinite):
             a[rows] = 0
         xhat, _ = self._method.estimate(state, disturbance)
         self._ready = True
-        e_x = sh.state_error[0]
-        vals = sh._psi_fn(
-            *(Interval(xhat[:, j] - e_x[j], xhat[:, j] + e_x[j]) for j in range(self.model.n))
-        )
-        ok = np.ones(N, dtype=bool)
-        for v in vals:
-            ok &= v.lo >= 0.0
-        ok &= ~moving
+        ok = sh._inside(xhat, sh.state_error[0]) & ~moving
         self.start_certified[rows] = ok[rows]
         if not ok[rows].all() and not self._warned_start:
             self._warned_start = True
@@ -1116,55 +1191,42 @@ class BatchModelShield:
         nr, npart = self._nr, self._npart
         V = out[:, : self._n_parts].reshape(N, nr, npart)
         G = np.abs(out[:, self._n_parts :]).reshape(N, nr, npart * n)
-        r = sh._rows
         cell = sh._cell_index(xhat)
-        C, l, margin = robust_rows(
-            V,
-            G,
-            sh._first_order[k],
-            sh._second_order[k],
-            r.sd_near[:, cell].T,
-            sh.dt,
-            dhat,
-            sh.disturbance_error[np.minimum(self._k, len(sh.disturbance_error) - 1)],
-            sh.d_low,
-            sh.d_high,
-            m,
+        e_d = sh.disturbance_error[np.minimum(self._k, len(sh.disturbance_error) - 1)]
+        return _decide(self, Yv, ur, bad, xhat, dhat, e_d, k, V, G, cell, outside)
+
+    # -- the hooks of _decide --------------------------------------------------------------------
+    def _solve_qp(
+        self, C: FloatArray, l: FloatArray, ur: FloatArray, need: Any
+    ) -> tuple[FloatArray | None, Any, float]:
+        """The exact QPs of the sub-envs in ``need`` at once (``m <= 2``): ``(U, found,
+        solve_time)`` (the one batched solve's time), ``U`` None where no sub-env needs one."""
+        found = np.ones(self.num_envs, dtype=bool)
+        if not need.any():
+            return None, found, 0.0
+        U = np.zeros((self.num_envs, self.model.m))
+        t0 = time.perf_counter()
+        U[need], found[need] = solve_small_qp_batch(
+            self._eye[need],
+            -ur[need],
+            np.ascontiguousarray(C[need]),
+            l[need],
+            self._inf[need],
+            self._lb[need],
+            self._ub[need],
+            check=False,
         )
-        # The free check of the single shield's QP: the reference clipped to the box is the
-        # exact optimum wherever it meets every row (NaN rows compare false: solved).
-        ref = np.minimum(np.maximum(ur, sh.u_low), sh.u_high)
-        U, found = ref.copy(), np.ones(N, dtype=bool)
-        solve = ~np.all(np.einsum("nkm,nm->nk", C, ref) >= l, axis=1)
-        if solve.any():
-            U[solve], found[solve] = solve_small_qp_batch(
-                self._eye[solve],
-                -ur[solve],
-                np.ascontiguousarray(C[solve]),
-                l[solve],
-                self._inf[solve],
-                self._lb[solve],
-                self._ub[solve],
-                check=False,
-            )
-        U = np.minimum(np.maximum(U, sh.u_low), sh.u_high)
-        intervened = np.max(np.abs(U - ref), axis=1) > 1e-9
-        if self.applied_input is not None:
-            U = _applied(self.applied_input, U)
-        self.n_steps += 1
-        self.n_interventions += intervened
-        self.n_infeasible += ~found
-        self.n_nonfinite += bad
-        self._method.absorb(Yv, U, xhat)
-        self._k += 1
-        return U, {
-            "u_ref": ur,
-            "u_safe": U,
-            "intervened": intervened,
-            "feasible": found,
-            "outside_box": outside,
-            "margin": margin,
-            "state_estimate": xhat,
-            "disturbance_estimate": dhat,
-            "nonfinite_ref": bad,
-        }
+        return U, found, time.perf_counter() - t0
+
+    def _absorb(self, Y: FloatArray, U: FloatArray, xhat: FloatArray) -> None:
+        self._method.absorb(Y, U, xhat)
+
+    @staticmethod
+    def _flags(v: Any) -> Any:
+        return v
+
+    _numbers = _flags
+
+    @staticmethod
+    def _all(v: Any) -> bool:
+        return bool(v.all())

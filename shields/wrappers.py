@@ -617,8 +617,9 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
     ``true_state(env, info) -> (N, n)`` and, the oracle, the disturbances through
     ``true_disturbance(env, info) -> (N, p)``, as the single wrapper does. Needs
     ``AutoresetMode.SAME_STEP``: a sub-env that ends restarts its observers on the next
-    episode's first observation (and state) in the same step. ``info["shield"]`` holds per-env
-    arrays (``u_ref``, ``u_safe`` in action units).
+    episode's first observation (and state) in the same step. ``info["shield"]`` holds the
+    single wrapper's entries as per-env arrays (``u_ref``, ``u_safe`` in action units; the
+    batched shield and the single one write them with one step function).
     """
 
     def __init__(

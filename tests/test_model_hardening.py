@@ -442,3 +442,60 @@ def test_the_batched_shield_flags_the_sub_env_that_left_the_box() -> None:
     box = [w for w in caught if "left the declared box" in str(w.message)]
     assert flags[0] == flags[2] == 0 and flags[1] > 100
     assert len(box) == 1 and "v = -1.0" in str(box[0].message)
+
+
+def test_rows_the_model_cannot_evaluate_are_infeasible_in_the_single_and_the_batch() -> None:
+    """Rows that come out nan at an estimate (a model's 0/0 there) admit no provably safe
+    input: the single and the batched shield both pass the reference clipped to the box on,
+    flagged infeasible, and the other sub-envs decide as without it."""
+    import dataclasses
+
+    sh = ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    clean, batch = BatchModelShield(sh, 3), BatchModelShield(sh, 3)
+    values = batch._values
+
+    def nan_for_the_middle(*cols: Any) -> list[Any]:
+        out = [np.array(np.broadcast_to(c, (3,)), dtype=float) for c in values(*cols)]
+        for c in out:
+            c[1] = np.nan
+        return out
+
+    batch._values = nan_for_the_middle
+    y = np.array([[3.0], [3.0], [3.0]])  # near the wall at 4: pushing on must be cut
+    push = np.array([[5.0], [5.0], [-0.5]])
+    for b in (clean, batch):
+        b.reset(y)
+    u_clean, info_clean = clean.filter(y, push)
+    u, info = batch.filter(y, push)
+    assert info_clean["feasible"].all() and info_clean["intervened"][:2].all()
+    np.testing.assert_array_equal(info["feasible"], [True, False, True])
+    np.testing.assert_array_equal(u[[0, 2]], u_clean[[0, 2]])
+    np.testing.assert_array_equal(u[1], np.clip(push[1], sh.u_low, sh.u_high))
+    np.testing.assert_array_equal(batch.n_infeasible, [0, 1, 0])
+    assert set(info) == set(info_clean)
+    # the single shield on the same rows
+    single = ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    rows = single._rows
+    single._rows = dataclasses.replace(rows, values=lambda *x: [math.nan] * len(rows.values(*x)))
+    single.reset(y[1])
+    u_single, info_single = single.filter(y[1], push[1])
+    np.testing.assert_array_equal(u_single, u[1])
+    assert not info_single["feasible"] and single.n_infeasible == 1
+    assert set(info_single) == set(info)
+
+
+def test_the_batched_shields_requested_starts_are_checked_like_the_single_ones() -> None:
+    """``initial_state`` as one start for every sub-env or one row per sub-env; a moving start
+    under ``start_at_rest`` is uncertified for its sub-env only, and wrong shapes or values are
+    refused by name."""
+    sh = ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    batch = BatchModelShield(sh, 3)
+    y = np.zeros((3, 1))
+    batch.reset(y, initial_state=np.zeros(2))
+    assert batch.start_certified.all()
+    with pytest.warns(UncertifiedWarning, match="asked to start moving"):
+        batch.reset(y, initial_state=np.array([[0.0, 0.0], [0.0, 0.5], [0.0, 0.0]]))
+    np.testing.assert_array_equal(batch.start_certified, [True, False, True])
+    for bad in (np.zeros((4, 2)), np.zeros(3), np.zeros((3, 2, 1)), np.full(2, np.nan)):
+        with pytest.raises(ModelShieldError, match="initial_state must"):
+            batch.reset(y, initial_state=bad)

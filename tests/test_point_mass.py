@@ -629,6 +629,13 @@ def test_batched_model_shield_makes_the_single_shields_decisions(method: str) ->
             np.testing.assert_allclose(
                 inf["shield"]["u_safe"], info["shield"]["u_safe"][i], atol=1e-5
             )
+            # one step function writes both info records: the same entries, the same rows
+            one, many = inf["shield"], info["shield"]
+            assert set(one) - {"steps", "nonfinite", "uncertified_starts"} <= set(many)
+            assert one["feasible"] == many["feasible"][i]
+            assert one["intervened"] == many["intervened"][i]
+            np.testing.assert_allclose(one["row_values"], many["row_values"][i], atol=1e-3)
+            np.testing.assert_allclose(one["slack"], many["slack"][i], atol=1e-9)
             np.testing.assert_allclose(  # the observers' arithmetic is the same on columns
                 inf["shield"]["disturbance_estimate"],
                 info["shield"]["disturbance_estimate"][i],
