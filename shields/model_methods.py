@@ -173,6 +173,34 @@ def register(cls: type[ModelMethod]) -> type[ModelMethod]:
     return add(MODEL_METHODS, ModelMethod, cls)
 
 
+#: The range of :func:`best_bandwidth`'s search for an automatic ESO bandwidth [rad/s]: its
+#: upper end is the paper's 20 rad/s.
+OMEGA_RANGE = (0.1, 20.0)
+#: The largest ``omega_c dt`` the ladder of :func:`bandwidth_ladder` climbs to (the sampled
+#: ESO's poles at ``exp(-omega_c dt)`` >= 0.135).
+OMEGA_DT_MAX = 2.0
+
+
+def bandwidth_ladder(dt: float) -> list[float]:
+    """The factors on :data:`OMEGA_RANGE`'s upper end an automatic bandwidth tries where the
+    declared noise is too small to bound it (:func:`best_bandwidth` stops at the cap): 1,
+    sqrt 2, 2, ... while ``omega_c dt <= OMEGA_DT_MAX`` (20 to 160 rad/s at 10 ms; 1 alone at
+    ``dt >= 0.1``).
+
+    There the noise no longer limits the bandwidth, but the error bounds still do: the state
+    errors and, through them, a state-dependent known part's error (the gain's, a known
+    drift's) fall with the bandwidth only up to a point. The model ESO keeps the rung with the
+    smallest steady error bounds (:meth:`ESOMethod._spread`); on the Segway's linear pitch
+    barriers at 10 ms that is 80 rad/s, where the certificate holds (at 20 rad/s 49 % of the
+    box is unproven).
+    """
+    top = OMEGA_DT_MAX / (dt * OMEGA_RANGE[1])
+    out = [1.0]
+    while out[-1] * math.sqrt(2.0) <= top * (1.0 + 1e-12):
+        out.append(out[-1] * math.sqrt(2.0))
+    return out
+
+
 @register
 class ESOMethod(ModelMethod):
     """ESOR: one discrete ESO per output, from the outputs alone (see
@@ -274,18 +302,23 @@ class ESOMethod(ModelMethod):
             modes = (drift,)
         built: list[tuple[float, str, dict[str, Any]]] = []
         reason = ""
+        ladder = bandwidth_ladder(self.shield.dt)
         for mode in modes:
             self._drift_known = mode == "known"
-            try:
-                self._derive(R, gains, drifts, omegas, start_at_rest)
-            except _NotClosed as exc:
-                reason = str(exc)
-                continue
-            built.append((self._spread(), mode, {k: getattr(self, k) for k in self._DERIVED}))
+            for scale in ladder:
+                try:
+                    capped = self._derive(R, gains, drifts, omegas, start_at_rest, scale)
+                except _NotClosed as exc:
+                    reason = str(exc)
+                    continue
+                derived = {k: getattr(self, k) for k in self._DERIVED}
+                built.append((self._spread(), mode, derived))
+                if not capped:  # no automatic bandwidth at the cap: nothing to climb
+                    break
         if not built:
             raise ModelShieldError(reason)
-        # Both modes give sound bounds; the smaller steady errors (relative to the box and the
-        # ranges) decide.
+        # Every mode and bandwidth gives sound bounds; the smaller steady errors (relative to
+        # the box and the ranges) decide.
         _, self.drift_mode, derived = min(built, key=lambda b: b[0])
         self._drift_known = self.drift_mode == "known"
         for k, v in derived.items():
@@ -315,9 +348,14 @@ class ESOMethod(ModelMethod):
         drifts: list[sp.Expr],
         omegas: list[float | None],
         start_at_rest: bool,
-    ) -> None:
+        scale: float = 1.0,
+    ) -> bool:
         """The ESOs and their error bounds for the drift mode ``self._drift_known``; raises
-        :class:`_NotClosed` where the known-part error and the state error do not close."""
+        :class:`_NotClosed` where the known-part error and the state error do not close.
+
+        An automatic bandwidth (``omegas[i]`` None) is :func:`best_bandwidth`'s; where that
+        stops at its cap (the noise too small to bound it), ``scale`` times the cap. Returns
+        whether any did."""
         model, sh = self.model, self.shield
         chains, p, m = model.chains, model.p, model.m
         cells = grid_cells(model.state_low, model.state_high, cells_per_dim(model.n, 4096))
@@ -340,6 +378,7 @@ class ESOMethod(ModelMethod):
         )
         self.esos: list[DiscreteESO] = []
         self.omegas: list[float] = []
+        capped = False
         self._f0: list[float] = []
         setup = []
         box = [Interval(a, b) for a, b in zip(model.state_low, model.state_high, strict=True)]
@@ -357,7 +396,10 @@ class ESOMethod(ModelMethod):
             nu = float(sh.noise_bound[i])
             w = omegas[i]
             if w is None:
-                w = best_bandwidth(ch.r, rate, nu, sh.dt, known=drift)
+                w = best_bandwidth(ch.r, rate, nu, sh.dt, known=drift, omega_range=OMEGA_RANGE)
+                if w >= OMEGA_RANGE[1]:
+                    capped = True
+                    w = OMEGA_RANGE[1] * scale
             self.omegas.append(float(w))
             self.esos.append(DiscreteESO(ch.r, w, sh.dt, discretization="zoh"))
             if start_at_rest:
@@ -486,6 +528,7 @@ class ESOMethod(ModelMethod):
             self.disturbance_error = (ef + self.state_error @ L.T) @ np.abs(self._Rinv).T
         else:
             self.disturbance_error = np.zeros((len(self.state_error), 0))
+        return capped
 
     def numbers(self) -> dict[str, float]:
         out = {}

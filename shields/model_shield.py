@@ -6,11 +6,13 @@ Everything is derived from the model (SPEC section 8):
   output of relative degree ``r``, with the known part ``a u`` of its chain. Its total
   disturbance is ``f_i = b_i(x) + R_i d`` (the drift ``b_i = L_f^r y_i`` and the disturbance
   row), ``l_f = sup |grad b_i . x'| + sum_k |R_ik| rate_k`` over the box. The bandwidth
-  minimises the steady bound with the declared noise (:func:`~shields.bounds.best_bandwidth`)
-  unless given. The per-step error bounds (:func:`~shields.bounds.eso_error_schedule`) hold the
-  rate, the noise,
-  the in-period drift ``l_f dt / 2`` and the start-up transient from the declared start (the
-  first measurement, the chain at rest or anywhere in the box, ``f`` at the middle of its range).
+  minimises the steady bound with the declared noise (:func:`~shields.bounds.best_bandwidth`,
+  up to 20 rad/s) unless given; where that stops at 20 rad/s (the noise too small to bound
+  it), it climbs :func:`~shields.model_methods.bandwidth_ladder` and keeps the rung with the
+  smallest steady error bounds. The per-step error bounds
+  (:func:`~shields.bounds.eso_error_schedule`) hold the rate, the noise, the in-period drift
+  ``l_f dt / 2`` and the start-up transient from the declared start (the first measurement,
+  the chain at rest or anywhere in the box, ``f`` at the middle of its range).
   The state estimate is ``xhat = T (zhat - t0)`` (the model's chain inverse), so
   ``|x - xhat| <= |T| e_z``; the disturbance estimate is ``dhat = R^-1 (fhat - b(xhat))``,
   clipped to the declared ranges, with ``|d - dhat| <= |R^-1| (e_f + |grad b|_max e_x)``.
@@ -298,7 +300,8 @@ def _decide(
             U = ref
         else:
             clipped = np.minimum(np.maximum(U_qp, s.u_low), s.u_high)
-            U = np.where((free | ~evaluated)[..., None], ref, clipped)
+            keep = np.asarray(free | ~evaluated)  # the reference stands there
+            U = np.where(keep[..., None], ref, clipped)
     intervened = np.abs(U - ref).max(axis=-1) > 1e-9
     if sh.applied_input is not None:
         U = _applied(sh.applied_input, U)
@@ -339,7 +342,10 @@ class ModelShield:
         dt: control period [s]; the input is held over it.
         method: one of :data:`MODEL_METHODS`.
         noise_bound: bound of each output's measurement noise (units of the output).
-        omega_c: ESO bandwidth(s) [rad/s]; ``None`` chooses the best for the declared noise.
+        omega_c: ESO bandwidth(s) [rad/s]; ``None`` chooses the best for the declared noise
+            (and, where the noise does not bound it, the rung of
+            :func:`~shields.model_methods.bandwidth_ladder` with the smallest steady error
+            bounds; the certificate's ``omega_c[...]`` numbers say which).
         start_at_rest: the declared start has the chain derivatives at 0 (else anywhere in the
             box, which widens the start-up transient).
         drift: how the ESOs take a state-dependent drift ``L_f^r y``: ``"known"`` (evaluated
@@ -1047,8 +1053,8 @@ class BatchModelShield:
     The step after the rows' values is the single shield's (:func:`_decide`, on ``(N, m)``
     rows): the same free check, the same handling of rows the model cannot evaluate, the same
     info entries per sub-env. Each sub-env has its own step count, so the error schedule
-    restarts with each sub-env's episode. Privileged methods take ``state=`` (``(N, n)``) and, the oracle,
-    ``disturbance=`` (``(N, p)``) in :meth:`reset` and :meth:`filter`.
+    restarts with each sub-env's episode. Privileged methods take ``state=`` (``(N, n)``)
+    and, the oracle, ``disturbance=`` (``(N, p)``) in :meth:`reset` and :meth:`filter`.
     """
 
     def __init__(self, shield: ModelShield, num_envs: int) -> None:

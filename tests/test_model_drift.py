@@ -61,13 +61,15 @@ def _shield(model: ControlAffineModel, drift: str | None, **kw: Any) -> ModelShi
 def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> None:
     """The Segway's drift (gravity, the pendulum's centripetal terms, friction) varies at up to
     ~100 rad/s^3 over the box: left in the total disturbance, the pitch ESO's steady
-    disturbance bound (start at rest) is 18.1 rad/s^2 against a declared half range of 2. As a
-    known part the ESO estimates the declared disturbance alone: 1.6, and the state bounds
-    shrink ~5x."""
+    disturbance bound (start at rest, 20 rad/s) is 18.1 rad/s^2 against a declared half range
+    of 2. As a known part the ESO estimates the declared disturbance alone: 1.6, and the state
+    bounds shrink ~5x. With the automatic bandwidth, which climbs past 20 rad/s where the noise
+    does not bound it, each mode keeps a higher rung: 80 rad/s known (1.07), 160 estimated
+    (4.11); the known drift still wins."""
     model = _segway_model()
-    known = _shield(model, "known", start_at_rest=True)
-    estimated = _shield(model, "estimated", start_at_rest=True)
-    auto = _shield(model, None, start_at_rest=True)
+    known = _shield(model, "known", start_at_rest=True, omega_c=20.0)
+    estimated = _shield(model, "estimated", start_at_rest=True, omega_c=20.0)
+    auto = _shield(model, None, start_at_rest=True, omega_c=20.0)
     assert (known._method.drift_mode, estimated._method.drift_mode) == ("known", "estimated")
     assert auto._method.drift_mode == "known"
     assert auto.certificate.numbers["drift_known"] == 1.0
@@ -78,12 +80,27 @@ def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> 
     assert np.all(known.state_error[-1][1:] < estimated.state_error[-1][1:] / 4.0)
     # the drift's error at the estimate is the known-part error delta, now nonzero on both
     assert np.all(known._method.gain_error > estimated._method.gain_error)
+    # the automatic bandwidth: the rung of the ladder with the smallest steady bounds
+    climbed = {d: _shield(model, d, start_at_rest=True)._method for d in ("known", "estimated")}
+    assert climbed["known"].omegas == [pytest.approx(80.0)] * 2
+    assert climbed["estimated"].omegas == [pytest.approx(160.0)] * 2
+    assert 0.9 < climbed["known"].disturbance_error[-1][1] < 1.3  # measured 1.07
+    assert 3.5 < climbed["estimated"].disturbance_error[-1][1] < 5.0  # measured 4.11
+    assert climbed["known"]._spread() < known._method._spread()
+    assert climbed["estimated"]._spread() < estimated._method._spread()
     # A start anywhere in the box (not at rest, omega up to 3 rad/s at the start): the start-up
-    # transient's largest state error enters the drift's error, and the known mode's bounds no
-    # longer close: refused by name, and None keeps the estimated drift.
+    # transient's largest state error enters the drift's error, and at 20 rad/s the known
+    # mode's bounds no longer close: refused by name, and None keeps the estimated drift. Its
+    # automatic bandwidth closes them at 113 rad/s (steady pitch bound 17.1), but the estimated
+    # drift at 160 rad/s is tighter still (4.9): None keeps it.
     with pytest.raises(ModelShieldError, match="do not close"):
-        _shield(model, "known")
-    assert _shield(model, None)._method.drift_mode == "estimated"
+        _shield(model, "known", omega_c=20.0)
+    assert _shield(model, None, omega_c=20.0)._method.drift_mode == "estimated"
+    moving = _shield(model, "known")._method
+    assert moving.omegas == [pytest.approx(113.137, rel=1e-4)] * 2
+    chosen = _shield(model, None)._method
+    assert chosen.drift_mode == "estimated" and chosen.omegas == [pytest.approx(160.0)] * 2
+    assert chosen.disturbance_error[-1][1] < moving.disturbance_error[-1][1] / 3.0
 
 
 def test_a_stiff_drift_stays_estimated_and_a_known_drift_that_cannot_close_is_refused() -> None:
@@ -160,7 +177,7 @@ def test_segway_error_bounds_hold_on_trajectories(drift: str) -> None:
 
 def _linear_pitch_shield(alphas: tuple[float, float], **kw: Any) -> Any:
     """The Segway env (10 ms, random turning disturbance) behind ``SafetyShield.from_model``
-    with the two linear pitch HOCBFs at ``alphas`` and the ESOs at 150 rad/s."""
+    with the two linear pitch HOCBFs at ``alphas`` and the automatic ESO bandwidth."""
     from shields import SafetyShield
 
     env = gym.make("esor_gym/Segway-v0", disturbance="random")
@@ -170,25 +187,25 @@ def _linear_pitch_shield(alphas: tuple[float, float], **kw: Any) -> Any:
         alphas=alphas,
         omega_max=3.6,
     )
-    return SafetyShield.from_model(
-        env, model, start_at_rest=True, omega_c=150.0, max_refinements=6, **kw
-    )
+    return SafetyShield.from_model(env, model, start_at_rest=True, max_refinements=6, **kw)
 
 
 def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -> None:
     """Through the public API at the paper's 10 ms, with the drift a known part of the ESOs,
-    the linear pitch HOCBFs at rates (3, 12) are proven (with the estimated drift they are not;
-    at (3, 15) 0.1 % of the box is left unproven). The proof assumes the speed stays in
-    |v| <= 2, which no barrier keeps (the certificate names the open faces), and the random
-    turning disturbance breaks it under full throttle and under a zero reference alike:
-    holding the pitch against it takes acceleration, the speed runs away (measured 21 and
-    19 m/s), the steps outside are flagged (933 of 1,546 and 1,363 of 1,479) and the Segway
-    falls (at 15 and 14 s). A certified Segway still needs a barrier that keeps the speed."""
+    the linear pitch HOCBFs at rates (3, 12) are proven at the automatic bandwidth, 80 rad/s
+    (at 20 rad/s 49 % of the box is unproven; with the estimated drift, at its 160 rad/s,
+    44 %; at (3, 15) 0.15 %). The proof assumes the speed stays in |v| <= 2, which no barrier
+    keeps (the certificate names the open faces), and the random turning disturbance breaks
+    it under full throttle and under a zero reference alike: holding the pitch against it
+    takes acceleration, the speed runs away (measured 21 and 19 m/s), the steps outside are
+    flagged (926 of 1,535 and 1,361 of 1,477) and the Segway falls (at 15 and 14 s). A
+    certified Segway still needs a barrier that keeps the speed."""
     from shields.certificate import UncertifiedError, UncertifiedWarning
 
     shielded = _linear_pitch_shield((3.0, 12.0))
     cert = shielded.certificate
     assert cert.certified and cert.numbers["drift_known"] == 1.0
+    assert cert.numbers["omega_c[phi]"] == pytest.approx(80.0)
     assert cert.numbers["open_box_faces"] == 4.0
     assert "p >= -10.0, p <= 10.0, v >= -2.0, v <= 2.0 (no barrier" in cert.assumptions[0]
     with pytest.raises(UncertifiedError, match="not proven"):

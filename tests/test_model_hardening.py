@@ -254,18 +254,26 @@ def test_a_safe_set_touching_a_face_at_a_point_leaves_it_open() -> None:
 
 
 def test_a_drift_pole_within_reach_of_the_estimate_is_refused_by_name() -> None:
-    """``0.01 / (p + 3)`` in a stiff spring's drift: the box widened by the ESOs' state error
-    (3.5 m) reaches the pole; both drift modes say so instead of raising ZeroDivisionError."""
+    """``0.01 / (p + 3)`` in a stiff spring's drift: at 20 rad/s the box widened by the ESOs'
+    state error (3.5 m) reaches the pole; both drift modes say so instead of raising
+    ZeroDivisionError. The automatic bandwidth climbs past 20 rad/s (the noise does not bound
+    it here: the spring's rate does) to 160 rad/s, where the estimated drift's bounds close
+    (a position error of 0.024 m) and the known drift's still do not."""
     pole = _model(
         f=lambda x: [x[1], -3000.0 * x[0] + 0.01 / (x[0] + 3.0)],
         state_low=(-1.0, -1.0),
         state_high=(1.0, 1.0),
         barriers=(Barrier("wall", lambda x: 0.9 - x[0], (0.3, 1.0)),),
     )
+    kw: dict[str, Any] = {"dt": 0.01, "noise_bound": 0.003, "certify": "off", "max_refinements": 0}
     for drift in ("estimated", "known", None):
         with pytest.raises(ModelShieldError, match=r"drift's slope is unbounded|do not close"):
-            ModelShield(pole, dt=0.01, noise_bound=0.003, drift=drift, certify="off",
-                        max_refinements=0)  # fmt: skip
+            ModelShield(pole, drift=drift, omega_c=20.0, **kw)
+    auto = ModelShield(pole, **kw)._method
+    assert auto.drift_mode == "estimated" and auto.omegas == [pytest.approx(160.0)]
+    assert auto.state_error[-1][0] < 0.03
+    with pytest.raises(ModelShieldError, match="do not close"):
+        ModelShield(pole, drift="known", **kw)
 
 
 # -- the box, the schedules, the info -------------------------------------------------------------

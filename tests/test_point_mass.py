@@ -602,7 +602,14 @@ def test_batched_model_shield_makes_the_single_shields_decisions(method: str) ->
         truth["true_state"] = lambda e, i: i["state"]
     if method == "oracle":
         truth["true_disturbance"] = lambda e, i: i["disturbance"]
-    settings = {"start_at_rest": True, **({"certify": "off"} if method == "nominal" else {})}
+    # at 20 rad/s: the automatic bandwidth of this noise-free env climbs to 113 rad/s (the
+    # single and the batched shell alike, measured), where the two shells' rounding
+    # differences grow in closed loop past the 1e-5 compared here
+    settings = {
+        "start_at_rest": True,
+        "omega_c": 20.0,
+        **({"certify": "off"} if method == "nominal" else {}),
+    }
     venv = gym.make_vec("esor_gym/PointMass-v0", N, vectorization_mode="vector_entry_point", **kw)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # nominal: uncertified (d != 0), as intended
