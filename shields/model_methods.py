@@ -190,7 +190,8 @@ def bandwidth_ladder(dt: float) -> list[float]:
     There the noise no longer limits the bandwidth, but the error bounds still do: the state
     errors and, through them, a state-dependent known part's error (the gain's, a known
     drift's) fall with the bandwidth only up to a point. The model ESO keeps the rung with the
-    smallest steady error bounds (:meth:`ESOMethod._spread`); on the Segway's linear pitch
+    smallest steady error bounds (:meth:`ESOMethod._spread`; it stops climbing once they
+    have grown two rungs in a row); on the Segway's linear pitch
     barriers at 10 ms that is 80 rad/s, where the certificate holds (at 20 rad/s 49 % of the
     box is unproven).
     """
@@ -305,6 +306,7 @@ class ESOMethod(ModelMethod):
         ladder = bandwidth_ladder(self.shield.dt)
         for mode in modes:
             self._drift_known = mode == "known"
+            spreads: list[float] = []
             for scale in ladder:
                 try:
                     capped = self._derive(R, gains, drifts, omegas, start_at_rest, scale)
@@ -312,9 +314,12 @@ class ESOMethod(ModelMethod):
                     reason = str(exc)
                     continue
                 derived = {k: getattr(self, k) for k in self._DERIVED}
-                built.append((self._spread(), mode, derived))
+                spreads.append(self._spread())
+                built.append((spreads[-1], mode, derived))
                 if not capped:  # no automatic bandwidth at the cap: nothing to climb
                     break
+                if len(spreads) >= 3 and spreads[-1] > spreads[-2] > spreads[-3]:
+                    break  # past the bottom: two rungs up in a row
         if not built:
             raise ModelShieldError(reason)
         # Every mode and bandwidth gives sound bounds; the smaller steady errors (relative to
