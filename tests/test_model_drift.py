@@ -9,6 +9,7 @@ either mode. ``None`` keeps the mode with the smaller steady bounds.
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import Any
 
@@ -228,3 +229,48 @@ def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -
                     break
             assert v_max > 5.0 and outside > 100  # the speed leaves the box, flagged
             assert falls > 0 and terminated and steps < 2000  # then it falls
+
+
+def test_no_bounded_speed_segway_holds_its_pitch_against_every_disturbance_of_the_box() -> None:
+    """Why the linear-pitch Segway's speed runs away, from the model alone: at any constant
+    speed (``v' = omega' = omega = 0``) the two rows ``f + g u + d = 0`` fix the lean the
+    disturbance needs, ``g_omega (f_v + d1) = g_v (f_omega + d2)``, whatever the speed. At the
+    declared box's corners ``(2, 2)`` and ``(-2, -2)`` that lean is 0.653 rad, beyond the pitch
+    barriers' ``sqrt(pi/10) = 0.560``: against such a persistent disturbance no input holds both
+    the pitch and a bounded speed, so no certificate over this box can keep the speed. The
+    paper's turning disturbance is bounded in norm, ``|d| <= 2``, where the largest such lean is
+    0.508 < 0.560: the model API would need that norm bound (it declares boxes)."""
+    import sympy as sp
+    from scipy.optimize import brentq
+
+    model = SegwayModel().as_control_affine(
+        disturbance=paper_segway_disturbances().bounds, barrier="pitch_linear"
+    )
+    G = sp.Matrix(model.g_matrix)
+    parts = sp.lambdify(model.x, [model.f_exprs[2], model.f_exprs[3], G[2, 0], G[3, 0]], "math")
+
+    def steady_lean(d1: float, d2: float, v: float) -> float:
+        def residual(phi: float) -> float:
+            f_v, f_w, g_v, g_w = parts(0.0, phi, v, 0.0)
+            return float(g_w * (f_v + d1) - g_v * (f_w + d2))
+
+        grid = np.linspace(-1.5, 1.5, 601)
+        vals = [residual(p) for p in grid]
+        roots = [
+            brentq(residual, grid[i], grid[i + 1])
+            for i in range(len(grid) - 1)
+            if vals[i] * vals[i + 1] < 0.0
+        ]
+        assert len(roots) == 1  # one lean per disturbance
+        return abs(roots[0])
+
+    limit = math.sqrt(math.pi / 10.0)
+    for v in (0.0, 2.0, 6.0):
+        assert steady_lean(2.0, 2.0, v) == pytest.approx(0.653, abs=1e-3)
+        assert steady_lean(-2.0, -2.0, v) == pytest.approx(0.653, abs=1e-3)
+        assert steady_lean(2.0, -2.0, v) == pytest.approx(0.300, abs=1e-3)
+    assert steady_lean(2.0, 2.0, 0.0) > limit
+    on_circle = max(
+        steady_lean(2.0 * math.cos(t), 2.0 * math.sin(t), 0.0) for t in np.linspace(0, math.pi, 181)
+    )
+    assert on_circle == pytest.approx(0.508, abs=2e-3) and on_circle < limit
