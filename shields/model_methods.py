@@ -227,7 +227,7 @@ class ESOMethod(ModelMethod):
     ``k`` outweighs the drift's rate).
     On the Segway through the model API (``omega_c`` 20, start at rest) the pitch ESO's steady
     disturbance error bound is 1.6 known against 18.1 estimated; on the ACC's gap ESO (the
-    lead speed) 0.31 against 0.84 m/s.
+    lead speed, also at 20 rad/s) 0.31 against 0.84 m/s.
     """
 
     name = "esor"

@@ -106,9 +106,10 @@ def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> 
 
 def test_a_stiff_drift_stays_estimated_and_a_known_drift_that_cannot_close_is_refused() -> None:
     """``-k p`` with k = 100: as a known part its error (k times the position error) feeds the
-    position error, and the bounds close wider (5.1 m/s against 1.4 for v): ``None`` keeps the
-    estimated drift. At k = 1e4 the known mode's fixed point diverges: refused by name, and
-    ``None`` falls back to the estimated drift. At k = 1 the known drift is the better one."""
+    position error, and the bounds close wider (5.1 m/s for v at the automatic 9.2 rad/s,
+    against 0.58 estimated at 57 rad/s): ``None`` keeps the estimated drift. At k = 1e4 the
+    known mode's fixed point diverges: refused by name, and ``None`` falls back to the
+    estimated drift. At k = 1 the known drift is the better one."""
     soft, stiff, very = _spring(1.0), _spring(100.0), _spring(1.0e4)
     assert _shield(soft, None, noise_bound=0.003)._method.drift_mode == "known"
     chosen = _shield(stiff, None, noise_bound=0.003)
@@ -171,8 +172,9 @@ def test_segway_error_bounds_hold_on_trajectories(drift: str) -> None:
             k += 1
             if terminated or truncated:
                 break
-    # the check saw real errors, not a stalled estimate (measured: the largest errors reach 22 %
-    # of the state bound and 33 % of the disturbance bound known, 10 % and 8 % estimated)
+    # the check saw real errors, not a stalled estimate (measured, at the automatic 28 rad/s
+    # known and 57 rad/s estimated: the largest errors reach 28 % of the state bound and 35 %
+    # of the disturbance bound known, 36 % and 11 % estimated)
     assert np.all(worst > 0.05)
 
 

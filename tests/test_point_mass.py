@@ -562,7 +562,8 @@ def test_acc_through_the_model_api_is_certified_with_the_wall_barrier(profile: s
     (2 b_f)``, the lead treated as a wall): the generic certificate proves it for the suite's
     braking-lead profiles, where the headway barrier is refused, and under full throttle the
     true wall barrier, hence the task's h, stays >= 0 in every episode. The price is the gap:
-    the smallest task h is tens of metres (measured 54.5 on stop-and-go, 81.9 on random)."""
+    the smallest task h is tens of metres (measured 48.0 on stop-and-go, 81.5 on random, with
+    the ESOs at the automatic 160 rad/s of this noise-free env; 53.1 and 87.2 at 20 rad/s)."""
     from esor_gym.plants.acc import guaranteed_braking
 
     env = gym.make("esor_gym/ACC-v0", lead_profile=profile)
