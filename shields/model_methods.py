@@ -309,14 +309,16 @@ class ESOMethod(ModelMethod):
             spreads: list[float] = []
             for scale in ladder:
                 try:
-                    capped = self._derive(R, gains, drifts, omegas, start_at_rest, scale)
+                    self._derive(R, gains, drifts, omegas, start_at_rest, scale)
                 except _NotClosed as exc:
                     reason = str(exc)
+                    if not self._capped:  # every rung would repeat this derivation
+                        break
                     continue
                 derived = {k: getattr(self, k) for k in self._DERIVED}
                 spreads.append(self._spread())
                 built.append((spreads[-1], mode, derived))
-                if not capped:  # no automatic bandwidth at the cap: nothing to climb
+                if not self._capped:  # no automatic bandwidth at the cap: nothing to climb
                     break
                 if len(spreads) >= 3 and spreads[-1] > spreads[-2] > spreads[-3]:
                     break  # past the bottom: two rungs up in a row
@@ -354,15 +356,16 @@ class ESOMethod(ModelMethod):
         omegas: list[float | None],
         start_at_rest: bool,
         scale: float = 1.0,
-    ) -> bool:
+    ) -> None:
         """The ESOs and their error bounds for the drift mode ``self._drift_known``; raises
         :class:`_NotClosed` where the known-part error and the state error do not close.
 
         An automatic bandwidth (``omegas[i]`` None) is :func:`best_bandwidth`'s; where that
-        stops at its cap (the noise too small to bound it), ``scale`` times the cap. Returns
-        whether any did."""
+        stops at its cap (the noise too small to bound it), ``scale`` times the cap.
+        ``self._capped`` says whether any did (set before the bounds, which may not close)."""
         model, sh = self.model, self.shield
         chains, p, m = model.chains, model.p, model.m
+        self._capped = False
         cells = grid_cells(model.state_low, model.state_high, cells_per_dim(model.n, 4096))
         X = [Interval(cells[0][:, j], cells[1][:, j]) for j in range(model.n)]
         U = [Interval(a, b) for a, b in zip(sh.u_low, sh.u_high, strict=True)]
@@ -421,6 +424,7 @@ class ESOMethod(ModelMethod):
                     [nu, *rates, 0.5 * (f_hi - f_lo)],
                 )
             )
+        self._capped = capped
 
         def bounds(delta: FloatArray) -> tuple[FloatArray, FloatArray]:
             tables = []
@@ -533,7 +537,6 @@ class ESOMethod(ModelMethod):
             self.disturbance_error = (ef + self.state_error @ L.T) @ np.abs(self._Rinv).T
         else:
             self.disturbance_error = np.zeros((len(self.state_error), 0))
-        return capped
 
     def numbers(self) -> dict[str, float]:
         out = {}

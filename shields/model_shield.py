@@ -289,7 +289,9 @@ def _decide(
         m,
     )
     ref = np.minimum(np.maximum(ur, s.u_low), s.u_high)
-    free = (_matvec(C, ref) >= l).all(axis=-1)
+    # the sum of products, not a matrix product (BLAS's fused multiply-adds round otherwise):
+    # the single and the batched shield then decide a tie alike
+    free = ((C * ref[..., None, :]).sum(axis=-1) >= l).all(axis=-1)
     if sh._all(free):  # the common step: the reference meets every row
         U, found, solve_time = ref, free, 0.0
     else:
@@ -330,7 +332,7 @@ def _decide(
         "outside_box": outside,
     }
     if sh.timing:
-        info["solve_time"] = solve_time
+        info["solve_time"] = sh._share(solve_time)
     return U, info
 
 
@@ -1009,6 +1011,10 @@ class ModelShield:
     _all = _flags  # one plant: a flag holds for all of it (cheaper than numpy's all)
 
     @staticmethod
+    def _share(solve_time: float) -> float:
+        return solve_time
+
+    @staticmethod
     def _numbers(v: Any) -> float:
         return float(v)
 
@@ -1105,9 +1111,14 @@ class BatchModelShield:
 
     @property
     def timing(self) -> bool:
-        """The single shield's ``timing``: the info's ``solve_time`` is the batch's one QP
-        solve [s] (0 on a step no sub-env needs one)."""
+        """The single shield's ``timing`` (read and set through): the info's ``solve_time``
+        holds each sub-env's share of the step's one batched solve [s] (0 on a step no
+        sub-env needs one), as :class:`shields.batch.BatchShield` does."""
         return self.single.timing
+
+    @timing.setter
+    def timing(self, value: bool) -> None:
+        self.single.timing = bool(value)
 
     def reset(
         self,
@@ -1236,3 +1247,7 @@ class BatchModelShield:
     @staticmethod
     def _all(v: Any) -> bool:
         return bool(v.all())
+
+    def _share(self, solve_time: float) -> FloatArray:
+        """One batched solve serves the sub-envs: each one's share of its time."""
+        return np.full(self.num_envs, solve_time / self.num_envs)

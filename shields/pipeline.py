@@ -8,7 +8,10 @@ step is written once here; the method and adapter functions it calls are plain a
 on floats and on arrays, and what is not (a comparison's branch, a copy, a column of the info
 record) goes through the shell's ``_ops``: :data:`FLOAT_OPS` for the single shield (Python's
 ``min``, ``max`` and conditionals: cheaper than numpy on one number) or an :class:`ArrayOps` of
-N columns for the batch. The two give the same numbers, as the primitives are exact.
+N columns for the batch. On finite data the two give the same numbers, as the primitives are
+exact. A NaN is the exception: Python's ``max(-u_max, nan)`` is ``-u_max`` where numpy's is
+nan (a NaN row bound is then no bound for the single shield, and nan for the batch), as in
+the two shells' own closed forms before these were shared.
 
 Nothing here knows a plant or a method by name.
 """
@@ -91,6 +94,9 @@ class FloatOps:
     def flags(v: Any) -> Any:
         return v
 
+    #: a counter's increment: a Python bool (a numpy bool would make the counter numpy's)
+    flag = staticmethod(bool)
+
     @staticmethod
     def estimates(x: tuple[Any, ...], d_hat: list[Any]) -> Any:
         return x, (d_hat[0], d_hat[1])
@@ -156,6 +162,11 @@ class ArrayOps:
         """Owned copies of ``(N,)`` columns."""
         return tuple(np.array(v, copy=True) for v in values)
 
+    @staticmethod
+    def flag(v: Any) -> Any:
+        """A counter's increment: the bool column itself."""
+        return v
+
     def flags(self, v: Any) -> Any:
         """An info entry of flags: an owned ``(N,)`` bool column (a scalar is broadcast)."""
         return np.broadcast_to(np.asarray(v, dtype=bool), (self.num_envs,)).copy()
@@ -217,7 +228,7 @@ class IterativeQP(Protocol):
 
 def decide(sh: Shell, y: Any, r: Any, nonfinite: Any, state: Any, disturbance: Any) -> Any:
     """The shield's decision for the measurement ``y`` and the reference ``r`` (already made
-    finite), returned through the shell's ``_finish``.
+    finite), returned as :func:`finish` returns it.
 
     ``row`` handed to :func:`finish` is what the QP was built from: ``(a, b, clf_row)`` for a row,
     ``(lo, hi, clf_row)`` for an interval (the recorded QP data of ``record=True``).
@@ -354,7 +365,7 @@ def _clipped(sh: Shell, lo: Any, hi: Any, r: Any, clf_row: Any) -> tuple[Any, An
 def apply_override(sh: Shell, x: tuple[Any, ...], r: Any) -> tuple[Any, Any]:
     """The viability backup's reference while its override holds (with hysteresis)."""
     ad = sh.adapter
-    override = ad.viability_override(x, sh._override)
+    override = sh._ops.flag(ad.viability_override(x, sh._override))
     sh._override = override
     sh.n_overrides += override
     return sh._ops.choose(override, ad.backup_law, x, r), override
@@ -381,8 +392,8 @@ def finish(
     """The step's common tail: counters, QP record, observer update, info record."""
     X = sh._ops
     umax = sh.u_max
-    sh.n_infeasible += 1 - feasible  # a bool or a bool column
-    intervened = abs(u - X.clip(r, -umax, umax)) > 1e-9 * umax
+    sh.n_infeasible += X.not_(feasible)  # a Python bool, or a bool column
+    intervened = X.flag(abs(u - X.clip(r, -umax, umax)) > 1e-9 * umax)
     sh.n_interventions += intervened
     sh.n_steps += 1
     if sh.record:

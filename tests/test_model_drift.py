@@ -276,3 +276,29 @@ def test_no_bounded_speed_segway_holds_its_pitch_against_every_disturbance_of_th
         steady_lean(2.0 * math.cos(t), 2.0 * math.sin(t), 0.0) for t in np.linspace(0, math.pi, 181)
     )
     assert on_circle == pytest.approx(0.508, abs=2e-3) and on_circle < limit
+
+
+def test_a_fixed_bandwidth_derives_each_drift_mode_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ladder climbs only where an automatic bandwidth stopped at its cap: with
+    ``omega_c`` given, each drift mode is derived once, also when its bounds do not close."""
+    from shields.model_methods import ESOMethod
+
+    calls: list[bool] = []
+    derive = ESOMethod._derive
+
+    def counting(self: ESOMethod, *args: Any, **kwargs: Any) -> None:
+        calls.append(self._drift_known)
+        derive(self, *args, **kwargs)
+
+    monkeypatch.setattr(ESOMethod, "_derive", counting)
+    model = _segway_model()
+    kw: dict[str, Any] = {"omega_c": 20.0, "noise_bound": 1.5e-6}  # a configuration of its own
+    with pytest.raises(ModelShieldError, match="do not close"):
+        _shield(model, "known", **kw)  # not at rest: the known drift's bounds do not close
+    assert calls == [True]
+    calls.clear()
+    assert _shield(model, None, **kw)._method.drift_mode == "estimated"
+    assert calls == [True, False]
+    calls.clear()
+    _shield(model, None, start_at_rest=True, noise_bound=1.5e-6)  # automatic: it climbs
+    assert len(calls) > 2

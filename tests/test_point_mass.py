@@ -622,6 +622,17 @@ def test_batched_model_shield_makes_the_single_shields_decisions(method: str) ->
                 SafetyShield.from_model(e, e.unwrapped.model, method=method, **truth, **settings)
             )
     assert sv.method == method and sv.certificate.certified == (method != "nominal")
+    if method == "esor":  # the default bandwidth: both shells choose the same rung
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            auto = {k: v for k, v in settings.items() if k != "omega_c"}
+            v_auto = ModelShieldedVectorEnv(gym.make_vec(
+                "esor_gym/PointMass-v0", N, vectorization_mode="vector_entry_point", **kw
+            ), venv.unwrapped.model, **auto)  # fmt: skip
+            e = gym.make("esor_gym/PointMass-v0", **kw)
+            s_auto = SafetyShield.from_model(e, e.unwrapped.model, **auto)
+        assert v_auto.certificate.numbers == s_auto.certificate.numbers
+        assert s_auto.certificate.numbers["omega_c[px]"] == pytest.approx(113.137, rel=1e-4)
     obs, _ = sv.reset(seed=3)
     for i, s in enumerate(singles):
         np.testing.assert_array_equal(s.reset(seed=3 + i)[0], obs[i])
