@@ -8,10 +8,9 @@ step is written once here; the method and adapter functions it calls are plain a
 on floats and on arrays, and what is not (a comparison's branch, a copy, a column of the info
 record) goes through the shell's ``_ops``: :data:`FLOAT_OPS` for the single shield (Python's
 ``min``, ``max`` and conditionals: cheaper than numpy on one number) or an :class:`ArrayOps` of
-N columns for the batch. On finite data the two give the same numbers, as the primitives are
-exact. A NaN is the exception: Python's ``max(-u_max, nan)`` is ``-u_max`` where numpy's is
-nan (a NaN row bound is then no bound for the single shield, and nan for the batch), as in
-the two shells' own closed forms before these were shared.
+N columns for the batch. The two give the same numbers, as the primitives are exact on
+finite data, and a row or bound that is not a number is infeasible in both (Python's
+``max(-u_max, nan)`` is ``-u_max`` where numpy's is nan: the closed forms test for NaN first).
 
 Nothing here knows a plant or a method by name.
 """
@@ -318,15 +317,22 @@ def solve_row(sh: Shell, a: Any, b: Any, r: Any, clf_row: Any) -> tuple[Any, Any
     lo = X.where(pos, X.max(-umax, q), -umax)
     hi = X.where(neg, X.min(umax, q), umax)
     # no authority (pos == neg: a = 0, or a not a number) and a positive demand: no input
-    # meets the row (``|`` and ``&`` are exact on Python bools and on bool arrays alike)
-    infeasible = (lo > hi) | ((pos == neg) & (b > 0.0))
+    # meets the row; a row not a number proves no input safe (``|`` and ``&`` are exact on
+    # Python bools and on bool arrays alike; ``v != v`` holds for a NaN only)
+    infeasible = (lo > hi) | ((pos == neg) & (b > 0.0)) | (a != a) | (b != b)
     if sh._solver is not None and not infeasible:
         return sh._solver.row(a, b, r, clf_row)
     u, slack = _clipped(sh, lo, hi, r, clf_row)
     if X.any(infeasible):
-        u = X.each(infeasible, sh.adapter.backup, a, b, r, u)
+        u = _backed_up(X, infeasible, X.each(infeasible, sh.adapter.backup, a, b, r, u), r, umax)
         slack = X.where(infeasible, b - a * u, slack)
     return u, X.not_(infeasible), slack
+
+
+def _backed_up(X: Any, infeasible: Any, u: Any, r: Any, umax: float) -> Any:
+    """The backup input where it is a number, else (a backup read from a NaN row) the
+    reference clipped to the box, as the model shields do: the returned input is finite."""
+    return X.where(infeasible & (u != u), X.clip(r, -umax, umax), u)
 
 
 def solve_interval(sh: Shell, lo: Any, hi: Any, r: Any, clf_row: Any) -> tuple[Any, Any, Any]:
@@ -340,14 +346,16 @@ def solve_interval(sh: Shell, lo: Any, hi: Any, r: Any, clf_row: Any) -> tuple[A
     umax = sh.u_max
     lo_c = X.max(lo, -umax)
     hi_c = X.min(hi, umax)
-    infeasible = lo_c > hi_c
+    infeasible = (lo_c > hi_c) | (lo != lo) | (hi != hi)  # a NaN bound proves nothing
     if sh._solver is not None and not infeasible:
         res = sh._solver.interval(lo_c, hi_c, r, clf_row)
         if res is not None:
             return res
     u, slack = _clipped(sh, lo_c, hi_c, r, clf_row)
     if X.any(infeasible):
-        u = X.where(infeasible, X.where(hi < -umax, -umax, hi_c), u)
+        u = _backed_up(
+            X, infeasible, X.where(infeasible, X.where(hi < -umax, -umax, hi_c), u), r, umax
+        )
         slack = X.where(infeasible, X.max(lo_c - u, u - hi), slack)
     return u, X.not_(infeasible), slack
 

@@ -105,6 +105,41 @@ def test_infeasible_rows_get_the_documented_backup() -> None:
     np.testing.assert_array_equal(batch.n_infeasible, [1, 0])
 
 
+@pytest.mark.parametrize("env_id", [ACC, "esor_gym/Segway-v0"])
+def test_rows_and_bounds_that_are_not_numbers_are_infeasible_in_both_shells(env_id: str) -> None:
+    """A row ``a u >= b`` or an input interval with a NaN proves no input safe: the single and
+    the batched closed forms both flag it infeasible (Python's ``max(-u_max, nan)`` alone
+    would drop the bound) and return a finite input: the documented backup where it is a
+    number (the ACC's full braking), else the reference clipped to the box (the Segway's
+    backup reads the row); finite rows are decided as before."""
+    from shields.pipeline import solve_interval, solve_row
+
+    env = gym.make(env_id)
+    single = make_shield(env, "esor", certify="off")
+    batch = make_batch_shield(env, 4, "esor", certify="off")
+    umax, nan = single.u_max, float("nan")
+    a = np.array([nan, -1e-3, nan, -1e-3])
+    b = np.array([-1.0, nan, nan, -1.0])
+    r = np.array([2.0, -2.0, 0.5, 0.5]) * umax
+    u, feasible, _ = solve_row(batch, a, b, r, None)
+    for i in range(4):
+        ui, fi, _ = solve_row(single, float(a[i]), float(b[i]), float(r[i]), None)
+        assert (fi, bool(feasible[i])) == (i == 3, i == 3)
+        assert ui == u[i] and np.isfinite(ui)
+        if i < 3 and env_id == ACC:
+            assert ui == -umax  # full braking: a backup that reads no row
+        elif i < 3:
+            assert ui == min(max(float(r[i]), -umax), umax)
+    lo, hi = np.array([nan, -np.inf, nan, -0.5 * umax]), np.array([0.2 * umax, nan, nan, np.inf])
+    u, feasible, _ = solve_interval(batch, lo, hi, r, None)
+    for i in range(4):
+        ui, fi, _ = solve_interval(single, float(lo[i]), float(hi[i]), float(r[i]), None)
+        assert (fi, bool(feasible[i])) == (i == 3, i == 3)
+        assert ui == u[i] and np.isfinite(ui)
+    assert u[0] == 0.2 * umax  # the stopping rows' bound: a number, so the backup
+    assert u[1] == -umax and u[2] == 0.5 * umax  # no bound: the clipped references
+
+
 def test_nominal_method_and_nonfinite_references() -> None:
     env = gym.make(ACC, lead_speed_measured=True)
     batch = make_batch_shield(env, 2, "nominal", certify="off")  # d0 is not zero: uncertified
