@@ -90,7 +90,7 @@ class FloatOps:
     copies = columns
 
     @staticmethod
-    def flags(v: Any) -> Any:
+    def flag_column(v: Any) -> Any:
         return v
 
     #: a counter's increment: a Python bool (a numpy bool would make the counter numpy's)
@@ -166,7 +166,7 @@ class ArrayOps:
         """A counter's increment: the bool column itself."""
         return v
 
-    def flags(self, v: Any) -> Any:
+    def flag_column(self, v: Any) -> Any:
         """An info entry of flags: an owned ``(N,)`` bool column (a scalar is broadcast)."""
         return np.broadcast_to(np.asarray(v, dtype=bool), (self.num_envs,)).copy()
 
@@ -430,7 +430,7 @@ def finish(
         "margin": margin,
         "estimates": X.estimates(x, d_hat),
         "nonfinite_ref": nonfinite,
-        "override": X.flags(override),
+        "override": X.flag_column(override),
     }
     if sh.timing:
         info["solve_time"] = X.share(solve_time)
