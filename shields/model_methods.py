@@ -192,7 +192,7 @@ def bandwidth_ladder(dt: float) -> list[float]:
     drift's) fall with the bandwidth only up to a point. The model ESO keeps the rung with the
     smallest steady error bounds (:meth:`ESOMethod._spread`; it stops climbing once they
     have grown two rungs in a row); on the Segway's linear pitch
-    barriers at 10 ms that is 80 rad/s, where the certificate holds (at 20 rad/s 49 % of the
+    barriers at 10 ms that is 80 rad/s, where the certificate holds (at 20 rad/s 3.3 % of the
     box is unproven).
     """
     top = OMEGA_DT_MAX / (dt * OMEGA_RANGE[1])

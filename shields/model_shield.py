@@ -22,10 +22,13 @@ Everything is derived from the model (SPEC section 8):
   the gradients at ``xhat`` and second-order terms ``1/2 e' H e`` with ``H`` the entry-wise
   bound of each Hessian over the declared box (widened by the largest estimation error), by
   interval arithmetic (:class:`~shields.intervals.Interval`) on a grid of cells.
-* **Sampled data.** With ``u`` held for ``dt``, ``Psi(t) >= Psi(t_k) - M dt`` where ``M`` bounds
-  ``|dPsi/dt|`` over the box, the inputs, the disturbance ranges and rates (intervals again); each
-  row asks for ``M dt`` more. Then ``dpsi/dt + alpha psi >= 0`` holds between decisions too, and
-  the HOCBF chain keeps ``h >= 0`` from a start inside the set.
+* **Sampled data.** With ``u`` held for ``dt``, let ``M`` bound ``|d^2 psi/dt^2|`` of the top
+  level ``psi = psi_(r-1)`` over the box, the inputs, the disturbance ranges and rates (intervals
+  again); each row asks for ``M dt / 2`` more. A row met at ``t_k`` with ``psi(t_k) >= 0`` and
+  ``alpha_r dt <= 1`` then keeps ``psi >= 0`` up to the next decision (the argument of
+  :mod:`shields.plants`): ``psi(t_k + s) >= psi(t_k) + s dpsi/dt(t_k) - M s^2 / 2 >=
+  psi(t_k) (1 - alpha_r s) + M s (dt - s) / 2 >= 0``, and the HOCBF chain keeps the lower levels
+  and ``h >= 0`` in continuous time from a start inside the set.
 * **Certificate.** The rows can always be met together if, for every state of the safe set
   inside the box, some input satisfies every robust row (with the largest error bounds) for every
   estimate the errors allow and every disturbance in range. That is checked on cells of the box
@@ -129,13 +132,14 @@ def robust_rows(
         G: absolute gradients of those parts, ``(..., rows, (1 + m + p) n)``.
         first: the first-order weights ``kron(w, e_x)`` of the step, ``(..., (1 + m + p) n)``.
         second: the second-order terms of the step, ``(..., rows)``.
-        sd: the sampled-data bound ``|dPsi/dt|`` at the estimate's cell, ``(..., rows)``.
+        sd: the sampled-data bound ``|d^2 psi/dt^2|`` at the estimate's cell, ``(..., rows)``
+            (the row asks for ``sd dt / 2``).
         dhat, e_d: disturbance estimate and its error bound, ``(..., p)``.
 
     Returns:
         ``(C, l, margin)`` with ``C`` of shape ``(..., rows, m)``.
     """
-    margin = np.matmul(G, first[..., :, None])[..., 0] + second + sd * dt
+    margin = np.matmul(G, first[..., :, None])[..., 0] + second + sd * (0.5 * dt)
     C = V[..., 1 : 1 + m]
     l = margin - V[..., 0]
     if V.shape[-1] > 1 + m:
@@ -234,7 +238,7 @@ class _Rows:
     n_rows: int
     values: Callable[..., Any]  # (x...) -> flat list: rows x (1 + m + p) values then gradients
     hess: FloatArray  # (rows, 1 + m + p, n, n) entry-wise bounds
-    sd_table: FloatArray  # (rows, *counts): bound of |dPsi/dt| per cell
+    sd_table: FloatArray  # (rows, *counts): bound of |d^2 psi/dt^2| (top level) per cell
     sd_near: FloatArray  # (rows, cells): the maximum over each cell and its neighbours
     sd_far: FloatArray  # (rows, cells): the maximum over two neighbours
     grid_low: FloatArray
@@ -542,10 +546,11 @@ class ModelShield:
         hess_exprs = [sp.diff(e, xi, xj) for e in flat_vals for xi in x for xj in x]
         H = np.array([v.abs_max().max() for v in interval_function(x, hess_exprs)(*X)])
         hess = H.reshape(n_rows, 1 + m + p, n, n)
-        # Sampled-data bound: |dPsi/dt| over the inputs, ranges and rates, tabulated on the cells
-        # of a grid over the box. Between decisions the state stays within ``rho = e_x + dt
-        # |x'|_max`` of the estimate, so with cells at least ``rho`` wide the table maximum over
-        # a cell and its neighbours (``sd_near``) bounds |dPsi/dt| for the estimate's cell; the
+        # Sampled-data bound: |d^2 psi/dt^2| of each barrier's top level psi with u held, over
+        # the inputs, ranges and rates, tabulated on the cells of a grid over the box. Between
+        # decisions the state stays within ``rho = e_x + dt |x'|_max`` of the estimate, so with
+        # cells at least ``rho`` wide the table maximum over a cell and its neighbours
+        # (``sd_near``) bounds it for the estimate's cell; the
         # certificate uses two neighbours (``sd_far``), as an estimate can sit one cell away.
         U = [Interval(a, b) for a, b in zip(self.u_low, self.u_high, strict=True)]
         D = [Interval(a, b) for a, b in zip(self.d_low, self.d_high, strict=True)]
@@ -562,8 +567,10 @@ class ModelShield:
         clo, chi = grid_cells(model.state_low, model.state_high, counts)
         X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
         rates = []
-        for parts in parts_all:
-            psi_dot = parts[0] + sum(bi * ui for bi, ui in zip(parts[1 : 1 + m], u, strict=True))
+        for bc, parts in zip(model.barrier_chains, parts_all, strict=True):
+            # dpsi/dt = L_f psi + L_g psi u + L_E psi d: the row's parts without alpha_r psi
+            psi_dot = parts[0] - bc.alphas[-1] * bc.psi[-1]
+            psi_dot += sum(bi * ui for bi, ui in zip(parts[1 : 1 + m], u, strict=True))
             psi_dot += sum(ek * dk for ek, dk in zip(parts[1 + m :], d, strict=True))
             ddt = sum(sp.diff(psi_dot, xi) * fi for xi, fi in zip(x, model.rhs_exprs, strict=True))
             ddt += sum(sp.diff(psi_dot, dk) * ddk for dk, ddk in zip(d, dd, strict=True))
@@ -618,6 +625,18 @@ class ModelShield:
                 0.5 * (self.d_high[k] - self.d_low[k])
             )
         checks += self._method.checks()
+        top_rate = max(bc.alphas[-1] for bc in model.barrier_chains)
+        checks.append(
+            Check(
+                "alpha_dt",
+                top_rate * dt <= 1.0,
+                top_rate * dt,
+                1.0,
+                "alpha_r dt <= 1 for the rate of every barrier's last HOCBF level (the "
+                "sampled-data argument keeps that level >= 0 between decisions only then)",
+                f"use a last rate alpha_r <= {1.0 / dt:.4g} /s, or a smaller dt",
+            )
+        )
         # Invariance on cells of the box.
         e_x = self.max_state_error
         Q = self._quadratic(e_x)
@@ -686,7 +705,7 @@ class ModelShield:
                 for c in range(npart):
                     g = sum(grads[(r * npart + c) * n + j].abs_max() * e_x[j] for j in range(n))
                     margin[r] += w[c] * g
-                margin[r] += Q[r] + self._rows.sd_far[r, cell] * dt
+                margin[r] += Q[r] + self._rows.sd_far[r, cell] * (0.5 * dt)
             tv = top_fn(*Xh)
             psi_low = []
             for r, bc in enumerate(model.barrier_chains):
@@ -753,7 +772,7 @@ class ModelShield:
                 f"[fraction of the box volume where this is not proven{where}]",
                 "reduce dt or the declared disturbance and noise bounds, widen the input "
                 "bounds, lower the barrier rates (alphas), or add a barrier that keeps the state "
-                "away from the region named",
+                "away from the region named" + self._transient_hint(),
             )
         )
         return Certificate.from_checks(
@@ -775,6 +794,21 @@ class ModelShield:
             plant=model.name,
             method=self.method,
             barrier="+".join(bc.name for bc in model.barrier_chains),
+        )
+
+    def _transient_hint(self) -> str:
+        """The refusal's hint where the start-up transient dominates the state error bounds
+        (the invariance check uses the largest bound of the schedule): "" otherwise."""
+        steady = self.state_error[-1]
+        big = self.max_state_error > 10.0 * np.maximum(steady, 1e-300)
+        if not big.any() or (self.start_at_rest and self._method.uses_start):
+            return ""
+        j = int(np.argmax(np.where(big, self.max_state_error / np.maximum(steady, 1e-300), 0.0)))
+        return (
+            f"; the largest state errors are the start-up transient's ({self.model.state_names[j]}"
+            f": {self.max_state_error[j]:.3g} at the start against {steady[j]:.3g} after it, "
+            "from a start anywhere in the box): if the episodes start at rest (the chain "
+            "derivatives at 0), declare start_at_rest=True"
         )
 
     # -- running ---------------------------------------------------------------------------------

@@ -195,9 +195,11 @@ def _linear_pitch_shield(alphas: tuple[float, float], **kw: Any) -> Any:
 
 def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -> None:
     """Through the public API at the paper's 10 ms, with the drift a known part of the ESOs,
-    the linear pitch HOCBFs at rates (3, 12) are proven at the automatic bandwidth, 80 rad/s
-    (at 20 rad/s 49 % of the box is unproven; with the estimated drift, at its 160 rad/s,
-    44 %; at (3, 15) 0.15 %). The proof assumes the speed stays in |v| <= 2, which no barrier
+    the linear pitch HOCBFs at rates (3, 12) are proven at the automatic bandwidth, 80 rad/s,
+    and so are the estimated drift (at its 160 rad/s) and the rates (3, 15); at 20 rad/s 3.3 %
+    of the box is unproven (49 % with the sampled-data margin ``M dt`` on ``|dPsi/dt|`` that
+    the model shield used before the top level's ``M dt / 2``, under which the other two were
+    refused too: 44 % and 0.15 %). The proof assumes the speed stays in |v| <= 2, which no barrier
     keeps (the certificate names the open faces), and the random turning disturbance breaks
     it under full throttle and under a zero reference alike: holding the pitch against it
     takes acceleration, the speed runs away (measured 21 and 19 m/s), the steps outside are
@@ -211,10 +213,10 @@ def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -
     assert cert.numbers["omega_c[phi]"] == pytest.approx(80.0)
     assert cert.numbers["open_box_faces"] == 4.0
     assert "p >= -10.0, p <= 10.0, v >= -2.0, v <= 2.0 (no barrier" in cert.assumptions[0]
+    for kw in ({"drift": "estimated"}, {"alphas": (3.0, 15.0)}):
+        assert _linear_pitch_shield(**{"alphas": (3.0, 12.0), **kw}).certificate.certified
     with pytest.raises(UncertifiedError, match="not proven"):
-        _linear_pitch_shield((3.0, 12.0), drift="estimated")
-    with pytest.raises(UncertifiedError, match="not proven"):
-        _linear_pitch_shield((3.0, 15.0))
+        _linear_pitch_shield((3.0, 12.0), omega_c=20.0)
     with pytest.warns(UncertifiedWarning, match="left the declared box"):
         for action in (1.0, 0.0):
             shielded.reset(seed=0)

@@ -89,7 +89,7 @@ def test_per_output_settings_name_the_outputs_and_numpy_floats_pass() -> None:
         ModelShield(point_mass_model(), dt=0.01, noise_bound=(0.001, 0.001, 0.001))
     sh = ModelShield(_cart(), dt=np.float32(0.01), noise_bound=0.0005, start_at_rest=True)
     assert sh.dt == pytest.approx(0.01)
-    assert sh.certificate.message().endswith("(1 condition holds)")
+    assert sh.certificate.message().endswith("(2 conditions hold)")  # alpha_dt, invariance
 
 
 def test_max_refinements_zero_still_checks_the_first_grid() -> None:
@@ -101,6 +101,22 @@ def test_max_refinements_zero_still_checks_the_first_grid() -> None:
     )
     assert sh.certificate.numbers["invariance_cells"] > 0
     assert not sh.certificate.check("invariance").passed
+
+
+def test_a_last_rate_beyond_one_over_dt_is_refused_by_name() -> None:
+    """The sampled-data margin ``M dt / 2`` keeps the top HOCBF level >= 0 between decisions
+    only for ``alpha_r dt <= 1``: a last rate of 150 /s at 10 ms is refused by that check (and
+    passes it at 5 ms), whatever the invariance check says."""
+    from shields.certificate import UncertifiedError
+
+    fast = _cart(barriers=(Barrier("wall", lambda x: 4.0 - x[0], (0.3, 150.0)),))
+    with pytest.raises(UncertifiedError, match=r"alpha_r dt <= 1 .*alpha_r <= 100 /s"):
+        ModelShield(fast, dt=0.01, noise_bound=0.0005, start_at_rest=True, max_refinements=0)
+    finer = ModelShield(
+        fast, dt=0.005, noise_bound=0.0005, start_at_rest=True, certify="off", max_refinements=0
+    )
+    assert finer.certificate.check("alpha_dt").passed
+    assert finer.certificate.check("alpha_dt").value == pytest.approx(0.75)
 
 
 # -- the wrappers ---------------------------------------------------------------------------------

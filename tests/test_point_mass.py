@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -552,7 +553,7 @@ def test_acc_through_the_model_api_is_refused_like_the_builtin_headway_barrier()
         h_min, steps = min(h_min, info["h"]), steps + 1
         if terminated or truncated:
             break
-    assert steps == 2000 and 0.5 < h_min < 5.0  # measured 1.79 m
+    assert steps == 2000 and 0.5 < h_min < 5.0  # measured 1.17 m
     assert info["shield"]["interventions"] > 1500
 
 
@@ -562,8 +563,8 @@ def test_acc_through_the_model_api_is_certified_with_the_wall_barrier(profile: s
     (2 b_f)``, the lead treated as a wall): the generic certificate proves it for the suite's
     braking-lead profiles, where the headway barrier is refused, and under full throttle the
     true wall barrier, hence the task's h, stays >= 0 in every episode. The price is the gap:
-    the smallest task h is tens of metres (measured 48.0 on stop-and-go, 81.5 on random, with
-    the ESOs at the automatic 160 rad/s of this noise-free env; 53.1 and 87.2 at 20 rad/s)."""
+    the smallest task h is tens of metres (measured 46.7 on stop-and-go, 80.2 on random, with
+    the ESOs at the automatic 160 rad/s of this noise-free env; 51.8 and 85.9 at 20 rad/s)."""
     from esor_gym.plants.acc import guaranteed_braking
 
     env = gym.make("esor_gym/ACC-v0", lead_profile=profile)
@@ -584,8 +585,72 @@ def test_acc_through_the_model_api_is_certified_with_the_wall_barrier(profile: s
             if terminated or truncated:
                 break
     assert worst_wall >= 0.0 and 10.0 < worst_h < 150.0
-    with pytest.raises(ValueError, match="unknown barrier 'rss'"):
+    with pytest.raises(ValueError, match=r"unknown barrier 'rss'.*'stopping'"):
         acc.as_control_affine(disturbance=(b["d0"], b["v_l"]), barrier="rss")
+    no_jerk = dataclasses.replace(b["v_l"], rate2=math.inf)
+    with pytest.raises(ValueError, match="declare the lead bound's rate2"):
+        acc.as_control_affine(disturbance=(b["d0"], no_jerk), barrier="stopping")
+
+
+@pytest.mark.parametrize(("profile", "episodes"), [("stop_and_go", 1), ("random", 2)])
+def test_acc_through_the_model_api_is_certified_with_the_lead_aware_stopping_barrier(
+    profile: str, episodes: int
+) -> None:
+    """The built-in certified shield's stopping-distance barrier (``"rss"`` form) through the
+    public API: ``barrier="stopping"`` makes the lead speed a third state driven by the lead's
+    acceleration, the gap a relative-degree-2 output. The generic certificate proves it for both
+    braking-lead profiles with the chain at rest (``v_f(0) = v_l(0)``); from a start anywhere the
+    ESO's start-up error on ``v_l`` is refused, with the hint that says so. Under full throttle
+    the true stopping barrier and the task's h stay >= 0, with no infeasible step, and the
+    generic shield keeps the car closer to the barrier than the built-in certified shield does
+    from the same start (measured smallest stopping h 2.39 against 11.3 m on stop-and-go, 3.9-6.3
+    against 45-78 m on random)."""
+    from esor_gym.plants.acc import guaranteed_braking
+
+    probe = gym.make("esor_gym/ACC-v0", lead_profile=profile)
+    acc, b = probe.unwrapped.model, probe.unwrapped.disturbance_bounds
+    model = acc.as_control_affine(disturbance=(b["d0"], b["v_l"]), barrier="stopping")
+    assert model.state_names == ("v_f", "D", "v_l")
+    assert [c.r for c in model.chains] == [1, 2]
+    rng = np.random.default_rng(5)
+    for _ in range(5):  # (v_f, D) move as in the built-in model, with v_l the third state
+        x = (float(rng.uniform(0, 30)), float(rng.uniform(0, 100)), float(rng.uniform(0, 14)))
+        u, d0, a_l = float(rng.uniform(-4000, 4000)), float(rng.uniform(-2, 2)), 0.3
+        np.testing.assert_allclose(
+            model.rhs(x, (u,), (d0, a_l)),
+            (*acc.rhs_function()(x[0], x[1], u, (d0, x[2])), a_l),
+            rtol=1e-12,
+            atol=1e-12,
+        )
+    with pytest.raises(UncertifiedError, match=r"start-up transient's \(v_l: .*start_at_rest=True"):
+        SafetyShield.from_model(probe, model)
+    b_f, tau = guaranteed_braking(acc.params, b["d0"].high), acc.params.tau_d
+    b_L = max(b["v_l"].rate, b_f)
+    for ep in range(episodes):
+        _, info = probe.reset(seed=ep)
+        start = (float(info["disturbance"][1]), float(info["state"][1]))  # v_f(0) = v_l(0)
+        worst = {}
+        for kind in ("model", "builtin"):
+            env = gym.make("esor_gym/ACC-v0", lead_profile=profile, initial_state=start)
+            if kind == "model":
+                shielded = SafetyShield.from_model(env, model, start_at_rest=True)
+            else:
+                shielded = SafetyShield(env, method="esor")
+            assert shielded.shield.certificate.certified
+            shielded.reset(seed=ep)
+            stop_h = task_h = math.inf
+            while True:
+                *_, terminated, truncated, info = shielded.step(np.array([1.0], np.float32))
+                v, gap = info["state"][:2]
+                v_l = info["disturbance"][1]
+                stop_h = min(stop_h, gap - tau * v - v * v / (2 * b_f) + v_l * v_l / (2 * b_L))
+                task_h = min(task_h, info["h"])
+                if terminated or truncated:
+                    break
+            assert not terminated and info["shield"]["infeasible"] == 0
+            assert stop_h >= 0.0 and task_h > 0.0
+            worst[kind] = stop_h
+        assert worst["model"] < worst["builtin"]
 
 
 @pytest.mark.parametrize("method", ["esor", "oracle", "nominal", "dob", "ar"])

@@ -20,6 +20,7 @@ under sustained braking (``F_r`` is then evaluated as written).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, overload
@@ -134,14 +135,16 @@ class ACCModel:
         disturbance: tuple[Any, Any],
         gap_max: float = 1000.0,
         v_max: float = SPEED_LIMIT,
-        alpha: float = 0.25,
+        alpha: float | None = None,
         barrier: str = "headway",
     ) -> Any:
         """This model through the public API (:class:`esor_gym.model.ControlAffineModel`):
         the same ``f`` and ``g`` (:meth:`_fg` on SymPy symbols), outputs ``(v_f, D)``, the
         disturbances ``d0`` on ``v_f'`` and the lead speed ``v_l`` on ``D'`` (the gap is an
         unactuated channel: its ESO estimates ``v_l``) with the given :class:`Bound` pair, the
-        force bound, a barrier at rate ``alpha`` and the box ``0 <= v_f <= v_max``,
+        force bound, a barrier at rate ``alpha`` (default 0.25 /s; 0.5 for ``"stopping"``,
+        whose headway row needs ``alpha >= 1 / (2 tau_d)`` where the lead has stopped) and the
+        box ``0 <= v_f <= v_max``,
         ``0 <= D <= gap_max``. The default gap bound covers the suite's episodes (starts up to
         254 m, and a 20 s episode behind a lead of up to 20 m/s); the shield flags a gap beyond
         it (``info["shield"]["outside_box"]``).
@@ -158,11 +161,30 @@ class ACCModel:
         once, so it needs no bound on the lead's braking and the generic certificate can prove
         it for every lead profile of the suite, at the price of a gap of the ego car's whole
         stopping distance. It keeps ``D - tau_d v_f >= 0``.
+
+        ``barrier="stopping"``: the lead-aware stopping-distance barrier of the certified
+        built-in shield (:func:`certified_gap`, ``"rss"`` form), as the two barriers ``D - tau_d
+        v_f >= 0`` and ``D - tau_d v_f - v_f^2 / (2 b_f) + v_l^2 / (2 b_L) >= 0`` with ``b_L =
+        max(b_l, b_f)`` and the lead's braking ``b_l`` (the lead bound's ``rate``). This
+        barrier reads the lead speed, which the model above has as a disturbance; the model
+        returned here makes it a third state ``(v_f, D, v_l)`` driven by the lead's
+        acceleration, a disturbance ``a_l`` with ``|a_l| <= b_l`` and ``|a_l'| <=`` the lead
+        bound's ``rate2`` (which must be declared). The gap becomes a relative-degree-2 output:
+        its ESO estimates ``D`` and ``v_l - v_f``, and its total disturbance ``a_l - v_f'``.
+        The model's state is then not the environment's ``(v_f, D)``; the ``esor`` method needs
+        only the outputs, privileged methods a ``true_state`` map to the three states.
+        Certified through the generic certificate at ``dt = 0.01`` with ``start_at_rest=True``
+        (the chain at rest: ``v_f(0) = v_l(0)``, which the env's ``initial_state`` must make
+        true) for the suite's stop-and-go and random leads; refused for a start anywhere (the
+        ESO's start-up error on ``v_l`` is the whole box; ``tests/test_point_mass.py``).
         """
         from esor_gym.model import Barrier, ControlAffineModel, Disturbance
 
         b0, bl = disturbance
         u = self.params.u_max
+        if barrier == "stopping":
+            return self._lead_state_model(b0, bl, gap_max, v_max, 0.5 if alpha is None else alpha)
+        alpha = 0.25 if alpha is None else alpha
         if barrier == "headway":
             h = Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,))
         elif barrier == "wall":
@@ -178,7 +200,7 @@ class ACCModel:
                 (alpha,),
             )
         else:
-            raise ValueError(f"unknown barrier {barrier!r}; valid: 'headway', 'wall'")
+            raise ValueError(f"unknown barrier {barrier!r}; valid: 'headway', 'wall', 'stopping'")
         return ControlAffineModel(
             name="ACC",
             states=("v_f", "D"),
@@ -197,6 +219,58 @@ class ACCModel:
             state_low=(0.0, 0.0),
             state_high=(v_max, gap_max),
             barriers=(h,),
+        )
+
+    def _lead_state_model(
+        self, b0: Any, bl: Any, gap_max: float, v_max: float, alpha: float
+    ) -> Any:
+        """The three-state model of ``as_control_affine(barrier="stopping")``."""
+        from esor_gym.model import Barrier, ControlAffineModel, Disturbance
+
+        b_f = guaranteed_braking(self.params, float(b0.high), v_max)
+        if not b_f > 0.0:
+            raise ValueError(
+                f"barrier='stopping' needs braking that beats the declared d0 (b_f = {b_f:.4g} "
+                "m/s^2 <= 0): no input stops the car; lower d0's upper bound"
+            )
+        b_l, jerk = float(bl.rate), float(bl.rate2)
+        if not math.isfinite(jerk):
+            raise ValueError(
+                "barrier='stopping' makes the lead speed a state driven by the lead's "
+                "acceleration, whose rate the ESO and the sampled-data bound need: declare "
+                "the lead bound's rate2 (|d^2 v_l/dt^2|)"
+            )
+        b_L = max(b_l, b_f)
+        u = self.params.u_max
+        return ControlAffineModel(
+            name="ACC",
+            states=("v_f", "D", "v_l"),
+            inputs=("u",),
+            f=lambda x: [self._fg(x[0])[0], self._fg(x[0])[1] + x[2], 0],
+            g=lambda x: [[self._fg(x[0])[2]], [0], [0]],
+            outputs=lambda x: [x[0], x[1]],
+            output_names=("v_f", "D"),
+            relative_degrees=(1, 2),
+            disturbances=(
+                Disturbance.from_bound("d0", 0, b0),
+                Disturbance("a_l", 2, b_l, jerk),
+            ),
+            input_low=(-u,),
+            input_high=(u,),
+            state_low=(0.0, 0.0, max(0.0, float(bl.low))),
+            state_high=(v_max, gap_max, float(bl.high)),
+            barriers=(
+                Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,)),
+                Barrier(
+                    "stopping",
+                    lambda x: (
+                        self.headway(x[0], x[1])
+                        - x[0] * x[0] / (2.0 * b_f)
+                        + x[2] * x[2] / (2.0 * b_L)
+                    ),
+                    (alpha,),
+                ),
+            ),
         )
 
     def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any]]:

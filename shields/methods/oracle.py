@@ -42,13 +42,13 @@ class BatchOracleMethod(BatchMethod):
         if disturbance is None and first:
             ranges = ad.channel_ranges()
             d_lo, d_hi = [r[0] for r in ranges], [r[1] for r in ranges]
-            *rows, x = ad.exact_rows(xs, d_lo, d_hi)
+            u_lo, u_hi, h_lo, sd, x = ad.exact_rows(xs, d_lo, d_hi)
             # (the start check reads h_lo only) the declared middles, the measured outputs
             d_hat = [
                 np.full(b.num_envs, 0.5 * (lo + hi)) if out is None else ycols[out]
                 for (lo, hi), out in zip(ranges, ad.channel_outputs, strict=True)
             ]
-            return (*rows, x, d_hat)
+            return u_lo, u_hi, h_lo, sd, x, d_hat
         d = b._check_disturbance(disturbance)
         d_true = [d[:, i] for i in ad.channel_states]
         return (*ad.exact_rows(xs, d_true, d_true), d_true)
