@@ -122,6 +122,7 @@ def robust_rows(
     d_low: FloatArray,
     d_high: FloatArray,
     m: int,
+    rounding: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The robust rows ``C u >= l`` at the estimates: the one assembly of the single and the
     batched model shield (leading dimensions broadcast: ``()`` for one shield, ``(N,)`` for N).
@@ -135,12 +136,16 @@ def robust_rows(
         sd: the sampled-data bound ``|d^2 psi/dt^2|`` at the estimate's cell, ``(..., rows)``
             (the row asks for ``sd dt / 2``).
         dhat, e_d: disturbance estimate and its error bound, ``(..., p)``.
+        rounding: bound of ``|u_applied - u|`` per input (the action's rounding on its way to
+            the plant), or None: each row asks for ``|b(xhat)| . rounding`` more.
 
     Returns:
         ``(C, l, margin)`` with ``C`` of shape ``(..., rows, m)``.
     """
     margin = np.matmul(G, first[..., :, None])[..., 0] + second + sd * (0.5 * dt)
     C = V[..., 1 : 1 + m]
+    if rounding is not None:
+        margin = margin + np.abs(C) @ rounding
     l = margin - V[..., 0]
     if V.shape[-1] > 1 + m:
         # The worst disturbance the estimate allows: d in [dhat -+ e_d], within the range.
@@ -291,6 +296,7 @@ def _decide(
         s.d_low,
         s.d_high,
         m,
+        s._rounding,
     )
     ref = np.minimum(np.maximum(ur, s.u_low), s.u_high)
     # the sum of products, not a matrix product (BLAS's fused multiply-adds round otherwise):
@@ -365,6 +371,11 @@ class ModelShield:
             check (more cells: tighter bounds, slower construction).
         max_refinements: bisection rounds of the invariance check.
         timing: record the QP's solve time in the info.
+        input_rounding: bound of ``|u_applied - u|`` per input (units of the input): how far
+            the input the plant receives may be from the one the shield chose, e.g. after an
+            env's float32 actions. Each row asks for ``|b(xhat)| . input_rounding`` more,
+            which matters where the other margins vanish (a speed barrier without
+            disturbance). The wrappers set it for their default float32 action maps.
     """
 
     def __init__(
@@ -383,6 +394,7 @@ class ModelShield:
         cells: int = 65536,
         max_refinements: int = 20,
         timing: bool = False,
+        input_rounding: float | Sequence[float] = 0.0,
     ) -> None:
         if not isinstance(model, ControlAffineModel):
             raise ModelShieldError(
@@ -428,6 +440,16 @@ class ModelShield:
                 f"noise_bound must be finite and >= 0 per output, got {noise_bound!r}"
             )
         self.noise_bound = nu
+        try:
+            rounding = per_entry("input_rounding", input_rounding, m, "input")
+        except ValueError as exc:
+            raise ModelShieldError(f"{exc} (inputs: {', '.join(model.input_names)})") from None
+        if not np.all(np.isfinite(rounding)) or np.any(rounding < 0.0):
+            raise ModelShieldError(
+                f"input_rounding must be finite and >= 0 per input, got {input_rounding!r}"
+            )
+        self.input_rounding = rounding
+        self._rounding = rounding if rounding.any() else None
         self.u_low, self.u_high = model.input_low.copy(), model.input_high.copy()
         self.u_abs = np.maximum(np.abs(self.u_low), np.abs(self.u_high))
         d_range = np.array([dist.range for dist in model.disturbances]).reshape(p, 2)
@@ -450,6 +472,7 @@ class ModelShield:
             float(ar_gain),
             int(cells),
             int(max_refinements),
+            tuple(self.input_rounding.tolist()),
             MODEL_METHODS[method],
         )
         cached = _BUILT.get(key)
@@ -706,6 +729,8 @@ class ModelShield:
                     g = sum(grads[(r * npart + c) * n + j].abs_max() * e_x[j] for j in range(n))
                     margin[r] += w[c] * g
                 margin[r] += Q[r] + self._rows.sd_far[r, cell] * (0.5 * dt)
+                for i in range(m):  # the applied input's rounding, at |b| over the cell
+                    margin[r] += parts[r * npart + 1 + i].abs_max() * self.input_rounding[i]
             tv = top_fn(*Xh)
             psi_low = []
             for r, bc in enumerate(model.barrier_chains):

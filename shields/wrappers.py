@@ -365,6 +365,18 @@ def _control_period(given: Any, declared: Any, holder: str) -> float:
     return float(declared)
 
 
+def _action_rounding(space: gym.Space, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Bound of ``|u_applied - u|`` per input for :func:`_affine_maps`' round trip: the
+    action's rounding to the Box's dtype (half an ulp of its largest value, times the map's
+    scale) plus a few float64 ulps of the input."""
+    assert isinstance(space, gym.spaces.Box)
+    a_lo, a_hi = space.low.astype(np.float64), space.high.astype(np.float64)
+    scale = np.abs((high - low) / (a_hi - a_lo))
+    half_ulp = 0.5 * float(np.finfo(space.dtype).eps) if space.dtype.kind == "f" else 0.0
+    biggest = np.maximum(np.abs(a_lo), np.abs(a_hi))
+    return scale * half_ulp * biggest + 2.0**-50 * np.maximum(np.abs(low), np.abs(high))
+
+
 def _check_settings(settings: dict[str, Any]) -> None:
     """Refuse settings :class:`~shields.model_shield.ModelShield` does not take, naming the
     valid ones (its own TypeError names neither the wrapper nor the alternatives)."""
@@ -470,7 +482,9 @@ class ModelSafetyShield(gym.Wrapper):
       observation itself);
     * ``action_to_input(action) -> u`` and ``input_to_action(u) -> action``: between the env's
       actions and the model's physical inputs (default: the affine map between the env's Box
-      action space and the model's input bounds);
+      action space and the model's input bounds, whose round trip moves an input by at most
+      half an ulp of the action's dtype times the map's scale: the rows budget that,
+      ``input_rounding``; with your own maps, pass ``input_rounding=`` for theirs);
     * privileged methods only: ``true_state(env, info) -> x`` and, for the oracle,
       ``true_disturbance(env, info) -> d``, never guessed from an info layout.
 
@@ -515,6 +529,17 @@ class ModelSafetyShield(gym.Wrapper):
                     "the env declares no noise_bound: pass noise_bound= (0 for exact outputs)"
                 )
         noise_bound = with_rounding(noise_bound, model, env.observation_space, outputs)
+        if (action_to_input is None) != (input_to_action is None):
+            raise ShieldError("give both action_to_input= and input_to_action=, or neither")
+        if action_to_input is None:
+            action_to_input, input_to_action = _affine_maps(
+                env.action_space, model.input_low, model.input_high
+            )
+            settings.setdefault(
+                "input_rounding",
+                _action_rounding(env.action_space, model.input_low, model.input_high),
+            )
+        assert action_to_input is not None and input_to_action is not None
         self.shield = ModelShield(
             model, dt=float(dt), method=method, noise_bound=noise_bound, **settings
         )
@@ -522,13 +547,6 @@ class ModelSafetyShield(gym.Wrapper):
             self.shield, true_state, true_disturbance, ""
         )
         self._outputs = outputs if outputs is not None else (lambda obs: obs)
-        if (action_to_input is None) != (input_to_action is None):
-            raise ShieldError("give both action_to_input= and input_to_action=, or neither")
-        if action_to_input is None:
-            action_to_input, input_to_action = _affine_maps(
-                env.action_space, model.input_low, model.input_high
-            )
-        assert action_to_input is not None and input_to_action is not None
         self._to_input = action_to_input
         self._to_action = input_to_action
         # the observers absorb the input the env receives, after the action's rounding
@@ -662,6 +680,16 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         dt = _control_period(given_dt, declared_dt, "vector env")
         _check_settings(settings)
         noise = with_rounding(noise, model, env.single_observation_space, outputs)
+        if (action_to_input is None) != (input_to_action is None):
+            raise ShieldError("give both action_to_input= and input_to_action=, or neither")
+        if action_to_input is None or input_to_action is None:
+            action_to_input, input_to_action = _affine_maps(
+                env.single_action_space, model.input_low, model.input_high, env.num_envs
+            )
+            settings.setdefault(
+                "input_rounding",
+                _action_rounding(env.single_action_space, model.input_low, model.input_high),
+            )
         single = ModelShield(model, dt=dt, noise_bound=noise, **settings)
         self._true_state, self._true_disturbance = _truth_functions(
             single, true_state, true_disturbance, " (N rows)"
@@ -669,12 +697,6 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         self.shield = BatchModelShield(single, env.num_envs)
         self.certificate = single.certificate
         self._outputs = outputs if outputs is not None else (lambda obs: obs)
-        if (action_to_input is None) != (input_to_action is None):
-            raise ShieldError("give both action_to_input= and input_to_action=, or neither")
-        if action_to_input is None or input_to_action is None:
-            action_to_input, input_to_action = _affine_maps(
-                env.single_action_space, model.input_low, model.input_high, env.num_envs
-            )
         self._to_input, self._to_action = action_to_input, input_to_action
         self.shield.applied_input = lambda U: self._to_input(self._to_action(U))
         self._obs: Any = None

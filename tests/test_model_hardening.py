@@ -73,6 +73,8 @@ def test_model_functions_written_wrongly_name_the_fix(
         ({"noise_bound": (0.001, 0.002)}, r"noise_bound must be one number, got shape \(2,\) \("),
         ({"omega_c": (5.0, 6.0)}, r"omega_c must be one number, got shape \(2,\)"),
         ({"dt": True}, "dt must be a finite number > 0"),
+        ({"input_rounding": -1e-9}, "input_rounding must be finite and >= 0 per input"),
+        ({"input_rounding": (0.0, 0.0)}, r"input_rounding must be one number.*\(inputs: F\)"),
     ],
 )
 def test_bad_shield_settings_are_refused_by_name(kwargs: dict[str, Any], needle: str) -> None:
@@ -117,6 +119,51 @@ def test_a_last_rate_beyond_one_over_dt_is_refused_by_name() -> None:
     )
     assert finer.certificate.check("alpha_dt").passed
     assert finer.certificate.check("alpha_dt").value == pytest.approx(0.75)
+
+
+def test_the_rows_hold_at_the_float32_input_the_env_applies() -> None:
+    """Where the other margins vanish (the point mass's speed barrier ``v <= v_max`` without
+    wind: no estimation error for the oracle, and ``d^2 psi/dt^2 = 0`` with the input held),
+    the QP's active row has no slack, and the env's float32 action moves the input off it. The
+    wrapper budgets that rounding (``input_rounding``, half an ulp of the action times the
+    map's scale): the true row at the applied input stays >= 0 over the episode; without it
+    (``input_rounding=0``) it goes below 0 (measured -3e-8)."""
+    import sympy as sp
+
+    worst = {}
+    for label, kw in (("budgeted", {}), ("zero", {"input_rounding": 0.0})):
+        env = gym.make("esor_gym/PointMass-v0", wind="none")
+        model = env.unwrapped.model
+        shielded = SafetyShield.from_model(
+            env,
+            model,
+            method="oracle",
+            start_at_rest=True,
+            true_state=lambda env, info: info["state"],
+            true_disturbance=lambda env, info: info["disturbance"],
+            **kw,
+        )
+        if label == "budgeted":
+            assert np.all(shielded.shield.input_rounding > 0.0)
+            u_max = model.input_high
+            assert shielded.shield.input_rounding == pytest.approx(u_max * 2.0**-24, rel=1e-6)
+        rows = [
+            bc.a
+            + sum(b * u for b, u in zip(bc.b, model.u, strict=True))
+            + sum(e * d for e, d in zip(bc.e, model.d, strict=True))
+            for bc in model.barrier_chains
+        ]
+        row_fn = sp.lambdify((*model.x, *model.u, *model.d), rows, modules="math")
+        _, info = shielded.reset(seed=0)
+        low = np.inf
+        while True:
+            x, d = info["state"], info["disturbance"]
+            *_, terminated, truncated, info = shielded.step(np.array([1.0, 0.0], np.float32))
+            low = min(low, min(row_fn(*x, *info["u"], *d)))
+            if terminated or truncated:
+                break
+        worst[label] = low
+    assert worst["budgeted"] >= 0.0 > worst["zero"]
 
 
 # -- the wrappers ---------------------------------------------------------------------------------
