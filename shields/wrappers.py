@@ -377,6 +377,30 @@ def _action_rounding(space: gym.Space, low: np.ndarray, high: np.ndarray) -> np.
     return scale * half_ulp * biggest + 2.0**-50 * np.maximum(np.abs(low), np.abs(high))
 
 
+def _model_start(
+    shield: Any, start: Any, start_state: Callable[[Any], Any] | None, rows: str
+) -> Any:
+    """The model state of a start asked for with ``reset(options={"initial_state": ...})``:
+    ``start_state(start)`` where given; the start itself where it has the model's ``n``
+    entries; a start the model's state does not match is refused where ``start_at_rest``
+    would check it (a model with more states than the env, such as the ACC's lead speed as a
+    state, needs the map)."""
+    if start is None:
+        return None
+    if start_state is not None:
+        return start_state(start)
+    n = shield.model.n
+    shape = np.shape(start)
+    if shield.start_at_rest and (not shape or shape[-1] != n):
+        names = ", ".join(shield.model.state_names)
+        raise ShieldError(
+            f"reset's initial_state has shape {shape}, but the model {shield.model.name!r} has "
+            f"{n} states ({names}){rows}: pass start_state= (initial_state -> the model's "
+            "state), which start_at_rest checks"
+        )
+    return start
+
+
 def _check_settings(settings: dict[str, Any]) -> None:
     """Refuse settings :class:`~shields.model_shield.ModelShield` does not take, naming the
     valid ones (its own TypeError names neither the wrapper nor the alternatives)."""
@@ -394,7 +418,7 @@ def _check_settings(settings: dict[str, Any]) -> None:
         raise ShieldError(
             f"unknown setting(s) {', '.join(map(repr, unknown))}; valid: {', '.join(valid)}, "
             "and the wrapper's own (outputs, action_to_input, input_to_action, true_state, "
-            "true_disturbance, noise_bound, dt)"
+            "true_disturbance, noise_bound, dt, start_state)"
         )
 
 
@@ -499,6 +523,9 @@ class ModelSafetyShield(gym.Wrapper):
     :class:`shields.model_shield.ModelShield`. A start asked for with
     ``reset(options={"initial_state": x0})`` is checked against ``start_at_rest``: a moving one
     makes the episode uncertified (``start_certified`` False and an ``UncertifiedWarning``).
+    Where the env's start is not the model's state (a model with more states, such as
+    ``ACCModel.as_control_affine(barrier="stopping")``), ``start_state(x0) -> x`` maps it; that
+    map states what the env's start means for the model (for the ACC's lead speed, a claim).
     """
 
     def __init__(
@@ -513,6 +540,7 @@ class ModelSafetyShield(gym.Wrapper):
         true_state: Callable[[gym.Env, dict[str, Any]], Any] | None = None,
         true_disturbance: Callable[[gym.Env, dict[str, Any]], Any] | None = None,
         noise_bound: Any = None,
+        start_state: Callable[[Any], Any] | None = None,
         **settings: Any,
     ) -> None:
         from shields.model_shield import ModelShield
@@ -543,6 +571,7 @@ class ModelSafetyShield(gym.Wrapper):
         self.shield = ModelShield(
             model, dt=float(dt), method=method, noise_bound=noise_bound, **settings
         )
+        self._start_state = start_state
         self._true_state, self._true_disturbance = _truth_functions(
             self.shield, true_state, true_disturbance, ""
         )
@@ -570,7 +599,9 @@ class ModelSafetyShield(gym.Wrapper):
     ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         sh = self.shield
-        start = None if options is None else options.get("initial_state")
+        start = _model_start(
+            sh, None if options is None else options.get("initial_state"), self._start_state, ""
+        )
         sh.reset(self._outputs(obs), initial_state=start, **self._privileged(info))
         info["shield"] = _reset_info(sh)
         self._obs, self._info = obs, info
@@ -650,6 +681,7 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         input_to_action: Callable[[Any], Any] | None = None,
         true_state: Callable[[gym.vector.VectorEnv, dict[str, Any]], Any] | None = None,
         true_disturbance: Callable[[gym.vector.VectorEnv, dict[str, Any]], Any] | None = None,
+        start_state: Callable[[Any], Any] | None = None,
         **settings: Any,
     ) -> None:
         from shields.model_shield import BatchModelShield, ModelShield
@@ -696,6 +728,7 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         )
         self.shield = BatchModelShield(single, env.num_envs)
         self.certificate = single.certificate
+        self._start_state = start_state
         self._outputs = outputs if outputs is not None else (lambda obs: obs)
         self._to_input, self._to_action = action_to_input, input_to_action
         self.shield.applied_input = lambda U: self._to_input(self._to_action(U))
@@ -714,7 +747,12 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
     ) -> tuple[Any, dict[str, Any]]:
         mask = None if options is None else options.get("reset_mask")
         obs, info = self.env.reset(seed=seed, options=options)
-        start = None if options is None else options.get("initial_state")
+        start = _model_start(
+            self.shield.single,
+            None if options is None else options.get("initial_state"),
+            self._start_state,
+            " (one row per sub-env)",
+        )
         truth = self._privileged(info)
         if mask is not None and self._truth:
             # a partial reset's info may hold only the restarted rows (gymnasium's vector envs

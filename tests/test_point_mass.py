@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -651,6 +652,36 @@ def test_acc_through_the_model_api_is_certified_with_the_lead_aware_stopping_bar
             assert stop_h >= 0.0 and task_h > 0.0
             worst[kind] = stop_h
         assert worst["model"] < worst["builtin"]
+
+
+def test_a_start_the_model_state_does_not_match_needs_an_explicit_map() -> None:
+    """The stopping model's state is ``(v_f, D, v_l)``, the env's start ``(v_f, D)``: with
+    ``start_at_rest`` the wrapper refuses to guess what a requested start means for the model
+    and names ``start_state=``; with the map (here the claim that the lead starts at the ego's
+    speed, or at 13.89 m/s) the start is checked: at rest it is certified, moving it is not."""
+    from shields.certificate import UncertifiedWarning
+
+    env = gym.make("esor_gym/ACC-v0", lead_profile="stop_and_go")
+    b = env.unwrapped.disturbance_bounds
+    model = env.unwrapped.model.as_control_affine(
+        disturbance=(b["d0"], b["v_l"]), barrier="stopping"
+    )
+    start = {"initial_state": (13.89, 254.0)}
+    plain = SafetyShield.from_model(env, model, start_at_rest=True)
+    with pytest.raises(ShieldError, match=r"has 3 states \(v_f, D, v_l\): pass start_state="):
+        plain.reset(seed=0, options=start)
+    for lead, certified in ((None, True), (13.89 - 2.0, False)):
+        shielded = SafetyShield.from_model(
+            gym.make("esor_gym/ACC-v0", lead_profile="stop_and_go"),
+            model,
+            start_at_rest=True,
+            start_state=lambda s, lead=lead: (s[0], s[1], s[0] if lead is None else lead),
+        )
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            _, info = shielded.reset(seed=0, options=start)
+        assert info["shield"]["start_certified"] is certified
+        assert any(issubclass(w.category, UncertifiedWarning) for w in seen) is not certified
 
 
 @pytest.mark.parametrize("method", ["esor", "oracle", "nominal", "dob", "ar"])
