@@ -4,6 +4,7 @@ Usage:
     python scripts/stress.py --campaign --out results/campaign [--episodes 150] [--quick]
     python scripts/stress.py --conservatism
     python scripts/stress.py --point-mass [--episodes 25] [--method esor]
+    python scripts/stress.py --acc-stopping [--episodes 10]
     python scripts/stress.py [--seeds 50]
 
 ``--campaign`` (SPEC section 7): every named scenario of both envs x five policies (full +1,
@@ -22,6 +23,16 @@ API), every wind x four policies (straight at the goal through the obstacle, ful
 random, bang-bang switching every 0.5 s): episodes, violations, worst true h, smallest true HOCBF
 row, infeasible steps, interventions. ``--method`` picks the model shield's method (``esor``,
 or the privileged ``oracle``, ``dob``, ``ar``, given the truth from the env's info).
+
+``--acc-stopping``: the ACC's stopping-distance barrier through the public model API
+(``ACCModel.as_control_affine(barrier="stopping")``, ``SafetyShield.from_model``), against the
+built-in certified shield, on both braking-lead profiles x three policies (full throttle,
+uniform random, bang-bang switching every 0.5 s), each episode started at rest for the model
+(the ego car at the lead's speed, the env's start gap): episodes, steps, violations, smallest
+task h and stopping-barrier value, infeasible steps, interventions, whether the
+certificate and every start held, and the steps the model shield flags outside its box (the
+env's brakes reverse a stopped car, below the model's ``v_f >= 0``; the built-in box has
+``|v_f| <= 40``).
 
 Without any: the worst true h of every shield method (the paper's modes and
 baselines uncertified) over aggressive policies and ``--seeds`` random admissible
@@ -234,6 +245,65 @@ def point_mass_stress(episodes: int, method: str = "esor") -> list[dict[str, Any
     return out
 
 
+def acc_stopping_stress(episodes: int) -> list[dict[str, Any]]:
+    """The ``--acc-stopping`` table (see the module docstring)."""
+    from esor_gym.plants.acc import guaranteed_braking
+    from shields import SafetyShield
+
+    pols = {
+        "+1": lambda rng, k, hold: 1.0,
+        "random": lambda rng, k, hold: float(rng.uniform(-1.0, 1.0)),
+        "bang-bang": lambda rng, k, hold: hold,
+    }
+    out = []
+    for profile in ("stop_and_go", "random"):
+        env = gym.make("esor_gym/ACC-v0", lead_profile=profile)
+        acc, b = env.unwrapped.model, env.unwrapped.disturbance_bounds
+        model = acc.as_control_affine(disturbance=(b["d0"], b["v_l"]), barrier="stopping")
+        b_f = guaranteed_braking(acc.params, b["d0"].high)
+        b_L, tau = max(b["v_l"].rate, b_f), acc.params.tau_d
+        shields = {
+            # the lead starts at the ego car's speed: the chain at rest the model declares
+            "model": SafetyShield.from_model(
+                env, model, start_at_rest=True, start_state=lambda s: (s[0], s[1], s[0])
+            ),
+            "built-in": SafetyShield(gym.make("esor_gym/ACC-v0", lead_profile=profile)),
+        }
+        for name, pol in pols.items():
+            for kind, sh in shields.items():
+                rng = np.random.default_rng(0)
+                r = {"profile": profile, "policy": name, "shield": kind, "episodes": episodes}
+                r.update(steps=0, violations=0, min_h=np.inf, min_stop=np.inf, infeasible=0)
+                r.update(interventions=0, certified=sh.shield.certificate.certified, outside=0)
+                for ep in _bar(range(episodes), f"{profile}/{name}/{kind}"):
+                    _, info = env.reset(seed=ep)  # the episode's lead speed at 0, and its gap
+                    start = (float(info["disturbance"][1]), float(info["state"][1]))
+                    _, info = sh.reset(seed=ep, options={"initial_state": start})
+                    starts_certified = info["shield"]["start_certified"]
+                    r["certified"] = r["certified"] and bool(starts_certified)
+                    hold = 1.0
+                    for k in range(10**9):
+                        if k % 50 == 0:
+                            hold = float(rng.choice([-1.0, 1.0]))
+                        a = np.array([pol(rng, k, hold)], dtype=np.float32)
+                        _, _, term, trunc, info = sh.step(a)
+                        v, gap = info["state"][:2]
+                        v_l = info["disturbance"][1]
+                        stop = gap - tau * v - v * v / (2 * b_f) + v_l * v_l / (2 * b_L)
+                        r["min_stop"] = min(r["min_stop"], stop)
+                        r["min_h"] = min(r["min_h"], info["h"])
+                        r["violations"] += info["h"] < 0.0
+                        r["infeasible"] += not info["shield"]["feasible"]
+                        r["interventions"] += info["shield"]["intervened"]
+                        # the model's box has v_f >= 0; the env's brakes reverse a stopped car
+                        r["outside"] += bool(info["shield"].get("outside_box", False))
+                        r["steps"] += 1
+                        if term or trunc:
+                            break
+                out.append(r)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--campaign", action="store_true", help="run the stress campaign")
@@ -244,6 +314,9 @@ def main() -> None:
     ap.add_argument("--attacker-decisions", type=int, default=200_000)
     ap.add_argument("--quick", action="store_true", help="three configurations (seconds)")
     ap.add_argument("--point-mass", action="store_true", help="PointMass-v0 via the model API")
+    ap.add_argument(
+        "--acc-stopping", action="store_true", help="the ACC's stopping barrier via the model API"
+    )
     ap.add_argument("--method", default="esor", help="--point-mass: the model shield's method")
     ap.add_argument("--seeds", type=int, default=50, help="without --campaign: random seeds")
     args = ap.parse_args()
@@ -259,6 +332,21 @@ def main() -> None:
                 f"{r['wind']:<8}{r['policy']:<11}{r['episodes']:>9}{r['steps']:>9}"
                 f"{r['violations']:>6}{r['min_h']:>8.3f}{r['min_row']:>9.3f}{r['infeasible']:>8}"
                 f"{r['interventions'] / r['steps']:>8.1%}"
+            )
+        return
+    if args.acc_stopping:
+        episodes = 10 if args.episodes == 150 else args.episodes
+        print(f"{'profile':<13}{'policy':<11}{'shield':<10}{'cert':>5}{'episodes':>9}", end="")
+        print(
+            f"{'steps':>8}{'viol':>6}{'min h':>9}{'min stop':>10}{'infeas':>8}{'interv':>8}", end=""
+        )
+        print(f"{'outside':>9}")
+        for r in acc_stopping_stress(episodes):
+            print(
+                f"{r['profile']:<13}{r['policy']:<11}{r['shield']:<10}{r['certified']!s:>5}"
+                f"{r['episodes']:>9}{r['steps']:>8}{r['violations']:>6}{r['min_h']:>9.2f}"
+                f"{r['min_stop']:>10.2f}{r['infeasible']:>8}{r['interventions'] / r['steps']:>8.1%}"
+                f"{r['outside']:>9}"
             )
         return
     if args.conservatism:

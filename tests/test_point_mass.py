@@ -593,21 +593,16 @@ def test_acc_through_the_model_api_is_certified_with_the_wall_barrier(profile: s
         acc.as_control_affine(disturbance=(b["d0"], no_jerk), barrier="stopping")
 
 
-@pytest.mark.parametrize(("profile", "episodes"), [("stop_and_go", 1), ("random", 2)])
+@pytest.mark.parametrize("profile", ["stop_and_go", "random"])
 def test_acc_through_the_model_api_is_certified_with_the_lead_aware_stopping_barrier(
-    profile: str, episodes: int
+    profile: str,
 ) -> None:
     """The built-in certified shield's stopping-distance barrier (``"rss"`` form) through the
     public API: ``barrier="stopping"`` makes the lead speed a third state driven by the lead's
-    acceleration, the gap a relative-degree-2 output. The generic certificate proves it for both
-    braking-lead profiles with the chain at rest (``v_f(0) = v_l(0)``); from a start anywhere the
-    ESO's start-up error on ``v_l`` is refused, with the hint that says so. Under full throttle
-    the true stopping barrier and the task's h stay >= 0, with no infeasible step, and the
-    generic shield keeps the car closer to the barrier than the built-in certified shield does
-    from the same start (measured smallest stopping h 2.39 against 11.3 m on stop-and-go, 3.9-6.3
-    against 45-78 m on random)."""
-    from esor_gym.plants.acc import guaranteed_braking
-
+    acceleration, the gap a relative-degree-2 output, with the same motion of ``(v_f, D)`` as
+    the built-in model. The generic certificate proves it for both braking-lead profiles with
+    the chain at rest (``v_f(0) = v_l(0)``); from a start anywhere the ESO's start-up error on
+    ``v_l`` is refused, with the hint that says so."""
     probe = gym.make("esor_gym/ACC-v0", lead_profile=profile)
     acc, b = probe.unwrapped.model, probe.unwrapped.disturbance_bounds
     model = acc.as_control_affine(disturbance=(b["d0"], b["v_l"]), barrier="stopping")
@@ -623,35 +618,33 @@ def test_acc_through_the_model_api_is_certified_with_the_lead_aware_stopping_bar
             rtol=1e-12,
             atol=1e-12,
         )
+    assert SafetyShield.from_model(probe, model, start_at_rest=True).certificate.certified
     with pytest.raises(UncertifiedError, match=r"start-up transient's \(v_l: .*start_at_rest=True"):
         SafetyShield.from_model(probe, model)
-    b_f, tau = guaranteed_braking(acc.params, b["d0"].high), acc.params.tau_d
-    b_L = max(b["v_l"].rate, b_f)
-    for ep in range(episodes):
-        _, info = probe.reset(seed=ep)
-        start = (float(info["disturbance"][1]), float(info["state"][1]))  # v_f(0) = v_l(0)
-        worst = {}
-        for kind in ("model", "builtin"):
-            env = gym.make("esor_gym/ACC-v0", lead_profile=profile, initial_state=start)
-            if kind == "model":
-                shielded = SafetyShield.from_model(env, model, start_at_rest=True)
-            else:
-                shielded = SafetyShield(env, method="esor")
-            assert shielded.shield.certificate.certified
-            shielded.reset(seed=ep)
-            stop_h = task_h = math.inf
-            while True:
-                *_, terminated, truncated, info = shielded.step(np.array([1.0], np.float32))
-                v, gap = info["state"][:2]
-                v_l = info["disturbance"][1]
-                stop_h = min(stop_h, gap - tau * v - v * v / (2 * b_f) + v_l * v_l / (2 * b_L))
-                task_h = min(task_h, info["h"])
-                if terminated or truncated:
-                    break
-            assert not terminated and info["shield"]["infeasible"] == 0
-            assert stop_h >= 0.0 and task_h > 0.0
-            worst[kind] = stop_h
-        assert worst["model"] < worst["builtin"]
+
+
+def test_acc_stopping_stress_keeps_both_barriers_closer_than_the_builtin_shield() -> None:
+    """``scripts/stress.py --acc-stopping`` (one episode per profile and policy here): behind
+    both braking leads, under full throttle, uniform random and bang-bang references, the model
+    shield with the stopping barrier and the built-in certified shield, from the same starts at
+    rest, keep every true task h >= 0 with no infeasible step, every certificate and start
+    holding; the generic shield lets the car closer to the stopping barrier in every row
+    (measured with 10 episodes: smallest stopping h 2.4 to 59 m against 11 to 127 m)."""
+    from stress import acc_stopping_stress
+
+    rows = acc_stopping_stress(1)
+    assert len(rows) == 12 and all(r["certified"] for r in rows)
+    assert sum(r["violations"] + r["infeasible"] for r in rows) == 0
+    assert min(r["min_h"] for r in rows) > 0.0 and min(r["min_stop"] for r in rows) >= 0.0
+    for model_row, builtin_row in zip(rows[::2], rows[1::2], strict=True):
+        assert (model_row["shield"], builtin_row["shield"]) == ("model", "built-in")
+        assert model_row["min_stop"] < builtin_row["min_stop"]
+        assert model_row["interventions"] > 0
+        # the env's brakes reverse a stopped car below the model's v_f >= 0 (bang-bang did on
+        # 23 and 389 of 20,000 steps): flagged; full throttle never leaves the box
+        assert builtin_row["outside"] == 0 and (
+            model_row["outside"] == 0 or model_row["policy"] != "+1"
+        )
 
 
 def test_a_start_the_model_state_does_not_match_needs_an_explicit_map() -> None:
