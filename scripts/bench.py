@@ -188,26 +188,52 @@ def model_shield_cases() -> tuple[Case, Case]:
     return Case(env_id, plain), Case(env_id + " + model shield", shielded)
 
 
+def acc_model_cases() -> tuple[Case, Case]:
+    """The ACC behind the built-in's stopping barrier through the model API
+    (``as_control_affine(barrier="stopping")``, 1-D input: the exact interval solve), started
+    at rest (at the lead's speed), with throttle actions in [0, 1] (a reversing car leaves the
+    model's box), against the same env plain."""
+    from shields import SafetyShield
+
+    kw = {"lead_profile": "stop_and_go", "initial_state": (13.89, 254.0)}
+    actions = [np.abs(a) for a in _continuous_actions()]
+
+    def plain() -> tuple[gym.Env, Sequence[Any]]:
+        return gym.make("esor_gym/ACC-v0", **kw), actions
+
+    def shielded() -> tuple[gym.Env, Sequence[Any]]:
+        env = gym.make("esor_gym/ACC-v0", **kw)
+        base = env.unwrapped
+        b = base.disturbance_bounds  # type: ignore[attr-defined]
+        model = base.model.as_control_affine(  # type: ignore[attr-defined]
+            disturbance=(b["d0"], b["v_l"]), barrier="stopping"
+        )
+        return SafetyShield.from_model(env, model, start_at_rest=True), actions
+
+    return Case("ACC stopping, model API", plain), Case("ACC stopping + model shield", shielded)
+
+
 def shield_ratios(n_steps: int, repeats: int) -> list[tuple[str, Result, Result, Result | None]]:
     """Shielded vs unshielded step of the environments, timed in the same run, with the
     pass-through wrapper's step (:func:`passthrough_case`) for the built-in plants (the point
-    mass through the model API with fewer repeats: its first build certifies the shield)."""
+    mass and the ACC's stopping barrier through the model API with fewer repeats: a first
+    build certifies the shield)."""
     out: list[tuple[str, Result, Result, Result | None]] = []
     for env_id in ("esor_gym/ACC-v0", "esor_gym/Segway-v0"):
         plain = run_case(env_case(env_id), n_steps, repeats)
         through = run_case(passthrough_case(env_id), n_steps, repeats)
         shielded = run_case(shield_case(env_id), n_steps, repeats)
         out.append((env_id, plain, shielded, through))
-    plain_case, shielded_case = model_shield_cases()
     reps = max(1, min(repeats, 2))
-    out.append(
-        (
-            plain_case.name,
-            run_case(plain_case, n_steps, reps),
-            run_case(shielded_case, n_steps, reps),
-            None,
+    for plain_case, shielded_case in (model_shield_cases(), acc_model_cases()):
+        out.append(
+            (
+                plain_case.name,
+                run_case(plain_case, n_steps, reps),
+                run_case(shielded_case, n_steps, reps),
+                None,
+            )
         )
-    )
     return out
 
 

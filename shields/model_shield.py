@@ -1038,10 +1038,29 @@ class ModelShield:
     def _solve_qp(
         self, C: FloatArray, l: FloatArray, ur: FloatArray, need: Any
     ) -> tuple[FloatArray | None, Any, float]:
-        """The QP through proxsuite where ``need`` holds (built once, warm-started):
-        ``(u, found, solve_time)``, ``u`` None where not needed."""
+        """The QP where ``need`` holds: ``(u, found, solve_time)``, ``u`` None where not
+        needed. One input: the rows bound ``u`` to an interval, and the optimum is the
+        reference clipped to it (exact, and about 50 times cheaper than an iterative solve of
+        these rows, which in physical units are badly scaled: the ACC's 1e-3 N^-1 against
+        4856 N). Otherwise, and for an empty interval (whose least-violating input is the
+        exact backend's), proxsuite, built once and warm-started."""
         if not need:
             return None, True, 0.0
+        if self.model.m == 1:
+            t0 = time.perf_counter()
+            lo, hi = float(self.u_low[0]), float(self.u_high[0])
+            empty = False
+            for c, b in zip(C[:, 0].tolist(), l.tolist(), strict=True):
+                if c > 0.0:
+                    lo = max(lo, b / c)
+                elif c < 0.0:
+                    hi = min(hi, b / c)
+                elif b > 0.0:
+                    empty = True
+            if lo <= hi and not empty:
+                r = float(ur[0])
+                u = np.array([lo if r < lo else (hi if r > hi else r)])
+                return u, True, time.perf_counter() - t0
         self._C[...] = C
         self._l[...] = l
         self._q[:] = -ur
