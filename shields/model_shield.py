@@ -39,8 +39,9 @@ Everything is derived from the model (SPEC section 8):
   barriers have to keep it there (the point mass's speed barriers do), or the episode has to end
   when it leaves (the point mass's arena).
 * **QP.** ``min ||u - u_ref||^2`` over the input box and the rows, solved by one warm-started
-  proxsuite :class:`~shields.qp.DenseQP` built once (any number of inputs). When it is infeasible
-  the least-violating input is applied (exact for ``m <= 2``) and flagged.
+  proxsuite :class:`~shields.qp.DenseQP` built once (any number of inputs); with one input the
+  rows bound ``u`` to an interval, and the reference clipped to it is the exact optimum. When it
+  is infeasible the least-violating input is applied (exact for ``m <= 2``) and flagged.
 
 Methods are objects in a registry (:mod:`shields.model_methods`; a new one is one class there or
 in a file of its own, added with ``register``): ``esor`` (outputs only), ``oracle`` (privileged:
@@ -1132,7 +1133,7 @@ class BatchModelShield:
     (:func:`robust_rows`), the single shield's free check (the reference clipped to the box
     wherever it meets every row), and the other exact QPs at once
     (:func:`shields.qp.solve_small_qp_batch`, so ``m <= 2``; it gives the same solutions as
-    the single shield's proxsuite QP, to the solver's tolerance).
+    the single shield's QP: exactly for one input, to proxsuite's tolerance for two).
 
     The step after the rows' values is the single shield's (:func:`_decide`, on ``(N, m)``
     rows): the same free check, the same handling of rows the model cannot evaluate, the same
