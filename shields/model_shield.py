@@ -316,9 +316,11 @@ def _decide(
             keep = np.asarray(free | ~evaluated)  # the reference stands there
             U = np.where(keep[..., None], ref, clipped)
     intervened = np.abs(U - ref).max(axis=-1) > 1e-9
+    # the rows' values and slack at the chosen input: the margin budgets the applied one's
+    # rounding (input_rounding)
+    Cu = _matvec(C, U)
     if sh.applied_input is not None:
         U = _applied(sh.applied_input, U)
-    Cu = _matvec(C, U)
     slack = np.zeros(found.shape)
     if not sh._all(found):  # the violation of the rows, on infeasible steps only
         slack = np.where(found, 0.0, np.maximum((l - Cu).max(axis=-1), 0.0))
@@ -473,9 +475,10 @@ class ModelShield:
             float(ar_gain),
             int(cells),
             int(max_refinements),
-            tuple(self.input_rounding.tolist()),
             MODEL_METHODS[method],
         )
+        # the input's rounding enters the certificate only: one certificate per rounding
+        rounding_key = tuple(self.input_rounding.tolist())
         cached = _BUILT.get(key)
         if cached is None:
             self._method: ModelMethod = MODEL_METHODS[method](
@@ -495,12 +498,16 @@ class ModelShield:
             if len(_BUILT) >= 32:
                 _BUILT.clear()
             pristine = copy.deepcopy(self._method, {id(self): self, id(model): model})
-            _BUILT[key] = (pristine, self._psi_fn, self._rows, self.certificate)
+            certificates = {rounding_key: self.certificate}
+            _BUILT[key] = (pristine, self._psi_fn, self._rows, certificates)
         else:
-            proto, self._psi_fn, self._rows, self.certificate = cached
+            proto, self._psi_fn, self._rows, certificates = cached
             memo = {id(proto.shield): self, id(proto.model): model}
             self._method = copy.deepcopy(proto, memo)
             self._set_errors()
+            if rounding_key not in certificates:
+                certificates[rounding_key] = self._certify(cells, max_refinements)
+            self.certificate = certificates[rounding_key]
         enforce(self.certificate, certify)
 
         n_rows = self._rows.n_rows
@@ -593,7 +600,7 @@ class ModelShield:
         rates = []
         for bc, parts in zip(model.barrier_chains, parts_all, strict=True):
             # dpsi/dt = L_f psi + L_g psi u + L_E psi d: the row's parts without alpha_r psi
-            psi_dot = parts[0] - bc.alphas[-1] * bc.psi[-1]
+            psi_dot = model.lie(bc.psi[-1], model.f_exprs)
             psi_dot += sum(bi * ui for bi, ui in zip(parts[1 : 1 + m], u, strict=True))
             psi_dot += sum(ek * dk for ek, dk in zip(parts[1 + m :], d, strict=True))
             ddt = sum(sp.diff(psi_dot, xi) * fi for xi, fi in zip(x, model.rhs_exprs, strict=True))
@@ -827,7 +834,7 @@ class ModelShield:
         (the invariance check uses the largest bound of the schedule): "" otherwise."""
         steady = self.state_error[-1]
         big = self.max_state_error > 10.0 * np.maximum(steady, 1e-300)
-        if not big.any() or (self.start_at_rest and self._method.uses_start):
+        if not big.any() or self.checks_start:
             return ""
         j = int(np.argmax(np.where(big, self.max_state_error / np.maximum(steady, 1e-300), 0.0)))
         return (
@@ -905,8 +912,14 @@ class ModelShield:
         out = np.abs(z).max(axis=0) if len(z) else np.zeros(len(X))
         return out if x.ndim == 2 else out[:1].reshape(())
 
+    @property
+    def checks_start(self) -> bool:
+        """Whether a requested ``initial_state`` is checked at reset: a declared
+        ``start_at_rest`` of a method whose bounds use the start (``esor``)."""
+        return self.start_at_rest and self._method.uses_start
+
     def _moving_start(self, initial_state: ArrayLike | None) -> bool:
-        if initial_state is None or not (self.start_at_rest and self._method.uses_start):
+        if initial_state is None or not self.checks_start:
             return False
         return bool(self.rest_violation(initial_state) > 1e-12)
 
@@ -1225,7 +1238,7 @@ class BatchModelShield:
             return
         sh = self.single
         moving = np.zeros(N, dtype=bool)
-        if initial_state is not None and sh.start_at_rest and sh._method.uses_start:
+        if initial_state is not None and sh.checks_start:
             x0 = np.asarray(initial_state, dtype=np.float64)
             if x0.ndim == 2 and x0.shape[0] != N:
                 raise ModelShieldError(f"initial_state must have {N} rows, got shape {x0.shape}")

@@ -368,13 +368,17 @@ def _control_period(given: Any, declared: Any, holder: str) -> float:
 def _action_rounding(space: gym.Space, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """Bound of ``|u_applied - u|`` per input for :func:`_affine_maps`' round trip: the
     action's rounding to the Box's dtype (half an ulp of its largest value, times the map's
-    scale) plus a few float64 ulps of the input."""
+    scale; a whole action step for an integer Box, whose cast truncates) plus a few float64
+    ulps of the input."""
     assert isinstance(space, gym.spaces.Box)
     a_lo, a_hi = space.low.astype(np.float64), space.high.astype(np.float64)
     scale = np.abs((high - low) / (a_hi - a_lo))
-    half_ulp = 0.5 * float(np.finfo(space.dtype).eps) if space.dtype.kind == "f" else 0.0
+    tiny = 2.0**-50 * np.maximum(np.abs(low), np.abs(high))
+    if space.dtype.kind != "f":  # the cast to an integer truncates: up to one action step
+        return scale + tiny
+    half_ulp = 0.5 * float(np.finfo(space.dtype).eps)
     biggest = np.maximum(np.abs(a_lo), np.abs(a_hi))
-    return scale * half_ulp * biggest + 2.0**-50 * np.maximum(np.abs(low), np.abs(high))
+    return scale * half_ulp * biggest + tiny
 
 
 def _model_start(
@@ -382,16 +386,18 @@ def _model_start(
 ) -> Any:
     """The model state of a start asked for with ``reset(options={"initial_state": ...})``:
     ``start_state(start)`` where given; the start itself where it has the model's ``n``
-    entries; a start the model's state does not match is refused where ``start_at_rest``
-    would check it (a model with more states than the env, such as the ACC's lead speed as a
-    state, needs the map)."""
+    entries; a start the model's state does not match is refused where the shield would
+    check it (``start_at_rest`` with ``esor``; a model with more states than the env, such as
+    the ACC's lead speed as a state, needs the map). For a vector env ``start`` is what the
+    option holds, one start or an ``(N, n_env)`` array, and the map returns ``(n,)`` or
+    ``(N, n)``."""
     if start is None:
         return None
     if start_state is not None:
         return start_state(start)
     n = shield.model.n
     shape = np.shape(start)
-    if shield.start_at_rest and (not shape or shape[-1] != n):
+    if shield.checks_start and (not shape or shape[-1] != n):
         names = ", ".join(shield.model.state_names)
         raise ShieldError(
             f"reset's initial_state has shape {shape}, but the model {shield.model.name!r} has "
@@ -668,7 +674,10 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
     ``AutoresetMode.SAME_STEP``: a sub-env that ends restarts its observers on the next
     episode's first observation (and state) in the same step. ``info["shield"]`` holds the
     single wrapper's entries as per-env arrays (``u_ref``, ``u_safe`` in action units; the
-    batched shield and the single one write them with one step function).
+    batched shield and the single one write them with one step function). A start requested
+    with ``reset(options={"initial_state": X0})`` that is not the model's state needs
+    ``start_state(X0) -> X``, which gets what the option holds (one start or ``(N, n_env)``
+    rows) and returns the model's ``(n,)`` or ``(N, n)``.
     """
 
     def __init__(

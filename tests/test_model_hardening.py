@@ -166,6 +166,26 @@ def test_the_rows_hold_at_the_float32_input_the_env_applies() -> None:
     assert worst["budgeted"] >= 0.0 > worst["zero"]
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64])
+def test_the_default_action_maps_round_trip_within_their_rounding_bound(dtype: Any) -> None:
+    """``input_rounding`` for the wrappers' default affine maps bounds the round trip
+    ``to_input(to_action(u))`` for float Boxes (half an ulp of the action) and integer ones
+    (whose cast truncates: up to one action step, 0.2 here)."""
+    from shields.wrappers import _action_rounding, _affine_maps
+
+    space = gym.spaces.Box(-10, 10, (1,), dtype=dtype)
+    low, high = np.array([-2.0]), np.array([2.0])
+    to_input, to_action = _affine_maps(space, low, high)
+    bound = _action_rounding(space, low, high)
+    u = np.random.default_rng(0).uniform(-2.0, 2.0, (2000, 1))
+    err = np.abs(np.array([to_input(to_action(v)) for v in u]) - u).max()
+    assert err <= bound[0]
+    if dtype is np.int64:
+        assert 0.1 < err and bound[0] == pytest.approx(0.2)
+    else:
+        assert bound[0] < 1e-5
+
+
 # -- the wrappers ---------------------------------------------------------------------------------
 def test_a_control_period_other_than_the_envs_is_refused() -> None:
     env = PointMassEnv()

@@ -663,6 +663,40 @@ def test_a_start_the_model_state_does_not_match_needs_an_explicit_map() -> None:
     plain = SafetyShield.from_model(env, model, start_at_rest=True)
     with pytest.raises(ShieldError, match=r"has 3 states \(v_f, D, v_l\): pass start_state="):
         plain.reset(seed=0, options=start)
+    # a method whose bounds do not use the start never checks it: nothing to map
+    oracle = SafetyShield.from_model(
+        env,
+        model,
+        method="oracle",
+        start_at_rest=True,
+        true_state=lambda env, info: (*info["state"], info["disturbance"][1]),
+        true_disturbance=lambda env, info: (info["disturbance"][0], 0.0),
+    )
+    assert oracle.reset(seed=0, options=start)[1]["shield"]["start_certified"]
+    # the vector wrapper's map gets the option's (N, 2) rows
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    venv = gym.make_vec(
+        "esor_gym/ACC-v0", 2, vectorization_mode="vector_entry_point", lead_profile="stop_and_go"
+    )
+    rows = {"initial_state": np.array([[13.89, 254.0], [11.89, 254.0]])}
+    with pytest.raises(ShieldError, match="one row per sub-env"):
+        ModelShieldedVectorEnv(venv, model, start_at_rest=True).reset(seed=0, options=rows)
+    vshield = ModelShieldedVectorEnv(
+        venv,
+        model,
+        start_at_rest=True,
+        start_state=lambda X: np.column_stack([X[:, 0], X[:, 1], np.full(len(X), 13.89)]),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UncertifiedWarning)
+        _, vinfo = vshield.reset(seed=0, options=rows)
+    assert vinfo["shield"]["start_certified"].tolist() == [True, False]
+    constant = gym.make("esor_gym/ACC-v0").unwrapped.disturbance_bounds
+    with pytest.raises(ValueError, match="a single speed here \\(a constant lead\\)"):
+        env.unwrapped.model.as_control_affine(
+            disturbance=(constant["d0"], constant["v_l"]), barrier="stopping"
+        )
     for lead, certified in ((None, True), (13.89 - 2.0, False)):
         shielded = SafetyShield.from_model(
             gym.make("esor_gym/ACC-v0", lead_profile="stop_and_go"),

@@ -233,6 +233,12 @@ class ACCModel:
                 f"barrier='stopping' needs braking that beats the declared d0 (b_f = {b_f:.4g} "
                 "m/s^2 <= 0): no input stops the car; lower d0's upper bound"
             )
+        if not float(bl.low) < float(bl.high):
+            raise ValueError(
+                f"barrier='stopping' makes the lead speed a state, whose declared range "
+                f"[{bl.low:g}, {bl.high:g}] is a single speed here (a constant lead): use "
+                "barrier='headway' or 'wall', or declare a range"
+            )
         b_l, jerk = float(bl.rate), float(bl.rate2)
         if not math.isfinite(jerk):
             raise ValueError(

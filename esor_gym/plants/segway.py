@@ -185,9 +185,9 @@ class SegwayModel:
         ``barrier="pitch_linear"``: the same set ``|phi| <= sqrt(pi/10)`` as two HOCBFs
         ``sqrt(pi/10) -+ phi``, whose first levels bound ``|omega|`` by ``2 alpha_1
         sqrt(pi/10)`` (give ``omega_max`` above it). At ``alphas=(3, 12)``, the paper's
-        ``dt = 0.01`` and the automatic ESO bandwidth (80 rad/s) the generic certificate proves it,
-        the drift a known
-        part of the ESOs, but it assumes ``|v| <= v_max``, which no barrier keeps: holding a
+        ``dt = 0.01`` and the automatic ESO bandwidth (80 rad/s) the generic certificate proves it
+        (with the drift a known part of the ESOs, and with it estimated at 160 rad/s), but it
+        assumes ``|v| <= v_max``, which no barrier keeps: holding a
         lean against a disturbance takes acceleration, and the speed leaves the box
         (``tests/test_model_drift.py``).
         """
