@@ -336,7 +336,7 @@ class ControlAffineModel:
         self.barrier_chains = tuple(self._barrier(b) for b in barriers)
         self._compile()
 
-    _COMPILED = ("_rhs", "_rhs_np", "_out", "_h")
+    _COMPILED = ("_rhs", "_rhs_np", "_out", "_h", "_rows")
 
     def _compile(self) -> None:
         """Compile the numeric functions from the expressions (also after unpickling)."""
@@ -345,6 +345,7 @@ class ControlAffineModel:
         self._rhs_np = sp.lambdify(args, self.rhs_exprs, modules="numpy", cse=True)
         self._out = sp.lambdify(self.x, self.output_exprs, modules="math", cse=True)
         self._h = sp.lambdify(self.x, [b.psi[0] for b in self.barrier_chains], modules="math")
+        self._rows: Callable[..., Any] | None = None  # compiled on first use (row_values)
 
     def __getstate__(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if k not in self._COMPILED}
@@ -509,6 +510,21 @@ class ControlAffineModel:
     def barrier_values(self, x: Sequence[float]) -> NDArray[np.float64]:
         """``h_j(x)`` of every barrier."""
         return np.array(self._h(*x), dtype=np.float64)
+
+    def row_values(
+        self, x: Sequence[float], u: Sequence[float], d: Sequence[float]
+    ) -> tuple[float, ...]:
+        """Every barrier's HOCBF row ``Psi = a(x) + b(x) u + e(x) d`` at a true state, input
+        and disturbance (floats; no margin): what the shield keeps non-negative."""
+        if self._rows is None:
+            rows = [
+                bc.a
+                + sum(b * ui for b, ui in zip(bc.b, self.u, strict=True))
+                + sum(e * dk for e, dk in zip(bc.e, self.d, strict=True))
+                for bc in self.barrier_chains
+            ]
+            self._rows = sp.lambdify((*self.x, *self.u, *self.d), rows, modules="math")
+        return tuple(self._rows(*x, *u, *d))
 
     def state_from_chain(self, z: Sequence[float]) -> NDArray[np.float64]:
         """``x`` from the stacked chain coordinates (outputs' order)."""

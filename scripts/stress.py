@@ -186,8 +186,6 @@ def _bar(items: range, desc: str) -> Any:
 
 def point_mass_stress(episodes: int, method: str = "esor") -> list[dict[str, Any]]:
     """The ``--point-mass`` table (see the module docstring)."""
-    import sympy as sp
-
     from esor_gym.envs.point_mass import GOAL, WIND_SCENARIOS
     from shields import SafetyShield
 
@@ -213,13 +211,6 @@ def point_mass_stress(episodes: int, method: str = "esor") -> list[dict[str, Any
             true_state=lambda env, info: info["state"],
             true_disturbance=lambda env, info: info["disturbance"],
         )
-        rows = [
-            bc.a
-            + sum(b * u for b, u in zip(bc.b, model.u, strict=True))
-            + sum(e * d for e, d in zip(bc.e, model.d, strict=True))
-            for bc in model.barrier_chains
-        ]
-        row_fn = sp.lambdify((*model.x, *model.u, *model.d), rows, modules="math")
         for name, pol in pols.items():
             rng = np.random.default_rng(0)
             r = {"method": method, "wind": wind, "policy": name, "episodes": episodes, "steps": 0}
@@ -233,7 +224,7 @@ def point_mass_stress(episodes: int, method: str = "esor") -> list[dict[str, Any
                     x, d = info["state"], info["disturbance"]
                     a = np.asarray(pol(obs, rng, k, hold), dtype=np.float32)
                     obs, _, term, trunc, info = sh.step(a)
-                    r["min_row"] = min(r["min_row"], min(row_fn(*x, *info["u"], *d)))
+                    r["min_row"] = min(r["min_row"], min(model.row_values(x, info["u"], d)))
                     r["min_h"] = min(r["min_h"], info["h"])
                     r["violations"] += info["cost"] > 0.0
                     r["infeasible"] += not info["shield"]["feasible"]

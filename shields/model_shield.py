@@ -253,6 +253,18 @@ class _Rows:
     strides: NDArray[np.int64]
 
 
+def _bounds_per_entry(name: str, value: Any, names: Sequence[str], what: str) -> FloatArray:
+    """``value`` as one finite bound >= 0 per ``what`` (one number for all, or one each), or
+    a :class:`ModelShieldError` naming them."""
+    try:
+        arr: FloatArray = per_entry(name, value, len(names), what)
+    except ValueError as exc:
+        raise ModelShieldError(f"{exc} ({what}s: {', '.join(names)})") from None
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0.0):
+        raise ModelShieldError(f"{name} must be finite and >= 0 per {what}, got {value!r}")
+    return arr
+
+
 def _matvec(A: FloatArray, x: FloatArray) -> FloatArray:
     """``A x`` for one ``(rows, k)`` matrix and ``(k,)`` vector, or for ``(N, rows, k)`` and
     ``(N, k)`` stacks."""
@@ -434,23 +446,9 @@ class ModelShield:
         self.timing = bool(timing)
         m, p = model.m, model.p
         self.n_outputs = len(model.chains)
-        try:
-            nu = per_entry("noise_bound", noise_bound, self.n_outputs)
-        except ValueError as exc:
-            raise ModelShieldError(f"{exc} (outputs: {', '.join(model.output_names)})") from None
-        if not np.all(np.isfinite(nu)) or np.any(nu < 0.0):
-            raise ModelShieldError(
-                f"noise_bound must be finite and >= 0 per output, got {noise_bound!r}"
-            )
+        nu = _bounds_per_entry("noise_bound", noise_bound, model.output_names, "output")
         self.noise_bound = nu
-        try:
-            rounding = per_entry("input_rounding", input_rounding, m, "input")
-        except ValueError as exc:
-            raise ModelShieldError(f"{exc} (inputs: {', '.join(model.input_names)})") from None
-        if not np.all(np.isfinite(rounding)) or np.any(rounding < 0.0):
-            raise ModelShieldError(
-                f"input_rounding must be finite and >= 0 per input, got {input_rounding!r}"
-            )
+        rounding = _bounds_per_entry("input_rounding", input_rounding, model.input_names, "input")
         self.input_rounding = rounding
         self._rounding = rounding if rounding.any() else None
         self.u_low, self.u_high = model.input_low.copy(), model.input_high.copy()

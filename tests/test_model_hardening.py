@@ -128,8 +128,6 @@ def test_the_rows_hold_at_the_float32_input_the_env_applies() -> None:
     wrapper budgets that rounding (``input_rounding``, half an ulp of the action times the
     map's scale): the true row at the applied input stays >= 0 over the episode; without it
     (``input_rounding=0``) it goes below 0 (measured -3e-8)."""
-    import sympy as sp
-
     worst = {}
     for label, kw in (("budgeted", {}), ("zero", {"input_rounding": 0.0})):
         env = gym.make("esor_gym/PointMass-v0", wind="none")
@@ -147,19 +145,12 @@ def test_the_rows_hold_at_the_float32_input_the_env_applies() -> None:
             assert np.all(shielded.shield.input_rounding > 0.0)
             u_max = model.input_high
             assert shielded.shield.input_rounding == pytest.approx(u_max * 2.0**-24, rel=1e-6)
-        rows = [
-            bc.a
-            + sum(b * u for b, u in zip(bc.b, model.u, strict=True))
-            + sum(e * d for e, d in zip(bc.e, model.d, strict=True))
-            for bc in model.barrier_chains
-        ]
-        row_fn = sp.lambdify((*model.x, *model.u, *model.d), rows, modules="math")
         _, info = shielded.reset(seed=0)
         low = np.inf
         while True:
             x, d = info["state"], info["disturbance"]
             *_, terminated, truncated, info = shielded.step(np.array([1.0, 0.0], np.float32))
-            low = min(low, min(row_fn(*x, *info["u"], *d)))
+            low = min(low, min(model.row_values(x, info["u"], d)))
             if terminated or truncated:
                 break
         worst[label] = low
