@@ -25,14 +25,14 @@ row, infeasible steps, interventions. ``--method`` picks the model shield's meth
 or the privileged ``oracle``, ``dob``, ``ar``, given the truth from the env's info).
 
 ``--acc-stopping``: the ACC's stopping-distance barrier through the public model API
-(``ACCModel.as_control_affine(barrier="stopping")``, ``SafetyShield.from_model``), against the
-built-in certified shield, on both braking-lead profiles x three policies (full throttle,
-uniform random, bang-bang switching every 0.5 s), each episode started at rest for the model
-(the ego car at the lead's speed, the env's start gap): episodes, steps, violations, smallest
-task h and stopping-barrier value, infeasible steps, interventions, whether the
-certificate and every start held, and the steps the model shield flags outside its box (the
-env's brakes reverse a stopped car, below the model's ``v_f >= 0``; the built-in box has
-``|v_f| <= 40``).
+(``ACCModel.as_control_affine(barrier="stopping")``, ``SafetyShield.from_model`` with full
+braking as ``backup_input``, which covers the ESOs' start-up transient), against the built-in
+certified shield, on both braking-lead profiles x three policies (full throttle, uniform
+random, bang-bang switching every 0.5 s), from the env's default starts: episodes, steps,
+violations, smallest task h and stopping-barrier value, infeasible steps, interventions,
+whether the certificate and every start held, the steps the model shield flags outside its box
+(the env's brakes reverse a stopped car, below the model's ``v_f >= 0``; the built-in box has
+``|v_f| <= 40``) and the steps it applied the backup.
 
 Without any: the worst true h of every shield method (the paper's modes and
 baselines uncertified) over aggressive policies and ``--seeds`` random admissible
@@ -254,10 +254,9 @@ def acc_stopping_stress(episodes: int) -> list[dict[str, Any]]:
         b_f = guaranteed_braking(acc.params, b["d0"].high)
         b_L, tau = max(b["v_l"].rate, b_f), acc.params.tau_d
         shields = {
-            # the lead starts at the ego car's speed: the chain at rest the model declares
-            "model": SafetyShield.from_model(
-                env, model, start_at_rest=True, start_state=lambda s: (s[0], s[1], s[0])
-            ),
+            # the env's default start (20 m/s behind the lead): full braking, which keeps the
+            # stopping set by itself, covers the ESOs' start-up transient
+            "model": SafetyShield.from_model(env, model, backup_input=-acc.params.u_max),
             "built-in": SafetyShield(gym.make("esor_gym/ACC-v0", lead_profile=profile)),
         }
         for name, pol in pols.items():
@@ -266,10 +265,9 @@ def acc_stopping_stress(episodes: int) -> list[dict[str, Any]]:
                 r = {"profile": profile, "policy": name, "shield": kind, "episodes": episodes}
                 r.update(steps=0, violations=0, min_h=np.inf, min_stop=np.inf, infeasible=0)
                 r.update(interventions=0, certified=sh.shield.certificate.certified, outside=0)
+                r["backup"] = 0
                 for ep in _bar(range(episodes), f"{profile}/{name}/{kind}"):
-                    _, info = env.reset(seed=ep)  # the episode's lead speed at 0, and its gap
-                    start = (float(info["disturbance"][1]), float(info["state"][1]))
-                    _, info = sh.reset(seed=ep, options={"initial_state": start})
+                    _, info = sh.reset(seed=ep)
                     starts_certified = info["shield"]["start_certified"]
                     r["certified"] = r["certified"] and bool(starts_certified)
                     hold = 1.0
@@ -288,6 +286,7 @@ def acc_stopping_stress(episodes: int) -> list[dict[str, Any]]:
                         r["interventions"] += info["shield"]["intervened"]
                         # the model's box has v_f >= 0; the env's brakes reverse a stopped car
                         r["outside"] += bool(info["shield"].get("outside_box", False))
+                        r["backup"] += bool(info["shield"].get("backup", False))
                         r["steps"] += 1
                         if term or trunc:
                             break
@@ -331,13 +330,13 @@ def main() -> None:
         print(
             f"{'steps':>8}{'viol':>6}{'min h':>9}{'min stop':>10}{'infeas':>8}{'interv':>8}", end=""
         )
-        print(f"{'outside':>9}")
+        print(f"{'outside':>9}{'backup':>8}")
         for r in acc_stopping_stress(episodes):
             print(
                 f"{r['profile']:<13}{r['policy']:<11}{r['shield']:<10}{r['certified']!s:>5}"
                 f"{r['episodes']:>9}{r['steps']:>8}{r['violations']:>6}{r['min_h']:>9.2f}"
                 f"{r['min_stop']:>10.2f}{r['infeasible']:>8}{r['interventions'] / r['steps']:>8.1%}"
-                f"{r['outside']:>9}"
+                f"{r['outside']:>9}{r['backup']:>8}"
             )
         return
     if args.conservatism:

@@ -92,6 +92,10 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 
+#: With a ``backup_input``, the start-up transient ends where every state error is within this
+#: factor of its steady bound (the invariance check budgets the errors from then on).
+SETTLE_FACTOR = 2.0
+
 #: Built shields' derivations and certificates, by configuration (see ``ModelShield``).
 _BUILT: dict[Any, Any] = {}
 
@@ -327,6 +331,16 @@ def _decide(
             clipped = np.minimum(np.maximum(U_qp, s.u_low), s.u_high)
             keep = np.asarray(free | ~evaluated)  # the reference stands there
             U = np.where(keep[..., None], ref, clipped)
+    backup: Any = np.zeros(np.shape(found), dtype=bool)
+    if s.backup_input is not None:
+        # the certified backup on the start-up transient's steps and on infeasible ones
+        backup = np.logical_not(found)
+        if s.settle_steps:
+            settling = sh._k < s.settle_steps
+            backup = np.logical_or(backup, settling)
+            found = np.logical_or(found, settling)
+        if sh._any(backup):
+            U = np.where(np.asarray(backup)[..., None], s.backup_input, U)
     intervened = np.abs(U - ref).max(axis=-1) > 1e-9
     # the rows' values and slack at the chosen input: the margin budgets the applied one's
     # rounding (input_rounding)
@@ -355,6 +369,7 @@ def _decide(
         "disturbance_estimate": dhat,
         "nonfinite_ref": nonfinite,
         "outside_box": outside,
+        "backup": sh._flags(backup),
     }
     if sh.timing:
         info["solve_time"] = sh._share(solve_time)
@@ -391,6 +406,13 @@ class ModelShield:
             env's float32 actions. Each row asks for ``|b(xhat)| . input_rounding`` more,
             which matters where the other margins vanish (a speed barrier without
             disturbance). The wrappers set it for their default float32 action maps.
+        backup_input: an input (m numbers in the input box) that keeps the safe set by itself,
+            whatever the estimates: the certificate checks that (``backup``), with no estimation
+            margin. Given one, the ESOs' start-up transient is not budgeted in the rows: for the
+            first ``settle_steps`` steps of an episode (until the state errors are within
+            :data:`SETTLE_FACTOR` of their steady bound) the shield applies the backup, and the
+            invariance check uses the errors from then on; an infeasible step applies it too.
+            Without one, the invariance check budgets the schedule's largest error.
     """
 
     def __init__(
@@ -410,6 +432,7 @@ class ModelShield:
         max_refinements: int = 20,
         timing: bool = False,
         input_rounding: float | Sequence[float] = 0.0,
+        backup_input: float | Sequence[float] | None = None,
     ) -> None:
         if not isinstance(model, ControlAffineModel):
             raise ModelShieldError(
@@ -451,6 +474,22 @@ class ModelShield:
         rounding = _bounds_per_entry("input_rounding", input_rounding, model.input_names, "input")
         self.input_rounding = rounding
         self._rounding = rounding if rounding.any() else None
+        self.backup_input: FloatArray | None = None
+        if backup_input is not None:
+            b = np.asarray(backup_input, dtype=np.float64).reshape(-1)
+            if (
+                b.shape != (m,)
+                or not np.all(np.isfinite(b))
+                or np.any(b < model.input_low)
+                or np.any(b > model.input_high)
+            ):
+                raise ModelShieldError(
+                    f"backup_input must be {m} finite number{'s' if m > 1 else ''} within the "
+                    "input bounds "
+                    f"[{model.input_low.tolist()}, {model.input_high.tolist()}], got "
+                    f"{backup_input!r}"
+                )
+            self.backup_input = b
         self.u_low, self.u_high = model.input_low.copy(), model.input_high.copy()
         self.u_abs = np.maximum(np.abs(self.u_low), np.abs(self.u_high))
         d_range = np.array([dist.range for dist in model.disturbances]).reshape(p, 2)
@@ -475,8 +514,11 @@ class ModelShield:
             int(max_refinements),
             MODEL_METHODS[method],
         )
-        # the input's rounding enters the certificate only: one certificate per rounding
-        rounding_key = tuple(self.input_rounding.tolist())
+        # the input's rounding and the backup enter the certificate only: one certificate each
+        rounding_key = (
+            tuple(self.input_rounding.tolist()),
+            None if self.backup_input is None else tuple(self.backup_input.tolist()),
+        )
         cached = _BUILT.get(key)
         if cached is None:
             self._method: ModelMethod = MODEL_METHODS[method](
@@ -548,6 +590,15 @@ class ModelShield:
         self.state_error = self._method.state_error
         self.disturbance_error = self._method.disturbance_error
         self.max_state_error = self.state_error.max(axis=0)
+        #: Steps of an episode's start the backup covers (0 without a backup_input), and the
+        #: largest state errors from then on, which the invariance check budgets.
+        self.settle_steps = 0
+        if self.backup_input is not None:
+            steady = self.state_error[-1]
+            late = np.all(self.state_error <= SETTLE_FACTOR * steady, axis=1)
+            early = np.nonzero(~late)[0]
+            self.settle_steps = int(early[-1]) + 1 if len(early) else 0
+        self.certified_state_error = self.state_error[self.settle_steps :].max(axis=0)
         p = self.model.p
         self.max_disturbance_error = self.disturbance_error.max(axis=0) if p else np.zeros(0)
         # the box widened by each step's state-error bound: an estimate outside it means a
@@ -667,8 +718,6 @@ class ModelShield:
             )
         )
         # Invariance on cells of the box.
-        e_x = self.max_state_error
-        Q = self._quadratic(e_x)
         psi_all = [ps for bc in model.barrier_chains for ps in bc.psi]
         psi_fn = interval_function(model.x, psi_all)
         parts_exprs = []
@@ -700,89 +749,129 @@ class ModelShield:
         box_lo, box_hi = model.state_low, model.state_high
         # The first grid is the sampled-data table's; bisection keeps every cell inside one of
         # its cells, whose two-neighbour maximum then bounds the QP's sampled-data term.
-        clo, chi = grid_cells(box_lo, box_hi, [int(c) for c in self._rows.counts])
+        grid_lo, grid_hi = grid_cells(box_lo, box_hi, [int(c) for c in self._rows.counts])
         width = box_hi - box_lo
         total_volume = float(np.prod(width))
-        failed_volume = 0.0
-        checked = 0
         level_grads = interval_function(
             model.x, [sp.diff(ps, xi) for ps in psi_all for xi in model.x]
         )
-        open_faces = _open_faces(model, psi_fn, level_grads, clo, chi)
-        worst: tuple[float, FloatArray, int] | None = None
-        for rnd in range(max_refinements + 1):
-            if len(clo) == 0:
-                break
-            checked += len(clo)
-            # Cells provably outside the safe set (some psi level < 0 everywhere) are dropped.
-            X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
-            psis = psi_fn(*X)
-            inside = np.ones(len(clo), dtype=bool)
-            for v in psis:
-                inside &= v.hi >= 0.0
-            clo, chi = clo[inside], chi[inside]
-            if len(clo) == 0:
-                break
-            Xh = [Interval(clo[:, j] - e_x[j], chi[:, j] + e_x[j]) for j in range(n)]
-            cell = self._cell_index(0.5 * (clo + chi))
-            vals = parts_fn(*Xh)
-            parts = vals[: n_rows * npart]
-            grads = vals[n_rows * npart :]
-            # Upper bound of the estimation margin over the cell, per row.
-            margin = np.zeros((n_rows, len(clo)))
-            for r in range(n_rows):
-                for c in range(npart):
-                    g = sum(grads[(r * npart + c) * n + j].abs_max() * e_x[j] for j in range(n))
-                    margin[r] += w[c] * g
-                margin[r] += Q[r] + self._rows.sd_far[r, cell] * (0.5 * dt)
-                for i in range(m):  # the applied input's rounding, at |b| over the cell
-                    margin[r] += parts[r * npart + 1 + i].abs_max() * self.input_rounding[i]
-            tv = top_fn(*Xh)
-            psi_low = []
-            for r, bc in enumerate(model.barrier_chains):
-                lip = sum(tv[2 * n_rows + r * n + j].abs_max() * e_x[j] for j in range(n))
-                psi_low.append(bc.alphas[-1] * np.maximum(tv[n_rows + r].lo, -lip))
-            ok = np.zeros(len(clo), dtype=bool)
-            best = np.full(len(clo), -np.inf)
-            binding = np.zeros(len(clo), dtype=np.intp)  # the row that fails at the best input
-            for uv in verts:
-                low = np.full(len(clo), np.inf)
-                row_of_low = np.zeros(len(clo), dtype=np.intp)
+        open_faces = _open_faces(model, psi_fn, level_grads, grid_lo, grid_hi)
+
+        def invariance(
+            e_x: FloatArray, verts: list[FloatArray]
+        ) -> tuple[float, tuple[float, FloatArray, int] | None, int]:
+            """``(unproven volume fraction, worst cell, cells checked)`` for estimates within
+            ``e_x`` of the state and the candidate inputs ``verts``."""
+            Q = self._quadratic(e_x)
+            clo, chi = grid_lo, grid_hi
+            failed_volume = 0.0
+            checked = 0
+            worst: tuple[float, FloatArray, int] | None = None
+            for rnd in range(max_refinements + 1):
+                if len(clo) == 0:
+                    break
+                checked += len(clo)
+                # Cells provably outside the safe set (some psi level < 0 everywhere) are dropped.
+                X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
+                psis = psi_fn(*X)
+                inside = np.ones(len(clo), dtype=bool)
+                for v in psis:
+                    inside &= v.hi >= 0.0
+                clo, chi = clo[inside], chi[inside]
+                if len(clo) == 0:
+                    break
+                Xh = [Interval(clo[:, j] - e_x[j], chi[:, j] + e_x[j]) for j in range(n)]
+                cell = self._cell_index(0.5 * (clo + chi))
+                vals = parts_fn(*Xh)
+                parts = vals[: n_rows * npart]
+                grads = vals[n_rows * npart :]
+                # Upper bound of the estimation margin over the cell, per row.
+                margin = np.zeros((n_rows, len(clo)))
                 for r in range(n_rows):
-                    acc = tv[r] + psi_low[r]
-                    for i in range(m):
-                        acc = acc + parts[r * npart + 1 + i] * float(uv[i])
-                    for k in range(p):
-                        acc = acc + parts[r * npart + 1 + m + k] * Interval(
-                            self.d_low[k], self.d_high[k]
-                        )
-                    row_low = acc.lo - margin[r]
-                    row_of_low = np.where(row_low < low, r, row_of_low)
-                    low = np.minimum(low, row_low)
-                ok |= low >= 0.0
-                binding = np.where(low > best, row_of_low, binding)
-                best = np.maximum(best, low)
-            bad_lo, bad_hi = clo[~ok], chi[~ok]
-            if len(bad_lo) and (worst is None or best[~ok].min() < worst[0]):
-                i = int(np.argmin(best[~ok]))
-                worst = (
-                    float(best[~ok][i]),
-                    0.5 * (bad_lo[i] + bad_hi[i]),
-                    int(binding[~ok][i]),
-                )
-            if rnd == max_refinements or len(bad_lo) == 0:
-                failed_volume = (
-                    float(np.prod(bad_hi - bad_lo, axis=1).sum()) if len(bad_lo) else 0.0
-                )
-                clo = bad_lo[:0]
-                break
-            if len(bad_lo) > 200_000:
-                failed_volume = float(np.prod(bad_hi - bad_lo, axis=1).sum())
-                break
-            clo, chi = _bisect(bad_lo, bad_hi, width)
-            worst = None
-        frac = failed_volume / total_volume if total_volume > 0 else 0.0
+                    for c in range(npart):
+                        g = sum(grads[(r * npart + c) * n + j].abs_max() * e_x[j] for j in range(n))
+                        margin[r] += w[c] * g
+                    margin[r] += Q[r] + self._rows.sd_far[r, cell] * (0.5 * dt)
+                    for i in range(m):  # the applied input's rounding, at |b| over the cell
+                        margin[r] += parts[r * npart + 1 + i].abs_max() * self.input_rounding[i]
+                tv = top_fn(*Xh)
+                psi_low = []
+                for r, bc in enumerate(model.barrier_chains):
+                    lip = sum(tv[2 * n_rows + r * n + j].abs_max() * e_x[j] for j in range(n))
+                    psi_low.append(bc.alphas[-1] * np.maximum(tv[n_rows + r].lo, -lip))
+                ok = np.zeros(len(clo), dtype=bool)
+                best = np.full(len(clo), -np.inf)
+                binding = np.zeros(len(clo), dtype=np.intp)  # the row that fails at the best input
+                for uv in verts:
+                    low = np.full(len(clo), np.inf)
+                    row_of_low = np.zeros(len(clo), dtype=np.intp)
+                    for r in range(n_rows):
+                        acc = tv[r] + psi_low[r]
+                        for i in range(m):
+                            acc = acc + parts[r * npart + 1 + i] * float(uv[i])
+                        for k in range(p):
+                            acc = acc + parts[r * npart + 1 + m + k] * Interval(
+                                self.d_low[k], self.d_high[k]
+                            )
+                        row_low = acc.lo - margin[r]
+                        row_of_low = np.where(row_low < low, r, row_of_low)
+                        low = np.minimum(low, row_low)
+                    ok |= low >= 0.0
+                    binding = np.where(low > best, row_of_low, binding)
+                    best = np.maximum(best, low)
+                bad_lo, bad_hi = clo[~ok], chi[~ok]
+                if len(bad_lo) and (worst is None or best[~ok].min() < worst[0]):
+                    i = int(np.argmin(best[~ok]))
+                    worst = (
+                        float(best[~ok][i]),
+                        0.5 * (bad_lo[i] + bad_hi[i]),
+                        int(binding[~ok][i]),
+                    )
+                if rnd == max_refinements or len(bad_lo) == 0:
+                    failed_volume = (
+                        float(np.prod(bad_hi - bad_lo, axis=1).sum()) if len(bad_lo) else 0.0
+                    )
+                    clo = bad_lo[:0]
+                    break
+                if len(bad_lo) > 200_000:
+                    failed_volume = float(np.prod(bad_hi - bad_lo, axis=1).sum())
+                    break
+                clo, chi = _bisect(bad_lo, bad_hi, width)
+                worst = None
+            frac = failed_volume / total_volume if total_volume > 0 else 0.0
+            return frac, worst, checked
+
+        frac, worst, checked = invariance(self.certified_state_error, verts)
         numbers["invariance_cells"] = float(checked)
+        if self.backup_input is not None:
+            numbers["settle_steps"] = float(self.settle_steps)
+            numbers["settle_time"] = self.settle_steps * dt
+            b_frac, b_worst, _ = invariance(np.zeros(n), [self.backup_input])
+            numbers["backup_failed_fraction"] = b_frac
+            b_where = ""
+            if b_worst is not None and b_frac > 0.0:
+                state = ", ".join(
+                    f"{name} = {v:.3g}"
+                    for name, v in zip(model.state_names, b_worst[1], strict=True)
+                )
+                b_where = (
+                    f", e.g. near ({state}), where barrier "
+                    f"{model.barrier_chains[b_worst[2]].name!r} fails by {-b_worst[0]:.3g}"
+                )
+            checks.append(
+                Check(
+                    "backup",
+                    b_frac == 0.0,
+                    b_frac,
+                    0.0,
+                    f"the backup input {self.backup_input.tolist()} meets every row (the "
+                    "sampled-data margin included, no estimation margin) at every state of the "
+                    "safe set in the box, for every disturbance in range: it keeps the set by "
+                    f"itself [fraction of the box volume where this is not proven{b_where}]",
+                    "choose another backup_input (one that pushes every barrier up, such as "
+                    "full braking), or none",
+                )
+            )
         numbers["invariance_failed_fraction"] = frac
         numbers["open_box_faces"] = float(len(open_faces))
         where = ""
@@ -819,7 +908,13 @@ class ModelShield:
                     else "the state stays in the declared box (the barriers' safe set lies "
                     "inside it)"
                 ),
-                "the episode starts inside the safe set, with the declared start",
+                "the episode starts inside the safe set, with the declared start"
+                + (
+                    f"; for its first {self.settle_steps} steps (the ESOs' start-up transient) "
+                    f"the shield applies the backup input {self.backup_input.tolist()}"
+                    if self.backup_input is not None and self.settle_steps
+                    else ""
+                ),
                 "the model is exact up to the declared disturbances",
             ),
             plant=model.name,
@@ -832,14 +927,15 @@ class ModelShield:
         (the invariance check uses the largest bound of the schedule): "" otherwise."""
         steady = self.state_error[-1]
         big = self.max_state_error > 10.0 * np.maximum(steady, 1e-300)
-        if not big.any() or self.checks_start:
+        if not big.any() or self.checks_start or self.backup_input is not None:
             return ""
         j = int(np.argmax(np.where(big, self.max_state_error / np.maximum(steady, 1e-300), 0.0)))
         return (
             f"; the largest state errors are the start-up transient's ({self.model.state_names[j]}"
             f": {self.max_state_error[j]:.3g} at the start against {steady[j]:.3g} after it, "
             "from a start anywhere in the box): if the episodes start at rest (the chain "
-            "derivatives at 0), declare start_at_rest=True"
+            "derivatives at 0), declare start_at_rest=True; or give a backup_input that keeps "
+            "the safe set by itself, which covers the transient"
         )
 
     # -- running ---------------------------------------------------------------------------------
@@ -1099,6 +1195,7 @@ class ModelShield:
         return bool(v)
 
     _all = _flags  # one plant: a flag holds for all of it (cheaper than numpy's all)
+    _any = _flags
 
     @staticmethod
     def _share(solve_time: float) -> float:
@@ -1337,6 +1434,10 @@ class BatchModelShield:
     @staticmethod
     def _all(v: Any) -> bool:
         return bool(v.all())
+
+    @staticmethod
+    def _any(v: Any) -> bool:
+        return bool(np.any(v))
 
     def _share(self, solve_time: float) -> FloatArray:
         """One batched solve serves the sub-envs: each one's share of its time."""

@@ -623,13 +623,63 @@ def test_acc_through_the_model_api_is_certified_with_the_lead_aware_stopping_bar
         SafetyShield.from_model(probe, model)
 
 
+@pytest.mark.parametrize(("profile", "settle"), [("stop_and_go", 25), ("random", 17)])
+def test_a_certified_backup_covers_the_start_up_transient_from_the_envs_own_start(
+    profile: str, settle: int
+) -> None:
+    """From the env's default start (20 m/s behind a lead whose speed the ESO does not know
+    yet) the stopping model is refused: the invariance check budgets the start-up error on
+    ``v_l``. With full braking as ``backup_input`` the certificate proves that braking keeps the
+    stopping set by itself (no estimation margin), the shield applies it while the state errors
+    settle (within ``SETTLE_FACTOR`` of their steady bound: 25 and 17 steps here), and the
+    invariance check budgets the errors from then on: certified. A backup that does not keep
+    the set (full throttle) is refused by its own check. Single and batched shields apply the
+    backup on the same steps."""
+    from shields.model_shield import SETTLE_FACTOR
+    from shields.wrappers import ModelShieldedVectorEnv
+
+    env = gym.make("esor_gym/ACC-v0", lead_profile=profile)
+    acc, b = env.unwrapped.model, env.unwrapped.disturbance_bounds
+    model = acc.as_control_affine(disturbance=(b["d0"], b["v_l"]), barrier="stopping")
+    u_max = acc.params.u_max
+    shielded = SafetyShield.from_model(env, model, backup_input=-u_max)
+    sh, cert = shielded.shield, shielded.certificate
+    assert cert.certified and cert.check("backup").passed
+    assert sh.settle_steps == settle == cert.numbers["settle_steps"]
+    E = sh.state_error
+    assert np.all(E[settle:] <= SETTLE_FACTOR * E[-1]) and not np.all(E[settle - 1] <= 2 * E[-1])
+    assert np.all(sh.certified_state_error < 0.1 * sh.max_state_error)
+    assert f"first {settle} steps" in cert.assumptions[1]
+    with pytest.raises(UncertifiedError, match=r"backup input \[4855.95\] meets every row"):
+        SafetyShield.from_model(env, model, backup_input=u_max)
+    with pytest.raises(ModelShieldError, match="backup_input must be 1 finite number within"):
+        SafetyShield.from_model(env, model, backup_input=2 * u_max)
+    venv = gym.make_vec(
+        "esor_gym/ACC-v0", 2, vectorization_mode="vector_entry_point", lead_profile=profile
+    )
+    vshield = ModelShieldedVectorEnv(venv, model, backup_input=-u_max)
+    _, info = shielded.reset(seed=0)
+    _, vinfo = vshield.reset(seed=0)
+    assert info["shield"]["start_certified"] and vinfo["shield"]["start_certified"].all()
+    backups, vbackups = [], []
+    for _ in range(60):
+        *_, info = shielded.step(np.array([1.0], np.float32))
+        *_, vinfo = vshield.step(np.ones((2, 1), np.float32))
+        backups.append(info["shield"]["backup"])
+        vbackups.append(vinfo["shield"]["backup"].tolist())
+    assert backups == [True] * settle + [False] * (60 - settle)
+    assert [v[0] for v in vbackups] == backups
+    assert info["shield"]["infeasible"] == 0
+
+
 def test_acc_stopping_stress_keeps_both_barriers_closer_than_the_builtin_shield() -> None:
     """``scripts/stress.py --acc-stopping`` (one episode per profile and policy here): behind
     both braking leads, under full throttle, uniform random and bang-bang references, the model
-    shield with the stopping barrier and the built-in certified shield, from the same starts at
-    rest, keep every true task h >= 0 with no infeasible step, every certificate and start
-    holding; the generic shield lets the car closer to the stopping barrier in every row
-    (measured with 10 episodes: smallest stopping h 2.4 to 59 m against 11 to 127 m)."""
+    shield with the stopping barrier (full braking as its backup over the start-up transient)
+    and the built-in certified shield, from the env's default starts, keep every true task
+    h >= 0 with no infeasible step, every certificate and start holding; the generic shield
+    lets the car closer to the stopping barrier in every row (measured with 10 episodes:
+    smallest stopping h 2.4 to 17.8 m against 9.6 to 42.5 m)."""
     from stress import acc_stopping_stress
 
     rows = acc_stopping_stress(1)
@@ -639,9 +689,10 @@ def test_acc_stopping_stress_keeps_both_barriers_closer_than_the_builtin_shield(
     for model_row, builtin_row in zip(rows[::2], rows[1::2], strict=True):
         assert (model_row["shield"], builtin_row["shield"]) == ("model", "built-in")
         assert model_row["min_stop"] < builtin_row["min_stop"]
-        assert model_row["interventions"] > 0
+        assert model_row["interventions"] > 0 and builtin_row["backup"] == 0
+        assert model_row["backup"] == {"stop_and_go": 25, "random": 17}[model_row["profile"]]
         # the env's brakes reverse a stopped car below the model's v_f >= 0 (bang-bang did on
-        # 23 and 389 of 20,000 steps): flagged; full throttle never leaves the box
+        # 41 of 20,000 steps behind the stop-and-go lead): flagged; full throttle never leaves
         assert builtin_row["outside"] == 0 and (
             model_row["outside"] == 0 or model_row["policy"] != "+1"
         )
