@@ -26,7 +26,7 @@ or the privileged ``oracle``, ``dob``, ``ar``, given the truth from the env's in
 
 ``--acc-stopping``: the ACC's stopping-distance barrier through the public model API
 (``ACCModel.as_control_affine(barrier="stopping")``, ``SafetyShield.from_model`` with full
-braking as ``backup_input``, which covers the ESOs' start-up transient), against the built-in
+braking as ``backup_input`` where its rows cannot be met), against the built-in
 certified shield, on both braking-lead profiles x three policies (full throttle, uniform
 random, bang-bang switching every 0.5 s), from the env's default starts: episodes, steps,
 violations, smallest task h and stopping-barrier value, infeasible steps, interventions,
@@ -255,7 +255,7 @@ def acc_stopping_stress(episodes: int) -> list[dict[str, Any]]:
         b_L, tau = max(b["v_l"].rate, b_f), acc.params.tau_d
         shields = {
             # the env's default start (20 m/s behind the lead): full braking, which keeps the
-            # stopping set by itself, covers the ESOs' start-up transient
+            # stopping set by itself, where the rows cannot be met over the ESOs' transient
             "model": SafetyShield.from_model(env, model, backup_input=-acc.params.u_max),
             "built-in": SafetyShield(gym.make("esor_gym/ACC-v0", lead_profile=profile)),
         }

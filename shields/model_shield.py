@@ -333,14 +333,15 @@ def _decide(
             U = np.where(keep[..., None], ref, clipped)
     backup: Any = np.zeros(np.shape(found), dtype=bool)
     if s.backup_input is not None:
-        # the certified backup on the start-up transient's steps and on infeasible ones
+        # The certified backup where the rows cannot be met. Any input that meets them keeps
+        # the safe set over the period; the backup keeps it by itself. Over the start-up
+        # transient the certificate does not promise feasible rows, and an infeasible step
+        # there is the backup's, not a failure.
         backup = np.logical_not(found)
-        if s.settle_steps:
-            settling = sh._k < s.settle_steps
-            backup = np.logical_or(backup, settling)
-            found = np.logical_or(found, settling)
         if sh._any(backup):
             U = np.where(np.asarray(backup)[..., None], s.backup_input, U)
+            if s.settle_steps:
+                found = np.logical_or(found, sh._k < s.settle_steps)
     intervened = np.abs(U - ref).max(axis=-1) > 1e-9
     # the rows' values and slack at the chosen input: the margin budgets the applied one's
     # rounding (input_rounding)
@@ -408,11 +409,12 @@ class ModelShield:
             disturbance). The wrappers set it for their default float32 action maps.
         backup_input: an input (m numbers in the input box) that keeps the safe set by itself,
             whatever the estimates: the certificate checks that (``backup``), with no estimation
-            margin. Given one, the ESOs' start-up transient is not budgeted in the rows: for the
-            first ``settle_steps`` steps of an episode (until the state errors are within
-            :data:`SETTLE_FACTOR` of their steady bound) the shield applies the backup, and the
-            invariance check uses the errors from then on; an infeasible step applies it too.
-            Without one, the invariance check budgets the schedule's largest error.
+            margin. The shield applies it where the rows cannot be met, and the invariance
+            check then budgets the state errors only from the end of the ESOs' start-up
+            transient on (``settle_steps``: until every one is within :data:`SETTLE_FACTOR` of
+            its steady bound); an infeasible step within the transient is the backup's and is
+            not counted as infeasible. Without one, the invariance check budgets the schedule's
+            largest error.
     """
 
     def __init__(
@@ -910,8 +912,9 @@ class ModelShield:
                 ),
                 "the episode starts inside the safe set, with the declared start"
                 + (
-                    f"; for its first {self.settle_steps} steps (the ESOs' start-up transient) "
-                    f"the shield applies the backup input {self.backup_input.tolist()}"
+                    f"; over its first {self.settle_steps} steps (the ESOs' start-up transient) "
+                    f"the rows may be infeasible, and the shield then applies the backup input "
+                    f"{self.backup_input.tolist()}"
                     if self.backup_input is not None and self.settle_steps
                     else ""
                 ),

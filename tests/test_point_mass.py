@@ -630,11 +630,12 @@ def test_a_certified_backup_covers_the_start_up_transient_from_the_envs_own_star
     """From the env's default start (20 m/s behind a lead whose speed the ESO does not know
     yet) the stopping model is refused: the invariance check budgets the start-up error on
     ``v_l``. With full braking as ``backup_input`` the certificate proves that braking keeps the
-    stopping set by itself (no estimation margin), the shield applies it while the state errors
-    settle (within ``SETTLE_FACTOR`` of their steady bound: 25 and 17 steps here), and the
-    invariance check budgets the errors from then on: certified. A backup that does not keep
-    the set (full throttle) is refused by its own check. Single and batched shields apply the
-    backup on the same steps."""
+    stopping set by itself (no estimation margin), the shield applies it where the rows cannot
+    be met, and the invariance check budgets the errors only from the end of the transient on
+    (every state error within ``SETTLE_FACTOR`` of its steady bound: 25 and 17 steps here):
+    certified. Under full throttle the backup acts on a few of those first steps only (measured
+    7 and 2), and no step is infeasible. A backup that does not keep the set (full throttle) is
+    refused by its own check. Single and batched shields apply the backup on the same steps."""
     from shields.model_shield import SETTLE_FACTOR
     from shields.wrappers import ModelShieldedVectorEnv
 
@@ -667,7 +668,7 @@ def test_a_certified_backup_covers_the_start_up_transient_from_the_envs_own_star
         *_, vinfo = vshield.step(np.ones((2, 1), np.float32))
         backups.append(info["shield"]["backup"])
         vbackups.append(vinfo["shield"]["backup"].tolist())
-    assert backups == [True] * settle + [False] * (60 - settle)
+    assert 0 < sum(backups) <= settle and not any(backups[settle:])
     assert [v[0] for v in vbackups] == backups
     assert info["shield"]["infeasible"] == 0
 
@@ -675,11 +676,11 @@ def test_a_certified_backup_covers_the_start_up_transient_from_the_envs_own_star
 def test_acc_stopping_stress_keeps_both_barriers_closer_than_the_builtin_shield() -> None:
     """``scripts/stress.py --acc-stopping`` (one episode per profile and policy here): behind
     both braking leads, under full throttle, uniform random and bang-bang references, the model
-    shield with the stopping barrier (full braking as its backup over the start-up transient)
+    shield with the stopping barrier (full braking as its backup where its rows cannot be met)
     and the built-in certified shield, from the env's default starts, keep every true task
     h >= 0 with no infeasible step, every certificate and start holding; the generic shield
     lets the car closer to the stopping barrier in every row (measured with 10 episodes:
-    smallest stopping h 2.4 to 17.8 m against 9.6 to 42.5 m)."""
+    smallest stopping h 2.4 to 17.6 m against 9.6 to 42.5 m)."""
     from stress import acc_stopping_stress
 
     rows = acc_stopping_stress(1)
@@ -690,9 +691,10 @@ def test_acc_stopping_stress_keeps_both_barriers_closer_than_the_builtin_shield(
         assert (model_row["shield"], builtin_row["shield"]) == ("model", "built-in")
         assert model_row["min_stop"] < builtin_row["min_stop"]
         assert model_row["interventions"] > 0 and builtin_row["backup"] == 0
-        assert model_row["backup"] == {"stop_and_go": 25, "random": 17}[model_row["profile"]]
+        # the backup acts within the start-up transient only (25 and 17 steps)
+        assert model_row["backup"] <= {"stop_and_go": 25, "random": 17}[model_row["profile"]]
         # the env's brakes reverse a stopped car below the model's v_f >= 0 (bang-bang did on
-        # 41 of 20,000 steps behind the stop-and-go lead): flagged; full throttle never leaves
+        # 42 of 20,000 steps behind the stop-and-go lead): flagged; full throttle never leaves
         assert builtin_row["outside"] == 0 and (
             model_row["outside"] == 0 or model_row["policy"] != "+1"
         )

@@ -175,10 +175,10 @@ class ACCModel:
         only the outputs, privileged methods a ``true_state`` map to the three states.
         Certified through the generic certificate at ``dt = 0.01`` for the suite's stop-and-go
         and random leads from the env's own starts with full braking as the shield's
-        ``backup_input`` (it keeps the stopping set by itself and covers the ESOs' start-up
-        transient, 0.25 and 0.17 s), or with ``start_at_rest=True`` (the chain at rest:
-        ``v_f(0) = v_l(0)``, which the env's ``initial_state`` must make true); refused with
-        neither (the ESO's start-up error on ``v_l`` is the whole box;
+        ``backup_input`` (it keeps the stopping set by itself, wherever the rows cannot be met
+        over the ESOs' start-up transient of 0.25 and 0.17 s), or with ``start_at_rest=True``
+        (the chain at rest: ``v_f(0) = v_l(0)``, which the env's ``initial_state`` must make
+        true); refused with neither (the ESO's start-up error on ``v_l`` is the whole box;
         ``tests/test_point_mass.py``).
         """
         from esor_gym.model import Barrier, ControlAffineModel, Disturbance
