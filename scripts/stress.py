@@ -32,7 +32,8 @@ random, bang-bang switching every 0.5 s), from the env's default starts: episode
 violations, smallest task h and stopping-barrier value, infeasible steps, interventions,
 whether the certificate and every start held, the steps the model shield flags outside its box
 (the env's brakes reverse a stopped car, below the model's ``v_f >= 0``; the built-in box has
-``|v_f| <= 40``) and the steps it applied the backup.
+``|v_f| <= 40``) and the steps it applied the backup (the infeasible steps of the start-up
+transient, which its certificate leaves to the backup and the counts leave out).
 
 Without any: the worst true h of every shield method (the paper's modes and
 baselines uncertified) over aggressive policies and ``--seeds`` random admissible
@@ -282,7 +283,6 @@ def acc_stopping_stress(episodes: int) -> list[dict[str, Any]]:
                         r["min_stop"] = min(r["min_stop"], stop)
                         r["min_h"] = min(r["min_h"], info["h"])
                         r["violations"] += info["h"] < 0.0
-                        r["infeasible"] += not info["shield"]["feasible"]
                         r["interventions"] += info["shield"]["intervened"]
                         # the model's box has v_f >= 0; the env's brakes reverse a stopped car
                         r["outside"] += bool(info["shield"].get("outside_box", False))
@@ -290,6 +290,9 @@ def acc_stopping_stress(episodes: int) -> list[dict[str, Any]]:
                         r["steps"] += 1
                         if term or trunc:
                             break
+                    # the episode's count: the model shield's backup covers the infeasible
+                    # steps of the ESOs' start-up transient, which it does not count
+                    r["infeasible"] += int(info["shield"]["infeasible"])
                 out.append(r)
     return out
 

@@ -257,6 +257,10 @@ class _Rows:
     strides: NDArray[np.int64]
 
 
+def _is_zero_expr(expr: Any) -> bool:
+    return bool(sp.simplify(expr) == 0)
+
+
 def _bounds_per_entry(name: str, value: Any, names: Sequence[str], what: str) -> FloatArray:
     """``value`` as one finite bound >= 0 per ``what`` (one number for all, or one each), or
     a :class:`ModelShieldError` naming them."""
@@ -340,8 +344,6 @@ def _decide(
         backup = np.logical_not(found)
         if sh._any(backup):
             U = np.where(np.asarray(backup)[..., None], s.backup_input, U)
-            if s.settle_steps:
-                found = np.logical_or(found, sh._k < s.settle_steps)
     intervened = np.abs(U - ref).max(axis=-1) > 1e-9
     # the rows' values and slack at the chosen input: the margin budgets the applied one's
     # rounding (input_rounding)
@@ -354,7 +356,10 @@ def _decide(
     effect = _matvec(V[..., 1 + m :], dhat) if s.model.p else 0.0
     sh.n_steps += 1
     sh.n_interventions += sh._flags(intervened)
-    sh.n_infeasible += sh._flags(~found)
+    counted = ~found
+    if s._backup_covers and sh._any(counted):  # the transient's infeasible steps: the backup's
+        counted = np.logical_and(counted, sh._k >= s.settle_steps)
+    sh.n_infeasible += sh._flags(counted)
     sh.n_nonfinite += sh._flags(nonfinite)
     sh._absorb(y, U, xhat)
     sh._k += 1
@@ -550,6 +555,13 @@ class ModelShield:
             if rounding_key not in certificates:
                 certificates[rounding_key] = self._certify(cells, max_refinements)
             self.certificate = certificates[rounding_key]
+        #: Whether the certificate proves the backup (then an infeasible step within the
+        #: start-up transient is the backup's, not counted in ``n_infeasible``).
+        self._backup_covers = bool(
+            self.backup_input is not None
+            and self.settle_steps
+            and self.certificate.check("backup").passed
+        )
         enforce(self.certificate, certify)
 
         n_rows = self._rows.n_rows
@@ -850,6 +862,8 @@ class ModelShield:
             numbers["settle_time"] = self.settle_steps * dt
             b_frac, b_worst, _ = invariance(np.zeros(n), [self.backup_input])
             numbers["backup_failed_fraction"] = b_frac
+            crossing = self._backup_crossings(open_faces)
+            numbers["backup_open_faces"] = float(len(crossing))
             b_where = ""
             if b_worst is not None and b_frac > 0.0:
                 state = ", ".join(
@@ -869,7 +883,14 @@ class ModelShield:
                     f"the backup input {self.backup_input.tolist()} meets every row (the "
                     "sampled-data margin included, no estimation margin) at every state of the "
                     "safe set in the box, for every disturbance in range: it keeps the set by "
-                    f"itself [fraction of the box volume where this is not proven{b_where}]",
+                    f"itself [fraction of the box volume where this is not proven{b_where}]"
+                    + (
+                        "; it may push the state through the open box faces "
+                        + ", ".join(crossing)
+                        + ", which the box assumption then has to cover"
+                        if crossing
+                        else ""
+                    ),
                     "choose another backup_input (one that pushes every barrier up, such as "
                     "full braking), or none",
                 )
@@ -924,6 +945,42 @@ class ModelShield:
             method=self.method,
             barrier="+".join(bc.name for bc in model.barrier_chains),
         )
+
+    def _backup_crossings(self, open_faces: list[str]) -> list[str]:
+        """The open box faces (``_open_faces``' strings) through which the backup input may
+        push the state: faces of states the input drives, whose derivative at the backup (over
+        the face, the other states' box and every disturbance in range) can point outward."""
+        model = self.model
+        assert self.backup_input is not None
+        speed = interval_function((*model.x, *model.u, *model.d), model.rhs_exprs)
+        out = []
+        for j, name in enumerate(model.state_names):
+            if all(_is_zero_expr(v) for v in model.g_matrix[j, :]):
+                continue  # the input does not drive this state: its faces are not the backup's
+            for op, bound, outward in (
+                (">=", model.state_low[j], -1.0),
+                ("<=", model.state_high[j], 1.0),
+            ):
+                face = f"{name} {op} {float(bound)!r}"
+                if face not in open_faces:
+                    continue
+                X = [
+                    Interval(float(bound), float(bound))
+                    if i == j
+                    else Interval(float(model.state_low[i]), float(model.state_high[i]))
+                    for i in range(model.n)
+                ]
+                U = [Interval(float(v), float(v)) for v in self.backup_input]
+                D = [
+                    Interval(float(a), float(b))
+                    for a, b in zip(self.d_low, self.d_high, strict=True)
+                ]
+                v = speed(*X, *U, *D)[j]
+                if (outward > 0 and float(np.max(v.hi)) > 0.0) or (
+                    outward < 0 and float(np.min(v.lo)) < 0.0
+                ):
+                    out.append(face)
+        return out
 
     def _transient_hint(self) -> str:
         """The refusal's hint where the start-up transient dominates the state error bounds

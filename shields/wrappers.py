@@ -523,9 +523,11 @@ class ModelSafetyShield(gym.Wrapper):
     (half an ulp of each output's largest value over the model's box); an ``outputs=`` map owns
     its arithmetic, and its ``noise_bound`` must cover it.
 
-    ``info["shield"]`` holds ``u_ref``/``u_safe`` (action units), ``intervened``, ``feasible``,
+    ``info["shield"]`` holds ``u_ref``/``u_safe`` (action units), ``intervened``, ``feasible``
+    (the rows were met), ``backup`` (they were not, and the ``backup_input`` was applied),
     ``slack``, ``margin``, the estimates, ``certified``, ``start_certified`` and the episode's
-    counters. Settings (``omega_c``, ``certify``, ``start_at_rest``, ...) go to
+    counters (``infeasible`` leaves out the start-up transient's steps a certified backup
+    covers). Settings (``omega_c``, ``certify``, ``start_at_rest``, ...) go to
     :class:`shields.model_shield.ModelShield`. A start asked for with
     ``reset(options={"initial_state": x0})`` is checked against ``start_at_rest``: a moving one
     makes the episode uncertified (``start_certified`` False and an ``UncertifiedWarning``).

@@ -636,6 +636,7 @@ def test_a_certified_backup_covers_the_start_up_transient_from_the_envs_own_star
     certified. Under full throttle the backup acts on a few of those first steps only (measured
     7 and 2), and no step is infeasible. A backup that does not keep the set (full throttle) is
     refused by its own check. Single and batched shields apply the backup on the same steps."""
+    from shields.certificate import UncertifiedWarning
     from shields.model_shield import SETTLE_FACTOR
     from shields.wrappers import ModelShieldedVectorEnv
 
@@ -651,8 +652,17 @@ def test_a_certified_backup_covers_the_start_up_transient_from_the_envs_own_star
     assert np.all(E[settle:] <= SETTLE_FACTOR * E[-1]) and not np.all(E[settle - 1] <= 2 * E[-1])
     assert np.all(sh.certified_state_error < 0.1 * sh.max_state_error)
     assert f"first {settle} steps" in cert.assumptions[1]
+    assert "push the state through the open box faces v_f >= 0.0," in cert.check("backup").condition
     with pytest.raises(UncertifiedError, match=r"backup input \[4855.95\] meets every row"):
         SafetyShield.from_model(env, model, backup_input=u_max)
+    # run anyway, an unproven backup covers nothing: the transient's infeasible steps count
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UncertifiedWarning)
+        unproven = SafetyShield.from_model(env, model, backup_input=u_max, certify="off")
+        unproven.reset(seed=0)
+        for _ in range(settle):
+            *_, uinfo = unproven.step(np.array([1.0], np.float32))
+    assert uinfo["shield"]["infeasible"] > 0
     with pytest.raises(ModelShieldError, match="backup_input must be 1 finite number within"):
         SafetyShield.from_model(env, model, backup_input=2 * u_max)
     venv = gym.make_vec(
