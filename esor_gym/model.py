@@ -511,6 +511,11 @@ class ControlAffineModel:
         """``h_j(x)`` of every barrier."""
         return np.array(self._h(*x), dtype=np.float64)
 
+    @property
+    def driven_states(self) -> tuple[bool, ...]:
+        """Per state, whether the input enters its derivative (a nonzero row of ``g``)."""
+        return tuple(any(not _is_zero(v) for v in self.g_matrix[i, :]) for i in range(self.n))
+
     def row_values(
         self, x: Sequence[float], u: Sequence[float], d: Sequence[float]
     ) -> tuple[float, ...]:

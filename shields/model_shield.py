@@ -257,10 +257,6 @@ class _Rows:
     strides: NDArray[np.int64]
 
 
-def _is_zero_expr(expr: Any) -> bool:
-    return bool(sp.simplify(expr) == 0)
-
-
 def _bounds_per_entry(name: str, value: Any, names: Sequence[str], what: str) -> FloatArray:
     """``value`` as one finite bound >= 0 per ``what`` (one number for all, or one each), or
     a :class:`ModelShieldError` naming them."""
@@ -522,7 +518,7 @@ class ModelShield:
             MODEL_METHODS[method],
         )
         # the input's rounding and the backup enter the certificate only: one certificate each
-        rounding_key = (
+        certificate_key = (
             tuple(self.input_rounding.tolist()),
             None if self.backup_input is None else tuple(self.backup_input.tolist()),
         )
@@ -545,16 +541,16 @@ class ModelShield:
             if len(_BUILT) >= 32:
                 _BUILT.clear()
             pristine = copy.deepcopy(self._method, {id(self): self, id(model): model})
-            certificates = {rounding_key: self.certificate}
+            certificates = {certificate_key: self.certificate}
             _BUILT[key] = (pristine, self._psi_fn, self._rows, certificates)
         else:
             proto, self._psi_fn, self._rows, certificates = cached
             memo = {id(proto.shield): self, id(proto.model): model}
             self._method = copy.deepcopy(proto, memo)
             self._set_errors()
-            if rounding_key not in certificates:
-                certificates[rounding_key] = self._certify(cells, max_refinements)
-            self.certificate = certificates[rounding_key]
+            if certificate_key not in certificates:
+                certificates[certificate_key] = self._certify(cells, max_refinements)
+            self.certificate = certificates[certificate_key]
         #: Whether the certificate proves the backup (then an infeasible step within the
         #: start-up transient is the backup's, not counted in ``n_infeasible``).
         self._backup_covers = bool(
@@ -955,7 +951,7 @@ class ModelShield:
         speed = interval_function((*model.x, *model.u, *model.d), model.rhs_exprs)
         out = []
         for j, name in enumerate(model.state_names):
-            if all(_is_zero_expr(v) for v in model.g_matrix[j, :]):
+            if not model.driven_states[j]:
                 continue  # the input does not drive this state: its faces are not the backup's
             for op, bound, outward in (
                 (">=", model.state_low[j], -1.0),

@@ -381,6 +381,28 @@ def _action_rounding(space: gym.Space, low: np.ndarray, high: np.ndarray) -> np.
     return scale * half_ulp * biggest + tiny
 
 
+def _action_maps(
+    space: gym.Space,
+    model: Any,
+    num_envs: int | None,
+    action_to_input: Callable[[Any], Any] | None,
+    input_to_action: Callable[[Any], Any] | None,
+    settings: dict[str, Any],
+) -> tuple[Callable[[Any], Any], Callable[[Any], Any]]:
+    """The maps between the env's actions and the model's inputs: the user's pair, or the
+    default affine ones (:func:`_affine_maps`), whose rounding then becomes the shield's
+    ``input_rounding`` unless ``settings`` give one."""
+    if (action_to_input is None) != (input_to_action is None):
+        raise ShieldError("give both action_to_input= and input_to_action=, or neither")
+    if action_to_input is not None and input_to_action is not None:
+        return action_to_input, input_to_action
+    to_input, to_action = _affine_maps(space, model.input_low, model.input_high, num_envs)
+    settings.setdefault(
+        "input_rounding", _action_rounding(space, model.input_low, model.input_high)
+    )
+    return to_input, to_action
+
+
 def _model_start(
     shield: Any, start: Any, start_state: Callable[[Any], Any] | None, rows: str
 ) -> Any:
@@ -565,17 +587,9 @@ class ModelSafetyShield(gym.Wrapper):
                     "the env declares no noise_bound: pass noise_bound= (0 for exact outputs)"
                 )
         noise_bound = with_rounding(noise_bound, model, env.observation_space, outputs)
-        if (action_to_input is None) != (input_to_action is None):
-            raise ShieldError("give both action_to_input= and input_to_action=, or neither")
-        if action_to_input is None:
-            action_to_input, input_to_action = _affine_maps(
-                env.action_space, model.input_low, model.input_high
-            )
-            settings.setdefault(
-                "input_rounding",
-                _action_rounding(env.action_space, model.input_low, model.input_high),
-            )
-        assert action_to_input is not None and input_to_action is not None
+        action_to_input, input_to_action = _action_maps(
+            env.action_space, model, None, action_to_input, input_to_action, settings
+        )
         self.shield = ModelShield(
             model, dt=float(dt), method=method, noise_bound=noise_bound, **settings
         )
@@ -723,16 +737,9 @@ class ModelShieldedVectorEnv(gym.vector.VectorWrapper):
         dt = _control_period(given_dt, declared_dt, "vector env")
         _check_settings(settings)
         noise = with_rounding(noise, model, env.single_observation_space, outputs)
-        if (action_to_input is None) != (input_to_action is None):
-            raise ShieldError("give both action_to_input= and input_to_action=, or neither")
-        if action_to_input is None or input_to_action is None:
-            action_to_input, input_to_action = _affine_maps(
-                env.single_action_space, model.input_low, model.input_high, env.num_envs
-            )
-            settings.setdefault(
-                "input_rounding",
-                _action_rounding(env.single_action_space, model.input_low, model.input_high),
-            )
+        action_to_input, input_to_action = _action_maps(
+            env.single_action_space, model, env.num_envs, action_to_input, input_to_action, settings
+        )
         single = ModelShield(model, dt=dt, noise_bound=noise, **settings)
         self._true_state, self._true_disturbance = _truth_functions(
             single, true_state, true_disturbance, " (N rows)"

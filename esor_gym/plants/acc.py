@@ -191,12 +191,7 @@ class ACCModel:
         if barrier == "headway":
             h = Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,))
         elif barrier == "wall":
-            b_f = guaranteed_braking(self.params, float(b0.high), v_max)
-            if not b_f > 0.0:
-                raise ValueError(
-                    f"barrier='wall' needs braking that beats the declared d0 (b_f = {b_f:.4g} "
-                    "m/s^2 <= 0): no input stops the car; lower d0's upper bound"
-                )
+            b_f = self._stopping_braking(b0, v_max, barrier)
             h = Barrier(
                 "wall",
                 lambda x: self.headway(x[0], x[1]) - x[0] * x[0] / (2.0 * b_f),
@@ -224,18 +219,24 @@ class ACCModel:
             barriers=(h,),
         )
 
+    def _stopping_braking(self, b0: Any, v_max: float, barrier: str) -> float:
+        """The deceleration ``b_f`` full braking guarantees against the declared ``d0``
+        (:func:`guaranteed_braking`), which a stopping-distance barrier needs > 0."""
+        b_f = guaranteed_braking(self.params, float(b0.high), v_max)
+        if not b_f > 0.0:
+            raise ValueError(
+                f"barrier={barrier!r} needs braking that beats the declared d0 (b_f = "
+                f"{b_f:.4g} m/s^2 <= 0): no input stops the car; lower d0's upper bound"
+            )
+        return b_f
+
     def _lead_state_model(
         self, b0: Any, bl: Any, gap_max: float, v_max: float, alpha: float
     ) -> Any:
         """The three-state model of ``as_control_affine(barrier="stopping")``."""
         from esor_gym.model import Barrier, ControlAffineModel, Disturbance
 
-        b_f = guaranteed_braking(self.params, float(b0.high), v_max)
-        if not b_f > 0.0:
-            raise ValueError(
-                f"barrier='stopping' needs braking that beats the declared d0 (b_f = {b_f:.4g} "
-                "m/s^2 <= 0): no input stops the car; lower d0's upper bound"
-            )
+        b_f = self._stopping_braking(b0, v_max, "stopping")
         if not float(bl.low) < float(bl.high):
             raise ValueError(
                 f"barrier='stopping' makes the lead speed a state, whose declared range "
