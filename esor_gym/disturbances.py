@@ -103,6 +103,18 @@ class Bound:
             raise ValueError(f"rate2 must be >= 0 (inf: not declared), got {self.rate2!r}")
         object.__setattr__(self, "rate2", r2)
 
+    def plus(self, other: Bound) -> Bound:
+        """The bound of the sum of a signal this bounds and one ``other`` bounds (magnitudes,
+        rates, range ends and second rates add), e.g. a disturbance and a declared model
+        mismatch in the same channel."""
+        return Bound(
+            self.magnitude + other.magnitude,
+            self.rate + other.rate,
+            self.low + other.low,
+            self.high + other.high,
+            self.rate2 + other.rate2,
+        )
+
 
 class DisturbanceFamily(ABC):
     """A set of disturbance signals with bounds that hold for every member."""

@@ -2,6 +2,7 @@
 
 Usage:
     python scripts/stress.py --campaign --out results/campaign [--episodes 150] [--quick]
+        [--shield model]
     python scripts/stress.py --conservatism
     python scripts/stress.py --point-mass [--episodes 25] [--method esor]
     python scripts/stress.py --acc-stopping [--episodes 10]
@@ -12,7 +13,10 @@ full -1, uniform random, bang-bang with random switching, a PPO attacker trained
 shield with reward -h) x noise and parameter mismatch x dt in {0.005, 0.01, 0.02}, on the
 vector envs behind the batched default shield. Prints the table (episodes, steps, violations,
 worst true h, infeasible steps, interventions per row) and writes ``campaign.csv`` (resumable:
-a rerun continues where it stopped). About 100,000 episodes with the defaults.
+a rerun continues where it stopped). About 100,000 episodes with the defaults. ``--shield
+model``: the ACC's configurations behind the public model API's shield instead (the certified
+stopping barrier derived by the generic certificate, full braking as backup; its own attacker),
+written to ``campaign_model.csv`` with the backup steps and the steps outside its box.
 
 ``--conservatism``: the price of the certificate on the ACC: mean and smallest h, speed RMSE
 and intervention rate, certified default against the paper's settings, on the paper scenario
@@ -48,7 +52,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from experiments.campaign import format_table, iterate, run_campaign, totals
+from experiments.campaign import SHIELDS, format_table, iterate, run_campaign, totals
 
 import esor_gym  # noqa: F401  (registers the environments)
 from agents.envs import resolve_env_kwargs
@@ -251,7 +255,7 @@ def acc_stopping_stress(episodes: int) -> list[dict[str, Any]]:
     for profile in ("stop_and_go", "random"):
         env = gym.make("esor_gym/ACC-v0", lead_profile=profile)
         acc, b = env.unwrapped.model, env.unwrapped.disturbance_bounds
-        model = acc.as_control_affine(disturbance=(b["d0"], b["v_l"]), barrier="stopping")
+        model = env.unwrapped.control_affine_model(barrier="stopping")
         b_f = guaranteed_braking(acc.params, b["d0"].high)
         b_L, tau = max(b["v_l"].rate, b_f), acc.params.tau_d
         shields = {
@@ -306,6 +310,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="episode length [s]")
     ap.add_argument("--attacker-decisions", type=int, default=200_000)
     ap.add_argument("--quick", action="store_true", help="three configurations (seconds)")
+    ap.add_argument(
+        "--shield", choices=SHIELDS, default="builtin", help="--campaign: the shield to stress"
+    )
     ap.add_argument("--point-mass", action="store_true", help="PointMass-v0 via the model API")
     ap.add_argument(
         "--acc-stopping", action="store_true", help="the ACC's stopping barrier via the model API"
@@ -364,10 +371,12 @@ def main() -> None:
         attacker_decisions=args.attacker_decisions,
         quick=args.quick,
         progress=iterate,
+        shield=args.shield,
     )
     print(format_table(rows))
     t = totals(rows)["certified"]
-    print(f"written: {args.out}/campaign.csv")
+    tag = "" if args.shield == "builtin" else f"_{args.shield}"
+    print(f"written: {args.out}/campaign{tag}.csv")
     if t["violations"] or t["infeasible"]:
         raise SystemExit("certified rows with violations or infeasible steps: see the table")
 

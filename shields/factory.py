@@ -18,7 +18,7 @@ import gymnasium as gym
 from esor_gym.disturbances import Bound
 from esor_gym.envs.acc import ACCEnv
 from esor_gym.envs.segway import SegwayEnv
-from esor_gym.plants.acc import SPEED_LIMIT, ACCParams
+from esor_gym.plants.acc import SPEED_LIMIT, ACCParams, drag_mismatch
 from shields.certificate import CERTIFY_MODES, Check, enforce
 from shields.core import Shield, ShieldError
 from shields.methods import method_class
@@ -215,16 +215,5 @@ def _acc_mismatch(
     check = _mismatch_check(nominal, true, allowed=drag)
     if not check.passed:
         return None, [check]
-    v_max = float(cfg.get("v_max", SPEED_LIMIT))
-    df0, df1, df2 = true.f0 - nominal.f0, true.f1 - nominal.f1, true.f2 - nominal.f2
-    # |dF| is a quadratic in v: its maximum over the box is at an end or the vertex.
-    cands = [-v_max, v_max]
-    if df2 != 0.0:
-        cands.append(min(max(-df1 / (2.0 * df2), -v_max), v_max))
-    mag = max(abs(df0 + (df1 + df2 * v) * v) for v in cands) / nominal.m
-    slope = max(abs(df1 + 2.0 * df2 * v) for v in (-v_max, v_max)) / nominal.m
-    # |dv/dt| of the true plant over the box (its drag is convex: largest at an end).
-    drag_max = max(abs(true.f0 + (true.f1 + true.f2 * v) * v) for v in (-v_max, v_max))
-    accel = (nominal.u_max + drag_max) / nominal.m + d0_max
-    internal = Bound(mag, slope * accel)
+    internal = drag_mismatch(nominal, true, d0_max, float(cfg.get("v_max", SPEED_LIMIT)))
     return internal, [check]

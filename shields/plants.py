@@ -360,12 +360,7 @@ class ACCAdapter(PlantAdapter):
         self.internal = internal
         # The speed channel's total disturbance: d0 plus the declared drag mismatch.
         if internal is not None:
-            b0 = Bound(
-                b0.magnitude + internal.magnitude,
-                b0.rate + internal.rate,
-                b0.low - internal.magnitude,
-                b0.high + internal.magnitude,
-            )
+            b0 = b0.plus(internal)
         self.speed_bound = b0
         self.lead_bound = bl
         alpha_paper = 0.25 if alpha is None else check.positive("alpha", alpha)

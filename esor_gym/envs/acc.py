@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from esor_gym import disturbances as dist
+from esor_gym import validation as check
 from esor_gym.disturbances import Bound, DisturbanceFamily
 from esor_gym.envs._base import (
     DEFAULT_DT,
@@ -19,7 +20,14 @@ from esor_gym.envs._base import (
     signal_pair,
 )
 from esor_gym.envs._raster import Canvas
-from esor_gym.plants.acc import SPEED_LIMIT, ACCModel, ACCParams, certified_gap, guaranteed_braking
+from esor_gym.plants.acc import (
+    SPEED_LIMIT,
+    ACCModel,
+    ACCParams,
+    certified_gap,
+    drag_mismatch,
+    guaranteed_braking,
+)
 
 __all__ = ["ACCEnv"]
 
@@ -243,6 +251,42 @@ class ACCEnv(PlantEnv):
         h, cost, terminated, truncated = self.outcome(self._x, self._k, self.max_episode_steps)
         reward = self.reward(self._x[0], a, terminated)
         return self._observe(), reward, terminated, truncated, self._info(h, cost)
+
+    def control_affine_model(
+        self, *, barrier: str = "stopping", lead_spread: float | None = None, **kwargs: Any
+    ) -> Any:
+        """This env's plant through the public model API, with the env's declarations:
+        :meth:`ACCModel.as_control_affine` of the nominal model with ``d0`` widened by the
+        declared drag mismatch of ``params`` against ``nominal_params``
+        (:func:`~esor_gym.plants.acc.drag_mismatch`) and the lead's bound.
+
+        ``lead_spread`` (m/s, ``barrier="stopping"`` with a constant lead): that barrier makes
+        the lead speed a state, and a constant lead's declared range is a single speed. With it,
+        the lead is declared as one whose speed may move by up to ``lead_spread`` about its
+        constant (the range clipped at 0), with ``|a_l|`` and ``|a_l'|`` up to ``lead_spread``
+        per s and per s^2: a wider bound than the truth (``a_l = 0``), and so a sound one.
+        Other keywords go to :meth:`ACCModel.as_control_affine`. Raises ``ValueError`` where
+        a parameter other than drag differs from the nominal one (it scales the input)."""
+        b0, bl = self.disturbance_bounds["d0"], self.disturbance_bounds["v_l"]
+        internal = drag_mismatch(
+            self.model.params,
+            self.true_model.params,
+            b0.magnitude,
+            kwargs.get("v_max", SPEED_LIMIT),
+        )
+        if internal is not None:
+            b0 = b0.plus(internal)
+        if lead_spread is not None:
+            spread = check.positive("lead_spread", lead_spread)
+            if bl.low < bl.high:
+                raise ValueError(
+                    "lead_spread declares a range for a constant lead; this env's lead "
+                    f"varies over [{bl.low:g}, {bl.high:g}] m/s already"
+                )
+            bl = Bound(
+                bl.high + spread, spread, max(bl.low - spread, 0.0), bl.high + spread, spread
+            )
+        return self.model.as_control_affine(disturbance=(b0, bl), barrier=barrier, **kwargs)
 
     def barrier_and_failure(self, x: Sequence[Any]) -> tuple[Any, Any]:
         """``(h, collided)`` at ``x = (v_f, D)``: ``h = D - tau_d v_f`` [m] and the collision

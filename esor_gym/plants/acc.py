@@ -20,6 +20,7 @@ under sustained braking (``F_r`` is then evaluated as written).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from esor_gym import validation as check
+from esor_gym.disturbances import Bound
 from esor_gym.plants._common import FloatArray, Num, as_inputs, as_states, scalar_or_array
 
 __all__ = [
@@ -241,7 +243,8 @@ class ACCModel:
             raise ValueError(
                 f"barrier='stopping' makes the lead speed a state, whose declared range "
                 f"[{bl.low:g}, {bl.high:g}] is a single speed here (a constant lead): use "
-                "barrier='headway' or 'wall', or declare a range"
+                "barrier='headway' or 'wall', or declare a range (ACCEnv.control_affine_model's "
+                "lead_spread)"
             )
         b_l, jerk = float(bl.rate), float(bl.rate2)
         if not math.isfinite(jerk):
@@ -380,6 +383,42 @@ def guaranteed_braking(params: ACCParams, d0_high: float, v_max: float = SPEED_L
         p.f0 + (p.f1 + p.f2 * v) * v for v in (v_star, -v_max, v_max)
     )  # F_r is convex: its minimum over the box is at the vertex or an end
     return (p.u_max + min(f_min, 0.0)) / p.m - d0_high
+
+
+def drag_mismatch(
+    nominal: ACCParams, true: ACCParams, d0_max: float, v_max: float = SPEED_LIMIT
+) -> Bound | None:
+    """The declared bound of the speed channel's drag mismatch ``(F_nominal(v) - F_true(v)) /
+    m`` over ``|v_f| <= v_max`` (``None`` where the drag coefficients agree), with its rate
+    ``|dF/dv| |dv_f/dt| / m`` (``|dv_f/dt|`` of the true plant over the box, ``d0`` up to
+    ``d0_max``). Only drag may differ for this to be the whole mismatch: raises ``ValueError``
+    naming any other parameter that differs (one that scales the input puts ``(g - g_nominal)
+    u`` into the total disturbance, whose rate the input's jumps leave unbounded).
+    """
+    others = [
+        f.name
+        for f in dataclasses.fields(nominal)
+        if f.name not in ("f0", "f1", "f2") and getattr(nominal, f.name) != getattr(true, f.name)
+    ]
+    if others:
+        raise ValueError(
+            f"true parameters differ from the nominal ones ({', '.join(others)}): only a drag "
+            "mismatch is a bounded disturbance of the speed channel (a parameter that scales "
+            "the input puts (g - g_nominal) u into it); use nominal_params=params"
+        )
+    df0, df1, df2 = true.f0 - nominal.f0, true.f1 - nominal.f1, true.f2 - nominal.f2
+    if df0 == df1 == df2 == 0.0:
+        return None
+    # |dF| is a quadratic in v: its maximum over the box is at an end or the vertex.
+    cands = [-v_max, v_max]
+    if df2 != 0.0:
+        cands.append(min(max(-df1 / (2.0 * df2), -v_max), v_max))
+    mag = max(abs(df0 + (df1 + df2 * v) * v) for v in cands) / nominal.m
+    slope = max(abs(df1 + 2.0 * df2 * v) for v in (-v_max, v_max)) / nominal.m
+    # |dv/dt| of the true plant over the box (its drag is convex: largest at an end).
+    drag_max = max(abs(true.f0 + (true.f1 + true.f2 * v) * v) for v in (-v_max, v_max))
+    accel = (nominal.u_max + drag_max) / nominal.m + d0_max
+    return Bound(mag, slope * accel)
 
 
 def stopping_form(b_f: float, b_l: float) -> str:

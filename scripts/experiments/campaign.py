@@ -14,8 +14,16 @@ the lead speed measured too, larger noise); ``mismatch`` (ACC: drag coefficients
 100 %, a declared internal disturbance the certificate covers; Segway: the body 5 % heavier,
 which scales the input and is refused).
 
-Results are rows of :class:`CampaignRow`, written to ``campaign.csv`` after every
-configuration (atomically), so an interrupted campaign resumes where it stopped.
+``shield="model"`` runs the ACC's configurations behind the public model API instead
+(:func:`model_shielded`): the env's plant as a :class:`~esor_gym.model.ControlAffineModel` with
+the certified stopping-distance barrier, whose certificate the generic model shield derives, and
+full braking as its backup over the ESOs' start-up transient. Its attacker is trained behind that
+shield. The Segway has no model-API counterpart of its certified shield (its viability backup
+is a state-feedback law; the model shield's backup is a constant input).
+
+Results are rows of :class:`CampaignRow`, written to ``campaign.csv`` (``campaign_model.csv``
+for the model shield) after every configuration (atomically), so an interrupted campaign
+resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -40,13 +48,16 @@ from esor_gym.plants.segway import SegwayParams
 from shields._io import write_atomic
 from shields.batch import ShieldedVectorEnv
 from shields.certificate import UncertifiedWarning
+from shields.wrappers import ModelShieldedVectorEnv, with_rounding
 
 __all__ = [
     "POLICIES",
+    "SHIELDS",
     "CampaignConfig",
     "CampaignRow",
     "campaign_configs",
     "format_table",
+    "model_shielded",
     "run_campaign",
     "run_config",
     "totals",
@@ -77,6 +88,12 @@ _SEGWAY_VARIANTS: dict[str, dict[str, Any]] = {
     "mismatch": {"params": SegwayParams(m=1.05 * 44.798)},
 }
 PERIODS: tuple[float, ...] = (0.005, 0.01, 0.02)
+#: The shields a campaign runs (``shield=``): the built-in default, or the ACC's certified
+#: barrier through the public model API (:func:`model_shielded`; ACC configurations only).
+SHIELDS: tuple[str, ...] = ("builtin", "model")
+#: A constant lead's declared speed spread for the model shield [m/s] (its stopping barrier
+#: makes the lead speed a state; see ``ACCEnv.control_affine_model``).
+LEAD_SPREAD = 0.5
 
 
 @dataclass(frozen=True)
@@ -117,6 +134,10 @@ class CampaignRow:
         interventions: share of steps on which the shield changed the input;
         uncertified_starts: episodes that started outside the certified set;
         terminated: collisions or falls.
+        backup: steps on which the model shield applied its backup input (the rows could not
+            be met within the ESOs' start-up transient; not infeasible steps; 0 for the
+            built-in shield); outside_box: steps the model shield flagged outside its state
+            box (its certificate's assumption).
     """
 
     plant: str
@@ -133,10 +154,16 @@ class CampaignRow:
     interventions: float
     uncertified_starts: int
     terminated: int
+    backup: int = 0
+    outside_box: int = 0
 
 
-def campaign_configs(quick: bool = False) -> list[CampaignConfig]:
-    """The campaign's configurations (``quick``: three of them, for the tests)."""
+def campaign_configs(quick: bool = False, shield: str = "builtin") -> list[CampaignConfig]:
+    """The campaign's configurations (``quick``: three of them, for the tests; ``shield="model"``:
+    the ACC's only)."""
+    _check_shield(shield)
+    if shield == "model":
+        return [c for c in campaign_configs(quick) if c.plant == "ACC"]
     if quick:
         return [
             CampaignConfig("ACC", "paper/constant", "clean", 0.01, {}),
@@ -159,6 +186,39 @@ def campaign_configs(quick: bool = False) -> list[CampaignConfig]:
             for name, extra in _SEGWAY_VARIANTS.items():
                 out.append(CampaignConfig("Segway", d, name, dt, {"disturbance": d, **extra}))
     return out
+
+
+def _check_shield(shield: str) -> None:
+    if shield not in SHIELDS:
+        raise ValueError(f"unknown shield {shield!r}; valid: {', '.join(SHIELDS)}")
+
+
+def model_shielded(venv: Any, **settings: Any) -> ModelShieldedVectorEnv:
+    """An ACC vector env behind the public model API's shield: the env's
+    ``control_affine_model`` (the certified stopping-distance barrier; a constant lead declared
+    within :data:`LEAD_SPREAD`, a drag mismatch as a wider ``d0``) and full braking as
+    ``backup_input``. Where the env measures the lead speed too, the shield reads the outputs
+    ``(v_f, D)`` and their noise bounds: that model's outputs' relative degrees already add up
+    to its three states, so a measured lead speed would be a redundant output. ``settings`` go
+    to :class:`~shields.wrappers.ModelShieldedVectorEnv` (e.g. ``certify="off"``)."""
+    proto = venv.prototype
+    lead = proto.disturbance_bounds["v_l"]
+    model = proto.control_affine_model(lead_spread=None if lead.low < lead.high else LEAD_SPREAD)
+    if proto.lead_speed_measured:
+        space = venv.single_observation_space
+        outputs = gym.spaces.Box(space.low[:2], space.high[:2], dtype=space.dtype)
+        noise = np.asarray(proto.noise_bound, dtype=np.float64)[:2]
+        settings["outputs"] = lambda obs: np.asarray(obs, dtype=np.float64)[:, :2]
+        settings["noise_bound"] = with_rounding(noise, model, outputs)
+    return ModelShieldedVectorEnv(venv, model, backup_input=-proto.model.params.u_max, **settings)
+
+
+def _shielded(shield: str, venv: Any) -> Any:
+    """``venv`` behind the campaign's shield, run whether or not it is certified."""
+    _check_shield(shield)
+    if shield == "model":
+        return model_shielded(venv, certify="off")
+    return ShieldedVectorEnv(venv, "esor", certify="off")
 
 
 # -- policies ------------------------------------------------------------------------------------
@@ -228,8 +288,9 @@ def train_attacker(
     env_kwargs: dict[str, Any] | None = None,
     seed: int = 0,
     n_envs: int = 16,
+    shield: str = "builtin",
 ) -> Any:
-    """PPO trained behind the default shield to minimise ``h`` (cached at ``path``)."""
+    """PPO trained behind the campaign's ``shield`` to minimise ``h`` (cached at ``path``)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecMonitor
 
@@ -241,7 +302,7 @@ def train_attacker(
     venv = gym.make_vec(
         env_id, num_envs=n_envs, vectorization_mode="vector_entry_point", **(env_kwargs or {})
     )
-    shielded = ShieldedVectorEnv(venv, "esor", certify="off")
+    shielded = _shielded(shield, venv)
     env = VecMonitor(SB3VecEnv(_AttackerEnv(shielded, np.asarray(scale), h_scale)))
     env.seed(seed)
     model = PPO(
@@ -273,8 +334,10 @@ def run_config(
     seconds: float = 20.0,
     attacker: Any = None,
     seed: int = 0,
+    shield: str = "builtin",
 ) -> list[CampaignRow]:
-    """Run one configuration: ``episodes`` per policy, one episode each, ``seconds`` long."""
+    """Run one configuration: ``episodes`` per policy, one episode each, ``seconds`` long,
+    behind the campaign's ``shield``."""
     steps = max(1, round(seconds / cfg.dt))
     n = episodes * len(POLICIES)
     venv = gym.make_vec(
@@ -287,7 +350,7 @@ def run_config(
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UncertifiedWarning)
-        env = ShieldedVectorEnv(venv, "esor", certify="off")
+        env = _shielded(shield, venv)
         certified = env.shield.certificate.certified
         obs, info = env.reset(seed=seed)
     rng = np.random.default_rng(seed + 1)
@@ -299,6 +362,8 @@ def run_config(
     n_steps = np.zeros(n, dtype=np.int64)
     infeasible = np.zeros(n, dtype=np.int64)
     intervened = np.zeros(n, dtype=np.int64)
+    backup = np.zeros(n, dtype=np.int64)
+    outside = np.zeros(n, dtype=np.int64)
     terminated = np.zeros(n, dtype=bool)
     for _ in range(steps):
         acts = pol.actions(np.asarray(obs, dtype=np.float64))
@@ -309,8 +374,13 @@ def run_config(
         if done.any():
             h = np.where(done, info["final_info"]["h"], h)
         n_steps += alive
-        infeasible += alive & ~s["feasible"]
+        # the episode's counter, copied before a finished sub-env restarts (it leaves out the
+        # start-up transient's steps a certified backup covers)
+        np.copyto(infeasible, s["infeasible"], where=alive)
         intervened += alive & s["intervened"]
+        if "backup" in s:
+            backup += alive & s["backup"]
+            outside += alive & s["outside_box"]
         np.minimum(h_min, np.where(alive, h, np.inf), out=h_min)
         terminated |= alive & term
         alive &= ~done
@@ -337,6 +407,8 @@ def run_config(
                 interventions=float(intervened[sl].sum()) / max(total, 1),
                 uncertified_starts=int(np.count_nonzero(~start_ok[sl])),
                 terminated=int(np.count_nonzero(terminated[sl])),
+                backup=int(backup[sl].sum()),
+                outside_box=int(outside[sl].sum()),
             )
         )
     return rows
@@ -353,6 +425,8 @@ def _read_rows(path: Path) -> list[CampaignRow]:
         for rec in csv.DictReader(fh):
             kw: dict[str, Any] = {}
             for f in fields(CampaignRow):
+                if f.name not in rec:  # a column newer than the file: its default
+                    continue
                 v = rec[f.name]
                 kw[f.name] = (
                     v == "True"
@@ -385,8 +459,10 @@ def run_campaign(
     quick: bool = False,
     seed: int = 0,
     progress: Callable[[Sequence[Any]], Iterable[Any]] | None = None,
+    shield: str = "builtin",
 ) -> list[CampaignRow]:
-    """Run (or resume) the campaign; ``campaign.csv`` in ``out_dir`` holds every finished row.
+    """Run (or resume) the campaign; ``campaign.csv`` (``campaign_model.csv`` for
+    ``shield="model"``) in ``out_dir`` holds every finished row.
 
     Args:
         out_dir: output directory (created); a rerun skips the configurations already there.
@@ -394,31 +470,38 @@ def run_campaign(
         seconds: episode length [s].
         attacker_decisions: PPO training budget of each plant's attacker.
         quick: the three configurations of :func:`campaign_configs` ``(quick=True)``.
-        seed: base seed (configuration i uses ``seed + 1000 i``).
+        seed: base seed (configuration i of the whole campaign uses ``seed + 1000 i``).
         progress: wraps the configuration list for display.
+        shield: one of :data:`SHIELDS` (see the module docstring); each has its own attackers.
     """
+    configs = campaign_configs(quick, shield)
+    # seeds by the position in the whole campaign: a model-shield row meets the same episodes
+    # (disturbances, leads, starts) as the built-in row of its configuration
+    index = {c.key: i for i, c in enumerate(campaign_configs(quick))}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / "campaign.csv"
+    tag = "" if shield == "builtin" else f"_{shield}"
+    csv_path = out / f"campaign{tag}.csv"
     rows = _read_rows(csv_path)
     done = {(r.plant, r.scenario, r.variant, r.dt) for r in rows}
-    configs = campaign_configs(quick)
     attackers: dict[str, Any] = {}
     if attacker_decisions > 0:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UncertifiedWarning)
             attackers[ACC] = train_attacker(
                 ACC,
-                out / "attacker_acc.zip",
+                out / f"attacker_acc{tag}.zip",
                 attacker_decisions,
                 env_kwargs={"disturbance": "random", "lead_profile": "random"},
                 seed=seed,
+                shield=shield,
             )
-            attackers[SEGWAY] = train_attacker(
-                SEGWAY, out / "attacker_segway.zip", attacker_decisions, seed=seed
-            )
+            if any(c.plant == "Segway" for c in configs):
+                attackers[SEGWAY] = train_attacker(
+                    SEGWAY, out / "attacker_segway.zip", attacker_decisions, seed=seed
+                )
     todo = [
-        (i, c) for i, c in enumerate(configs) if (c.plant, c.scenario, c.variant, c.dt) not in done
+        (index[c.key], c) for c in configs if (c.plant, c.scenario, c.variant, c.dt) not in done
     ]
     for i, cfg in progress(todo) if progress is not None else todo:
         rows.extend(
@@ -428,6 +511,7 @@ def run_campaign(
                 seconds=seconds,
                 attacker=attackers.get(cfg.env_id),
                 seed=seed + 1000 * i,
+                shield=shield,
             )
         )
         _write_rows(csv_path, rows)
@@ -448,30 +532,45 @@ def totals(rows: Iterable[CampaignRow]) -> dict[str, dict[str, float]]:
             "infeasible": sum(r.infeasible for r in sel),
             "terminated": sum(r.terminated for r in sel),
             "uncertified_starts": sum(r.uncertified_starts for r in sel),
+            "backup": sum(r.backup for r in sel),
+            "outside_box": sum(r.outside_box for r in sel),
             "worst_h": min((r.worst_h for r in sel), default=math.nan),
         }
     return out
 
 
 def format_table(rows: Sequence[CampaignRow]) -> str:
-    """The campaign table as fixed-width text, then the totals."""
+    """The campaign table as fixed-width text, then the totals (the model shield's columns,
+    uncertified starts, backup steps and steps outside its box, where any row has them)."""
+    extra = any(r.backup or r.outside_box for r in rows)
     head = (
         f"{'plant':<7}{'scenario':<22}{'variant':<15}{'dt':>6} {'policy':<10}{'cert':>5}"
         f"{'episodes':>9}{'steps':>11}{'viol':>6}{'worst h':>11}{'infeas':>8}{'interv':>8}"
     )
+    if extra:
+        head += f"{'unc st':>8}{'backup':>8}{'outside':>9}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(
+        line = (
             f"{r.plant:<7}{r.scenario:<22}{r.variant:<15}{r.dt:>6g} {r.policy:<10}"
             f"{'yes' if r.certified else 'no':>5}{r.episodes:>9}{r.steps:>11}{r.violations:>6}"
             f"{r.worst_h:>11.4g}{r.infeasible:>8}{r.interventions:>8.1%}"
         )
+        if extra:
+            line += f"{r.uncertified_starts:>8}{r.backup:>8}{r.outside_box:>9}"
+        lines.append(line)
     lines.append("")
     for label, t in totals(rows).items():
         lines.append(
             f"{label}: {t['rows']} rows, {t['episodes']} episodes, {t['steps']} steps, "
             f"{t['violations']} violations, {t['infeasible']} infeasible steps, "
             f"{t['terminated']} collisions/falls, worst h {t['worst_h']:.4g}"
+            + (
+                f", {t['uncertified_starts']} uncertified starts, {t['backup']} backup steps, "
+                f"{t['outside_box']} steps outside the box"
+                if extra
+                else ""
+            )
         )
     return "\n".join(lines)
 
