@@ -5,11 +5,14 @@ from __future__ import annotations
 import csv
 import math
 
+import gymnasium as gym
 import pytest
 from experiments.campaign import (
     POLICIES,
+    _read_rows,
     campaign_configs,
     format_table,
+    model_shielded,
     run_campaign,
     run_config,
     totals,
@@ -61,3 +64,63 @@ def test_stop_and_go_rows_at_the_longest_period() -> None:
     assert all(r.certified for r in rows)
     assert sum(r.violations for r in rows) == 0 and sum(r.infeasible for r in rows) == 0
     assert min(r.worst_h for r in rows) >= 0.0 and math.isfinite(rows[0].worst_h)
+
+
+def test_the_model_shield_arm_runs_the_acc_rows_through_the_public_api(tmp_path) -> None:
+    """``shield="model"``: the ACC's configurations (the Segway has no model-API counterpart)
+    behind ``ModelShieldedVectorEnv`` with the env's certified stopping model and full braking
+    as its backup. Both quick configurations are certified by the generic certificate; no true
+    h < 0 and no infeasible step; the backup acts within the start-up transient only (at most
+    its settle steps per episode); the rows go to their own CSV, which an older file without
+    the new columns still reads. A constant lead behind the paper's 0.2 g disturbance starts
+    outside that model's stopping set (its one stopping form is the RSS one): those starts are
+    counted, not hidden."""
+    rows = run_campaign(
+        tmp_path, episodes=2, seconds=1.0, attacker_decisions=256, quick=True, shield="model"
+    )
+    assert [c.plant for c in campaign_configs(quick=True, shield="model")] == ["ACC", "ACC"]
+    assert len(rows) == 2 * len(POLICIES) and all(r.certified for r in rows)
+    t = totals(rows)["certified"]
+    assert t["violations"] == 0 and t["infeasible"] == 0 and t["worst_h"] >= 0.0
+    venv = gym.make_vec(
+        "esor_gym/ACC-v0",
+        2,
+        vectorization_mode="vector_entry_point",
+        disturbance="random",
+        lead_profile="random",
+        dt=0.02,
+    )
+    settle = model_shielded(venv).shield.single.settle_steps
+    for r in rows:
+        if r.scenario == "random/random":
+            assert 0 < r.backup <= settle * r.episodes
+    paper = [r for r in rows if r.scenario == "paper/constant"]
+    assert all(r.uncertified_starts == r.episodes for r in paper)
+    assert (tmp_path / "campaign_model.csv").exists() and not (tmp_path / "campaign.csv").exists()
+    assert "backup steps" in format_table(rows)
+    # a CSV written before the backup and outside-box columns existed
+    old = tmp_path / "old.csv"
+    text = (tmp_path / "campaign_model.csv").read_text().splitlines()
+    head = text[0].split(",")
+    keep = [i for i, name in enumerate(head) if name not in ("backup", "outside_box")]
+    old.write_text("\n".join(",".join(line.split(",")[i] for i in keep) for line in text) + "\n")
+    assert [r.backup for r in _read_rows(old)] == [0] * len(rows)
+    with pytest.raises(ValueError, match="unknown shield 'oracle'; valid: builtin, model"):
+        campaign_configs(shield="oracle")
+
+
+def test_the_stress_script_runs_the_model_arm(tmp_path, monkeypatch, capsys) -> None:
+    """``scripts/stress.py --campaign --quick --shield model``: the table with the model
+    shield's columns and its CSV; an unknown shield is refused by argparse."""
+    import stress
+
+    argv = ["stress.py", "--campaign", "--quick", "--shield", "model", "--out", str(tmp_path)]
+    argv += ["--episodes", "1", "--seconds", "0.5", "--attacker-decisions", "0"]
+    monkeypatch.setattr("sys.argv", argv)
+    stress.main()
+    out = capsys.readouterr().out
+    assert "certified: 10 rows, 10 episodes" in out and "backup steps" in out
+    assert f"written: {tmp_path}/campaign_model.csv" in out
+    monkeypatch.setattr("sys.argv", ["stress.py", "--campaign", "--shield", "oracle"])
+    with pytest.raises(SystemExit):
+        stress.main()

@@ -1522,3 +1522,47 @@ def test_model_baselines_absorb_the_rounded_action_and_ignore_the_declared_start
     assert info["shield"]["start_certified"]
     fast = ModelShield(point_mass_model(), dt=0.01, method="dob", k_b=1e6, start_at_rest=True)
     assert fast.certificate.certified and np.all(np.isfinite(fast.disturbance_error))
+
+
+def test_an_envs_control_affine_model_declares_its_drag_mismatch_and_a_constant_leads_spread():
+    """``ACCEnv.control_affine_model``: the env's plant through the public API with the env's
+    declarations. A drag mismatch (``params`` against ``nominal_params``) widens ``d0`` by
+    :func:`drag_mismatch`, whose magnitude is the largest ``|F_nominal(v) - F_true(v)| / m``
+    over ``|v| <= 40`` (attained at an end or the vertex: sampled here to 1e-9) and whose rate
+    bounds ``|dF/dv| |dv/dt| / m``; the built-in shield's speed channel has the same bound. A
+    constant lead's single speed is refused by the stopping barrier unless ``lead_spread``
+    declares a range; a parameter that scales the input is refused by name."""
+    from esor_gym.disturbances import Bound
+    from esor_gym.plants.acc import ACCParams, drag_mismatch
+
+    true = ACCParams(f0=0.2, f1=6.0, f2=0.3)
+    env = gym.make("esor_gym/ACC-v0", params=true, lead_profile="stop_and_go").unwrapped
+    nominal, d0 = env.model.params, env.disturbance_bounds["d0"]
+    mis = drag_mismatch(nominal, true, d0.magnitude)
+    v = np.linspace(-40.0, 40.0, 400_001)
+    gap = np.abs((true.f0 - nominal.f0) + ((true.f1 - nominal.f1) + (true.f2 - nominal.f2) * v) * v)
+    assert np.max(gap) / nominal.m == pytest.approx(mis.magnitude, rel=1e-9)
+    slope = np.abs((true.f1 - nominal.f1) + 2.0 * (true.f2 - nominal.f2) * v) / nominal.m
+    accel = (nominal.u_max + np.max(np.abs(true.f0 + (true.f1 + true.f2 * v) * v))) / nominal.m
+    assert np.max(slope) * (accel + d0.magnitude) == pytest.approx(mis.rate, rel=1e-9)
+    model = env.control_affine_model()
+    (speed,) = [d for d in model.disturbances if d.name == "d0"]
+    assert speed.magnitude == pytest.approx(d0.magnitude + mis.magnitude, rel=1e-15)
+    assert speed.rate == pytest.approx(d0.rate + mis.rate, rel=1e-15)
+    assert speed.range == pytest.approx((d0.low - mis.magnitude, d0.high + mis.magnitude))
+    assert make_shield(env, "esor").adapter.speed_bound.magnitude == speed.magnitude
+    assert drag_mismatch(nominal, nominal, 1.0) is None
+    assert d0.plus(Bound(1.0, 2.0, -0.5, 1.0, 3.0)) == Bound(
+        d0.magnitude + 1.0, d0.rate + 2.0, d0.low - 0.5, d0.high + 1.0, d0.rate2 + 3.0
+    )
+    with pytest.raises(ValueError, match=r"differ from the nominal ones \(m\)"):
+        gym.make("esor_gym/ACC-v0", params=ACCParams(m=1700.0)).unwrapped.control_affine_model()
+    constant = gym.make("esor_gym/ACC-v0").unwrapped
+    with pytest.raises(ValueError, match=r"a single speed here.*lead_spread"):
+        constant.control_affine_model()
+    spread = constant.control_affine_model(lead_spread=0.5)
+    v_l = constant.disturbance_bounds["v_l"].high
+    assert spread.state_low[2] == pytest.approx(v_l - 0.5)
+    assert spread.state_high[2] == pytest.approx(v_l + 0.5)
+    with pytest.raises(ValueError, match="varies over"):
+        env.control_affine_model(lead_spread=0.5)
