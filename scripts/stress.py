@@ -52,7 +52,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from experiments.campaign import SHIELDS, format_table, iterate, run_campaign, totals
+from experiments.campaign import SHIELDS, format_table, iterate, run_campaign
 
 import esor_gym  # noqa: F401  (registers the environments)
 from agents.envs import resolve_env_kwargs
@@ -374,11 +374,16 @@ def main() -> None:
         shield=args.shield,
     )
     print(format_table(rows))
-    t = totals(rows)["certified"]
     tag = "" if args.shield == "builtin" else f"_{args.shield}"
     print(f"written: {args.out}/campaign{tag}.csv")
-    if t["violations"] or t["infeasible"]:
-        raise SystemExit("certified rows with violations or infeasible steps: see the table")
+    bad = [r for r in rows if r.certified and (r.violations or r.infeasible)]
+    if bad:
+        # a start outside the certified set is not covered by the certificate
+        covered = sum(r.uncertified_starts == 0 for r in bad)
+        raise SystemExit(
+            f"{len(bad)} certified rows with violations or infeasible steps, {covered} of them "
+            "with every start certified: see the table"
+        )
 
 
 if __name__ == "__main__":
