@@ -90,9 +90,18 @@ class Interval:
 
     def __pow__(self, k: Any) -> Interval:
         """``x^k`` for an integer ``k`` (even powers are >= 0 and tight at 0; negative powers
-        are ``1 / x^-k``, for intervals away from 0)."""
+        are ``1 / x^-k``, for intervals away from 0), or a real ``k`` on intervals ``>= 0``
+        (``> 0`` for ``k < 0``), where ``x^k`` is monotonic (e.g. SymPy's derivatives of
+        ``sqrt``)."""
         if float(k) != int(k):
-            raise ValueError(f"Interval powers are implemented for integers, got {k!r}")
+            k = float(k)
+            if not (np.all(self.lo > 0.0) or (k > 0.0 and np.all(self.lo >= 0.0))):
+                raise ValueError(
+                    f"Interval powers with a non-integer exponent ({k!r}) need an interval "
+                    f"{'>= 0' if k > 0 else '> 0'}"
+                )
+            a, b = self.lo**k, self.hi**k
+            return Interval(a, b) if k > 0 else Interval(b, a)
         k = int(k)
         if k < 0:
             return 1.0 / (self**-k)
@@ -155,6 +164,44 @@ _INTERVAL_FUNCS = {
 }
 
 
+def _has_real_power(expr: Any) -> bool:
+    """Whether ``expr`` holds a non-integer power of an expression in its symbols."""
+    return any(not p.exp.is_Integer for p in expr.atoms(sp.Pow) if p.base.free_symbols)
+
+
+def _factored_bases(expr: Any) -> Any:
+    """``expr`` with the base of every non-integer or negative power of a sum factored: a
+    polynomial base as its factored non-constant part plus its constant, any other as
+    :func:`sympy.factor` gives it where that pulls out a common factor or power (whose bases
+    are then rewritten in turn). Expressions without a non-integer power are returned as they are.
+    See :func:`interval_function`."""
+    expr = sp.sympify(expr)
+    if not _has_real_power(expr):
+        return expr
+
+    def target(e: Any) -> bool:
+        return bool(e.is_Pow and e.base.is_Add and (not e.exp.is_Integer or e.exp < 0))
+
+    def factored(e: Any) -> Any:
+        const, rest = e.base.as_coeff_Add()
+        if rest.is_Add and rest.is_polynomial(*rest.free_symbols):
+            base = sp.factor(rest) + const
+        elif not e.base.is_polynomial(*e.base.free_symbols):
+            base = sp.factor(e.base)
+            if not (base.is_Mul or base.is_Pow):  # no common factor: keep the form it had
+                return e
+        else:
+            return e
+        return e if base == e.base else sp.Pow(base, e.exp)
+
+    for _ in range(4):  # a factored base's own factors are powers of sums in turn
+        new = expr.replace(target, factored)
+        if new == expr:
+            break
+        expr = new
+    return expr
+
+
 def interval_function(
     args: Sequence[sp.Symbol], exprs: Sequence[sp.Expr]
 ) -> Callable[..., list[Interval]]:
@@ -162,9 +209,16 @@ def interval_function(
 
     The arguments may hold arrays (one entry per cell): every expression is evaluated for all
     cells at once. Supported: ``+ - *``, division by intervals away from 0, integer powers,
-    ``sin``, ``cos``, ``sqrt`` (of intervals >= 0), ``exp``.
+    ``sin``, ``cos``, ``sqrt`` (of intervals >= 0), ``exp``, real powers of intervals >= 0.
+    The base of a non-integer or negative power of a polynomial is evaluated with its
+    non-constant part factored (SymPy's
+    ``expand`` turns ``sqrt((v - w)^2 + 1)`` into ``sqrt(v^2 - 2 v w + w^2 + 1)``, whose
+    interval reaches below 0 on a cell; ``(v - w)^2 + 1`` does not): the same function, a
+    tighter enclosure.
     """
-    fn = sp.lambdify(tuple(args), list(exprs), modules=[_INTERVAL_FUNCS, "numpy"])
+    fn = sp.lambdify(
+        tuple(args), [_factored_bases(e) for e in exprs], modules=[_INTERVAL_FUNCS, "numpy"]
+    )
 
     def evaluate(*vals: Interval) -> list[Interval]:
         shape = np.broadcast(*(v.lo for v in vals)).shape if vals else ()

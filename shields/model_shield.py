@@ -70,7 +70,13 @@ from scipy import ndimage
 from esor_gym.model import ControlAffineModel
 from shields._validation import count, flag, per_entry
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
-from shields.intervals import Interval, cells_per_dim, grid_cells, interval_function
+from shields.intervals import (
+    Interval,
+    _has_real_power,
+    cells_per_dim,
+    grid_cells,
+    interval_function,
+)
 from shields.model_methods import (
     MODEL_METHODS,
     BatchModelMethod,
@@ -378,6 +384,14 @@ def _decide(
     return U, info
 
 
+def _expanded(expr: Any) -> Any:
+    """``sympy.expand(expr)`` for the interval tables, except where ``expr`` holds a
+    non-integer power (a square root): expanding splits ``(v - w) A(v - w)`` into ``v A - w
+    A``, whose interval loses the cancellation and, on the sampled-data table's fixed cells,
+    never regains it."""
+    return expr if _has_real_power(expr) else sp.expand(expr)
+
+
 class ModelShield:
     """The ESOR-QP filter for a :class:`~esor_gym.model.ControlAffineModel` (see module doc).
 
@@ -664,7 +678,7 @@ class ModelShield:
             psi_dot += sum(ek * dk for ek, dk in zip(parts[1 + m :], d, strict=True))
             ddt = sum(sp.diff(psi_dot, xi) * fi for xi, fi in zip(x, model.rhs_exprs, strict=True))
             ddt += sum(sp.diff(psi_dot, dk) * ddk for dk, ddk in zip(d, dd, strict=True))
-            rates.append(sp.expand(ddt))
+            rates.append(_expanded(ddt))
         vals = interval_function((*x, *u, *d, *dd), rates)(*X, *U, *D, *DD)
         table = np.stack([v.abs_max().reshape(counts) for v in vals])
         near = np.stack([ndimage.maximum_filter(t, size=3, mode="nearest") for t in table])
@@ -741,7 +755,7 @@ class ModelShield:
         # boundary of the set pass where the rows hold on their safe part.
         tops = [bc.psi[-1] for bc in model.barrier_chains]
         drift = [
-            sp.expand(bc.a - bc.alphas[-1] * top)
+            _expanded(bc.a - bc.alphas[-1] * top)
             for bc, top in zip(model.barrier_chains, tops, strict=True)
         ]
         top_grads = [sp.diff(t, xi) for t in tops for xi in model.x]
@@ -1035,12 +1049,17 @@ class ModelShield:
                 self._warned_start = True
 
     def _inside(self, xhat: FloatArray, e_x: FloatArray) -> Any:
-        """Whether every HOCBF level is provably non-negative on the box ``xhat -+ e_x`` (per
-        row of an ``(N, n)`` ``xhat``): the start check of the single and the batched shield."""
-        vals = self._psi_fn(
-            *(Interval(xhat[..., j] - e_x[j], xhat[..., j] + e_x[j]) for j in range(self.model.n))
-        )
-        ok: Any = True
+        """Whether every HOCBF level is provably non-negative on the box ``xhat -+ e_x`` within
+        the model's state box, where the true state is by assumption (per row of an ``(N, n)``
+        ``xhat``; an estimate whose error box misses the state box is not inside): the start
+        check of the single and the batched shield."""
+        model = self.model
+        lo = np.maximum(xhat - e_x, model.state_low)
+        hi = np.minimum(xhat + e_x, model.state_high)
+        meets = np.all(lo <= hi, axis=-1)
+        hi = np.maximum(hi, lo)
+        vals = self._psi_fn(*(Interval(lo[..., j], hi[..., j]) for j in range(model.n)))
+        ok: Any = meets
         for v in vals:
             ok = ok & (v.lo >= 0.0)
         return ok

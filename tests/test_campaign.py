@@ -72,9 +72,9 @@ def test_the_model_shield_arm_runs_the_acc_rows_through_the_public_api(tmp_path)
     as its backup. Both quick configurations are certified by the generic certificate; no true
     h < 0 and no infeasible step; the backup acts within the start-up transient only (at most
     its settle steps per episode); the rows go to their own CSV, which an older file without
-    the new columns still reads. A constant lead behind the paper's 0.2 g disturbance starts
-    outside that model's stopping set (its one stopping form is the RSS one): those starts are
-    counted, not hidden."""
+    the new columns still reads. Behind the paper's constant lead the model takes the smoothed
+    relative stopping form, as the built-in shield takes the relative one, and every start
+    of the env lies in it (the RSS form's held none of them)."""
     rows = run_campaign(
         tmp_path, episodes=2, seconds=1.0, attacker_decisions=256, quick=True, shield="model"
     )
@@ -95,7 +95,7 @@ def test_the_model_shield_arm_runs_the_acc_rows_through_the_public_api(tmp_path)
         if r.scenario == "random/random":
             assert 0 < r.backup <= settle * r.episodes
     paper = [r for r in rows if r.scenario == "paper/constant"]
-    assert all(r.uncertified_starts == r.episodes for r in paper)
+    assert paper and all(r.uncertified_starts == 0 for r in paper)
     assert (tmp_path / "campaign_model.csv").exists() and not (tmp_path / "campaign.csv").exists()
     assert "backup steps" in format_table(rows)
     # a CSV written before the backup and outside-box columns existed

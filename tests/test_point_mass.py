@@ -126,6 +126,35 @@ def test_interval_enclosures_contain_sampled_values() -> None:
             assert np.all(v >= e.lo - 1e-12) and np.all(v <= e.hi + 1e-12)
 
 
+def test_interval_enclosures_of_square_roots_keep_their_factored_bases() -> None:
+    """Real powers of intervals >= 0 (``sqrt`` and its derivatives' ``^(-3/2)``), and the
+    factored bases that make them evaluable: ``sympy.expand`` turns ``sqrt((v - w)^2 + 1)`` into
+    ``sqrt(v^2 - 2 v w + w^2 + 1)``, whose interval reaches below 0 on a cell; the rewrite
+    restores ``(v - w)^2 + 1`` (the same function, sampled). Expressions without a real power
+    are left as they are; a real power of an interval below 0 is refused."""
+    from shields.intervals import _factored_bases
+
+    v, w = sp.symbols("v w")
+    r = sp.sqrt((v - w) ** 2 + 1)
+    exprs = [sp.expand(e) for e in (r, sp.diff(r, v, v), v * (v - w) / r**3, 1 / (1 + r))]
+    f_int = interval_function((v, w), exprs)
+    f_num = sp.lambdify((v, w), exprs, modules="numpy")
+    rng = np.random.default_rng(2)
+    lo = rng.uniform(0, 30, size=(200, 2))
+    hi = lo + rng.uniform(0, 3, size=(200, 2))
+    encl = f_int(*(Interval(lo[:, j], hi[:, j]) for j in range(2)))
+    for _ in range(40):
+        pts = lo + rng.random((200, 2)) * (hi - lo)
+        for val, e in zip(f_num(*pts.T), encl, strict=True):
+            assert np.all(val >= e.lo - 1e-12) and np.all(val <= e.hi + 1e-12)
+    assert (v - w) ** 2 + 1 in {p.base for p in _factored_bases(exprs[0]).atoms(sp.Pow)}
+    poly = sp.expand((v - w) ** 2 / (v**2 + 1))
+    assert _factored_bases(poly) == poly
+    assert (Interval(4.0, 9.0) ** 1.5).lo == 8.0 and (Interval(4.0, 9.0) ** -0.5).hi == 0.5
+    with pytest.raises(ValueError, match="non-integer exponent"):
+        Interval(-1.0, 4.0) ** 0.5
+
+
 # -- the certificate ------------------------------------------------------------------------------
 def test_default_point_mass_shield_is_certified(shielded: ModelSafetyShield) -> None:
     cert = shielded.certificate
@@ -1566,3 +1595,38 @@ def test_an_envs_control_affine_model_declares_its_drag_mismatch_and_a_constant_
     assert spread.state_high[2] == pytest.approx(v_l + 0.5)
     with pytest.raises(ValueError, match="varies over"):
         env.control_affine_model(lead_spread=0.5)
+
+
+def test_a_constant_lead_takes_the_smoothed_relative_stopping_barrier_which_braking_keeps():
+    """Behind a constant lead (declared with ``lead_spread``, ``b_l = 0 <= b_f / 2``) the
+    stopping model takes the relative form, as the built-in shield does, smoothed: ``h = D -
+    tau v - s(v - v_l) / (2 b_f)`` with ``s(w) = ((w + sqrt(w^2 + eps^2)) / 2)^2``. The
+    closed forms: ``max(w, 0)^2 <= s <= max(w, 0)^2 + eps^2 / 2``, ``h`` below the headway,
+    and under full braking ``dh/dt >= tau b_f`` at random states and disturbances (the
+    argument of the docstring). The generic certificate proves it behind the paper's lead
+    with its 0.2 g ``d0``, and the env's own start lies inside it (the RSS form's did not)."""
+    from esor_gym.plants.acc import RELATIVE_SMOOTHING, guaranteed_braking
+
+    env = gym.make("esor_gym/ACC-v0").unwrapped
+    model = env.control_affine_model(lead_spread=0.5)
+    assert [bc.name for bc in model.barrier_chains] == ["stopping"]
+    p, b = env.model.params, env.disturbance_bounds
+    b_f, eps = guaranteed_braking(p, b["d0"].high), RELATIVE_SMOOTHING
+    w = np.linspace(-40.0, 40.0, 100_001)
+    s = ((w + np.sqrt(w * w + eps * eps)) / 2.0) ** 2
+    plus = np.maximum(w, 0.0) ** 2
+    assert np.all(s >= plus) and np.all(s <= plus + eps * eps / 2.0 + 1e-9)
+    assert eps * eps / (4.0 * b_f) < 10.0  # the smoothing's largest cost in gap [m]
+    h = sp.lambdify(model.x, model.barrier_chains[0].psi[0])
+    grad = sp.lambdify(model.x, [sp.diff(model.barrier_chains[0].psi[0], xi) for xi in model.x])
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        x = (rng.uniform(0, 40), rng.uniform(0, 300), rng.uniform(13.39, 14.39))
+        assert h(*x) <= x[1] - p.tau_d * x[0]
+        d = (rng.uniform(b["d0"].low, b["d0"].high), 0.0)
+        dh = float(np.dot(grad(*x), model.rhs(x, (-p.u_max,), d)))
+        assert dh >= p.tau_d * b_f - 1e-9
+    shielded = SafetyShield.from_model(env, model, backup_input=-p.u_max)
+    assert shielded.certificate.certified
+    _, info = shielded.reset(seed=0)
+    assert info["shield"]["start_certified"]

@@ -261,10 +261,11 @@ class ACCEnv(PlantEnv):
         (:func:`~esor_gym.plants.acc.drag_mismatch`) and the lead's bound.
 
         ``lead_spread`` (m/s, ``barrier="stopping"`` with a constant lead): that barrier makes
-        the lead speed a state, and a constant lead's declared range is a single speed. With it,
-        the lead is declared as one whose speed may move by up to ``lead_spread`` about its
-        constant (the range clipped at 0), with ``|a_l|`` and ``|a_l'|`` up to ``lead_spread``
-        per s and per s^2: a wider bound than the truth (``a_l = 0``), and so a sound one.
+        the lead speed a state, and a constant lead's declared range is a single speed, which
+        would make the model's box degenerate. With it, the lead speed's range is widened by
+        ``lead_spread`` on both sides (clipped at 0), a wider bound than the truth, and its
+        acceleration stays the declared 0; the barrier is then the relative form (see
+        :meth:`ACCModel.as_control_affine`).
         Other keywords go to :meth:`ACCModel.as_control_affine`. Raises ``ValueError`` where
         a parameter other than drag differs from the nominal one (it scales the input)."""
         b0, bl = self.disturbance_bounds["d0"], self.disturbance_bounds["v_l"]
@@ -283,9 +284,7 @@ class ACCEnv(PlantEnv):
                     "lead_spread declares a range for a constant lead; this env's lead "
                     f"varies over [{bl.low:g}, {bl.high:g}] m/s already"
                 )
-            bl = Bound(
-                bl.high + spread, spread, max(bl.low - spread, 0.0), bl.high + spread, spread
-            )
+            bl = Bound(bl.high + spread, 0.0, max(bl.low - spread, 0.0), bl.high + spread, 0.0)
         return self.model.as_control_affine(disturbance=(b0, bl), barrier=barrier, **kwargs)
 
     def barrier_and_failure(self, x: Sequence[Any]) -> tuple[Any, Any]:

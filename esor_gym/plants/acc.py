@@ -45,6 +45,11 @@ __all__ = [
 #: Speed box ``|v_f| <= SPEED_LIMIT`` [m/s] over which the certified shield's bounds are taken
 #: (its speed-cap rows keep the car inside; 144 km/h, well above ``v_d``).
 SPEED_LIMIT = 40.0
+#: The speed difference [m/s] over which the model API's relative stopping barrier smooths
+#: ``max(v_f - v_l, 0)^2`` (``ACCModel.as_control_affine(barrier="stopping")``): behind the
+#: paper's constant lead with its ``d0``, 4 m/s leaves 0.09 % of the box unproven at 10 ms
+#: and 6 m/s none at 10 and 20 ms. It costs at most ``eps^2 / (4 (b_f - b_l))`` of gap.
+RELATIVE_SMOOTHING = 6.0
 
 
 @dataclass(frozen=True)
@@ -182,6 +187,17 @@ class ACCModel:
         (the chain at rest: ``v_f(0) = v_l(0)``, which the env's ``initial_state`` must make
         true); refused with neither (the ESO's start-up error on ``v_l`` is the whole box;
         ``tests/test_point_mass.py``).
+
+        Where the lead brakes at most half as hard as the ego car (``b_l <= b_f / 2``, a
+        constant lead declared with a range; :func:`stopping_form` picks the form as the
+        built-in shield does), the barrier is the ``"relative"`` form, smoothed: ``D - tau_d v_f
+        - s(v_f - v_l) / (2 (b_f - b_l))`` with ``s(w) = ((w + r) / 2)^2``, ``r = sqrt(w^2 +
+        eps^2)``, ``eps =`` :data:`RELATIVE_SMOOTHING`: ``s >= max(w, 0)^2`` (at most ``eps^2 /
+        2`` more), and ``s'(w) = (w + r)^2 / (2 r) >= 0`` with ``s'(w) / 2 - w = (r - w)^2 / (4
+        r) >= 0``, so under full braking (``a_f <= -b_f``, ``a_l >= -b_l``) ``dh/dt >= v_l - v_f
+        + tau_d b_f + s'(w) / 2 >= tau_d b_f``: full braking keeps it, as it keeps the exact
+        form, whose ``max`` has no second derivative at ``v_f = v_l`` for the sampled-data
+        bound. One barrier: it lies below the headway.
         """
         from esor_gym.model import Barrier, ControlAffineModel, Disturbance
 
@@ -236,6 +252,8 @@ class ACCModel:
         self, b0: Any, bl: Any, gap_max: float, v_max: float, alpha: float
     ) -> Any:
         """The three-state model of ``as_control_affine(barrier="stopping")``."""
+        import sympy as sp
+
         from esor_gym.model import Barrier, ControlAffineModel, Disturbance
 
         b_f = self._stopping_braking(b0, v_max, "stopping")
@@ -253,8 +271,34 @@ class ACCModel:
                 "acceleration, whose rate the ESO and the sampled-data bound need: declare "
                 "the lead bound's rate2 (|d^2 v_l/dt^2|)"
             )
-        b_L = max(b_l, b_f)
         u = self.params.u_max
+        if stopping_form(b_f, b_l) == "relative":
+            # max(w, 0)^2 smoothed from above: ((w + sqrt(w^2 + eps^2)) / 2)^2 (see the
+            # docstring of as_control_affine for why full braking keeps it)
+            eps2, k = RELATIVE_SMOOTHING**2, 1.0 / (2.0 * (b_f - b_l))
+            stopping = Barrier(
+                "stopping",
+                lambda x: (
+                    self.headway(x[0], x[1])
+                    - k * ((x[0] - x[2]) + sp.sqrt((x[0] - x[2]) ** 2 + eps2)) ** 2 / 4
+                ),
+                (alpha,),
+            )
+            barriers: tuple[Any, ...] = (stopping,)
+        else:
+            b_L = max(b_l, b_f)
+            barriers = (
+                Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,)),
+                Barrier(
+                    "stopping",
+                    lambda x: (
+                        self.headway(x[0], x[1])
+                        - x[0] * x[0] / (2.0 * b_f)
+                        + x[2] * x[2] / (2.0 * b_L)
+                    ),
+                    (alpha,),
+                ),
+            )
         return ControlAffineModel(
             name="ACC",
             states=("v_f", "D", "v_l"),
@@ -272,18 +316,7 @@ class ACCModel:
             input_high=(u,),
             state_low=(0.0, 0.0, max(0.0, float(bl.low))),
             state_high=(v_max, gap_max, float(bl.high)),
-            barriers=(
-                Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,)),
-                Barrier(
-                    "stopping",
-                    lambda x: (
-                        self.headway(x[0], x[1])
-                        - x[0] * x[0] / (2.0 * b_f)
-                        + x[2] * x[2] / (2.0 * b_L)
-                    ),
-                    (alpha,),
-                ),
-            ),
+            barriers=barriers,
         )
 
     def rhs_function(self, batched: bool = False) -> Callable[..., tuple[Any, Any]]:
