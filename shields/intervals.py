@@ -55,6 +55,12 @@ class Interval:
 
     __radd__ = __add__
 
+    def __abs__(self) -> Interval:
+        """``|x|``: 0 at the bottom where the interval holds 0."""
+        a, b = np.abs(self.lo), np.abs(self.hi)
+        lo = np.where((self.lo <= 0.0) & (self.hi >= 0.0), 0.0, np.minimum(a, b))
+        return Interval(lo, np.maximum(a, b))
+
     def __neg__(self) -> Interval:
         return Interval._of(-self.hi, -self.lo)
 
@@ -161,6 +167,7 @@ _INTERVAL_FUNCS = {
     "cos": lambda z: z.cos() if isinstance(z, Interval) else np.cos(z),
     "sqrt": lambda z: _isqrt(z) if isinstance(z, Interval) else np.sqrt(z),
     "exp": lambda z: _iexp(z) if isinstance(z, Interval) else np.exp(z),
+    "Abs": lambda z: abs(z) if isinstance(z, Interval) else np.abs(z),
 }
 
 
@@ -209,28 +216,50 @@ def interval_function(
 
     The arguments may hold arrays (one entry per cell): every expression is evaluated for all
     cells at once. Supported: ``+ - *``, division by intervals away from 0, integer powers,
-    ``sin``, ``cos``, ``sqrt`` (of intervals >= 0), ``exp``, real powers of intervals >= 0.
-    The base of a non-integer or negative power of a polynomial is evaluated with its
-    non-constant part factored (SymPy's
-    ``expand`` turns ``sqrt((v - w)^2 + 1)`` into ``sqrt(v^2 - 2 v w + w^2 + 1)``, whose
-    interval reaches below 0 on a cell; ``(v - w)^2 + 1`` does not): the same function, a
-    tighter enclosure.
+    ``sin``, ``cos``, ``sqrt`` (of intervals >= 0), ``exp``, ``Abs``, real powers of
+    intervals >= 0. Where the expressions hold real powers, a second form is compiled with the
+    bases of those powers (and of negative powers of sums) factored (:func:`_factored_bases`):
+    SymPy's ``expand`` turns ``sqrt((v - w)^2 + 1)`` into ``sqrt(v^2 - 2 v w + w^2 + 1)``,
+    whose interval reaches below 0 on a cell, where ``(v - w)^2 + 1`` does not. Factoring is not
+    always tighter (``x (x - 1) (x + 1)`` against ``x^3 - x``), so both forms are evaluated and
+    the enclosures intersected where both evaluate (the same function, up to the rounding of
+    float coefficients SymPy's ``factor`` re-divides); where one raises, the other's is taken.
     """
-    fn = sp.lambdify(
-        tuple(args), [_factored_bases(e) for e in exprs], modules=[_INTERVAL_FUNCS, "numpy"]
-    )
+    modules = [_INTERVAL_FUNCS, "numpy"]
+    fn = sp.lambdify(tuple(args), list(exprs), modules=modules)
+    factored = [_factored_bases(e) for e in exprs]
+    alt = None
+    if any(f != sp.sympify(e) for f, e in zip(factored, exprs, strict=True)):
+        alt = sp.lambdify(tuple(args), factored, modules=modules)
 
-    def evaluate(*vals: Interval) -> list[Interval]:
-        shape = np.broadcast(*(v.lo for v in vals)).shape if vals else ()
-        out = fn(*vals)
+    def enclose(f: Callable[..., Any], vals: Sequence[Interval], shape: Any) -> list[Interval]:
         res = []
-        for v in out:
+        for v in f(*vals):
             if isinstance(v, Interval):
                 res.append(Interval(np.broadcast_to(v.lo, shape), np.broadcast_to(v.hi, shape)))
             else:
                 c = np.broadcast_to(np.asarray(v, dtype=np.float64), shape)
                 res.append(Interval(c, c))
         return res
+
+    def evaluate(*vals: Interval) -> list[Interval]:
+        shape = np.broadcast(*(v.lo for v in vals)).shape if vals else ()
+        if alt is None:
+            return enclose(fn, vals, shape)
+        try:
+            first = enclose(fn, vals, shape)
+        except (ValueError, ZeroDivisionError, TypeError):
+            return enclose(alt, vals, shape)
+        try:
+            second = enclose(alt, vals, shape)
+        except (ValueError, ZeroDivisionError, TypeError):
+            return first
+        out = []
+        for a, b in zip(first, second, strict=True):
+            lo, hi = np.maximum(a.lo, b.lo), np.minimum(a.hi, b.hi)
+            apart = lo > hi  # only the coefficients' rounding can part them: the original's
+            out.append(Interval(np.where(apart, a.lo, lo), np.where(apart, a.hi, hi)))
+        return out
 
     return evaluate
 

@@ -1054,10 +1054,9 @@ class ModelShield:
         ``xhat``; an estimate whose error box misses the state box is not inside): the start
         check of the single and the batched shield."""
         model = self.model
-        lo = np.maximum(xhat - e_x, model.state_low)
-        hi = np.minimum(xhat + e_x, model.state_high)
-        meets = np.all(lo <= hi, axis=-1)
-        hi = np.maximum(hi, lo)
+        meets = np.all((xhat + e_x >= model.state_low) & (xhat - e_x <= model.state_high), axis=-1)
+        lo = np.clip(xhat - e_x, model.state_low, model.state_high)
+        hi = np.clip(xhat + e_x, model.state_low, model.state_high)
         vals = self._psi_fn(*(Interval(lo[..., j], hi[..., j]) for j in range(model.n)))
         ok: Any = meets
         for v in vals:

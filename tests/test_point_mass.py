@@ -1630,3 +1630,26 @@ def test_a_constant_lead_takes_the_smoothed_relative_stopping_barrier_which_brak
     assert shielded.certificate.certified
     _, info = shielded.reset(seed=0)
     assert info["shield"]["start_certified"]
+
+
+def test_interval_enclosures_take_both_forms_where_factoring_is_looser() -> None:
+    """Factoring is not always tighter (``x (x - 1) (x + 1)`` against ``x^3 - x``) and may
+    produce ``Abs``: both forms are evaluated and intersected, the one that evaluates is kept
+    where the other raises, and ``Abs`` has an interval form. Every enclosure holds samples."""
+    x, y = sp.symbols("x y", real=True)
+    exprs = [
+        sp.sqrt(x**3 - x + 1),
+        sp.sqrt(x**2 - y**2 + 3),
+        sp.sqrt(x**2 + 1) + 1 / (x**3 - x + 1),
+        sp.sqrt(x**2 * y + x**2),
+        sp.sqrt(x**2 - 2 * x * y + y**2 + 1),
+    ]
+    boxes = [((-0.5, 0.5), (0.0, 0.5)), ((-2.0, 2.0), (0.0, 0.5)), ((-0.5, 0.5), (0.0, 0.5))]
+    boxes += [((1.0, 2.0), (0.0, 1.0)), ((0.0, 4.0), (3.0, 5.0))]
+    rng = np.random.default_rng(4)
+    for expr, (bx, by) in zip(exprs, boxes, strict=True):
+        (e,) = interval_function((x, y), [expr])(Interval(*bx), Interval(*by))
+        f = sp.lambdify((x, y), expr, modules="numpy")
+        vals = f(rng.uniform(*bx, 2000), rng.uniform(*by, 2000))
+        assert np.all(vals >= e.lo - 1e-9) and np.all(vals <= e.hi + 1e-9)
+    assert abs(Interval(-1.0, 2.0)).lo == 0.0 and abs(Interval(-3.0, -1.0)).hi == 3.0
