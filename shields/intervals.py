@@ -18,7 +18,7 @@ import numpy as np
 import sympy as sp
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Interval", "cells_per_dim", "grid_cells", "interval_function"]
+__all__ = ["Interval", "cells_per_dim", "grid_cells", "has_real_power", "interval_function"]
 
 
 class Interval:
@@ -171,7 +171,7 @@ _INTERVAL_FUNCS = {
 }
 
 
-def _has_real_power(expr: Any) -> bool:
+def has_real_power(expr: Any) -> bool:
     """Whether ``expr`` holds a non-integer power of an expression in its symbols."""
     return any(not p.exp.is_Integer for p in expr.atoms(sp.Pow) if p.base.free_symbols)
 
@@ -183,7 +183,7 @@ def _factored_bases(expr: Any) -> Any:
     are then rewritten in turn). Expressions without a non-integer power are returned as they are.
     See :func:`interval_function`."""
     expr = sp.sympify(expr)
-    if not _has_real_power(expr):
+    if not has_real_power(expr):
         return expr
 
     def target(e: Any) -> bool:

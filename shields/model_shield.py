@@ -72,9 +72,9 @@ from shields._validation import count, flag, per_entry
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
 from shields.intervals import (
     Interval,
-    _has_real_power,
     cells_per_dim,
     grid_cells,
+    has_real_power,
     interval_function,
 )
 from shields.model_methods import (
@@ -389,7 +389,7 @@ def _expanded(expr: Any) -> Any:
     non-integer power (a square root): expanding splits ``(v - w) A(v - w)`` into ``v A - w
     A``, whose interval loses the cancellation and, on the sampled-data table's fixed cells,
     never regains it."""
-    return expr if _has_real_power(expr) else sp.expand(expr)
+    return expr if has_real_power(expr) else sp.expand(expr)
 
 
 class ModelShield:
