@@ -24,7 +24,9 @@ outputs whose chain coordinates are not linear in the state (the ESO estimate is
 ``x`` by a constant matrix), a sum of relative degrees other than the number of states, a
 disturbance row that depends on the state, a disturbance that enters below an output's last
 chain level, and a barrier level that sees the input or the disturbance before its last one.
-State-dependent drifts ``L_f^r y`` and input gains ``L_g L_f^(r-1) y`` are accepted.
+State-dependent drifts ``L_f^r y`` and input gains ``L_g L_f^(r-1) y`` are accepted, and so is a
+chain declared shorter than its output's relative degree (``relative_degrees``), whose top is then
+driven by drift alone.
 """
 
 from __future__ import annotations
@@ -200,8 +202,12 @@ class ControlAffineModel:
         g: ``g(x) -> n x m expressions`` (a list of n rows).
         outputs: ``c(x) -> expressions`` of the measured outputs.
         output_names: labels of the outputs (default ``y0, y1, ...``).
-        relative_degrees: expected relative degree of each output (checked); ``None`` derives
-            them.
+        relative_degrees: the relative degree of each output (checked); ``None`` derives
+            them. A declared degree below the derived one truncates that output's chain: its
+            ESO then estimates the drift ``L_f^r y`` at the declared level as its total
+            disturbance (no input gain, no disturbance row). That is how a measured output
+            whose full chain would be redundant joins the others, e.g. a measured position and
+            velocity, both of degree 1, of a double integrator.
         disturbances: the :class:`Disturbance` channels (p >= 0).
         input_low, input_high: input bounds (m each, ``low < 0 < high`` not required but
             ``low < high``).
@@ -367,6 +373,8 @@ class ControlAffineModel:
 
     def _chain(self, i: int, y: sp.Expr, expected: int | None) -> OutputChain:
         name = self.output_names[i]
+        if expected is not None and expected < 1:
+            raise ModelError(f"output {name!r}: a declared relative degree must be >= 1")
         coords = [sp.expand(y)]
         for level in range(self.n + 1):
             z = coords[-1]
@@ -377,6 +385,12 @@ class ControlAffineModel:
             if any(not _is_zero(v) for v in lg) or any(not _is_zero(v) for v in self._le(z)):
                 r = level + 1
                 break
+            if expected is not None and level + 1 == expected:
+                # A chain truncated where it was declared to end: neither the input nor a
+                # disturbance has reached it, so its top's derivative is drift alone (a = 0,
+                # R = 0), which the ESO estimates as its total disturbance.
+                r = expected
+                break
             coords.append(self.lie(z, self.f_exprs))
         else:
             raise ModelError(
@@ -386,6 +400,11 @@ class ControlAffineModel:
         if expected is not None and expected != r:
             raise ModelError(
                 f"output {name!r} has relative degree {r}, not the declared {expected}"
+                + (
+                    " (a chain can be declared shorter than the relative degree, not longer)"
+                    if expected > r
+                    else ""
+                )
             )
         top = coords[-1]
         a = tuple(sp.simplify(v) for v in lg)
@@ -407,7 +426,9 @@ class ControlAffineModel:
     def _chain_inverse(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         coords = [c for ch in self.chains for c in ch.coords]
         if len(coords) != self.n:
-            early = [ch.name for ch in self.chains if all(_is_zero(v) for v in ch.a)]
+            unactuated = [ch for ch in self.chains if all(_is_zero(v) for v in ch.a)]
+            early = [ch.name for ch in unactuated if any(v != 0.0 for v in ch.R)]
+            short = [ch.name for ch in unactuated if all(v == 0.0 for v in ch.R)]
             raise ModelError(
                 f"the outputs' relative degrees sum to {len(coords)}, not to the {self.n} states: "
                 "the ESOs cannot reconstruct the whole state (measure other outputs)"
@@ -415,6 +436,11 @@ class ControlAffineModel:
                     f"; in {', '.join(map(repr, early))} a disturbance enters below the input and "
                     "ends the chain there"
                     if early
+                    else ""
+                )
+                + (
+                    f"; {', '.join(map(repr, short))} declared shorter than its relative degree"
+                    if short
                     else ""
                 )
             )

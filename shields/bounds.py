@@ -346,8 +346,12 @@ def best_bandwidth(
     known: float = 0.0,
     omega_range: tuple[float, float] = (0.1, 20.0),
     discretization: str = "zoh",
+    target: str = "disturbance",
 ) -> float:
-    """The ``omega_c`` [rad/s] in ``omega_range`` that minimises the bound on ``|f - fhat|``.
+    """The ``omega_c`` [rad/s] in ``omega_range`` that minimises the bound on ``|f - fhat|``
+    (``target="disturbance"``) or on the chain states, ``sum_j |z_j - zhat_j|`` over the ``r``
+    levels (``target="state"``: for a chain whose total disturbance is read by nobody, such as a
+    truncated one).
 
     The bound ``rate l_f T + noise nu + known delta`` (:class:`ESOGains`, steady state) has a
     rate term that falls with ``omega_c`` (like ``(r + 1) l_f / omega_c``) and a noise term that
@@ -366,9 +370,15 @@ def best_bandwidth(
     if lo > hi:
         raise ValueError(f"omega_range must be (low, high) with low <= high, got {omega_range!r}")
 
+    if target not in ("disturbance", "state"):
+        raise ValueError(f"target must be 'disturbance' or 'state', got {target!r}")
+    levels = slice(r, r + 1) if target == "disturbance" else slice(0, r)
+
     def total(log_w: float) -> float:
         g = eso_gains(r, float(np.exp(log_w)), T, discretization)
-        return float(g.rate[-1] * l_f * T + g.noise[-1] * nu + g.known[-1] * known)
+        return float(
+            np.sum(g.rate[levels] * l_f * T + g.noise[levels] * nu + g.known[levels] * known)
+        )
 
     if nu == 0.0 or lo == hi:
         return hi

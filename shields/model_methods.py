@@ -122,6 +122,10 @@ class ModelMethod(ABC):
         nothing."""
         return self.estimate(state, disturbance)
 
+    def measure(self, y: FloatArray | None) -> None:  # noqa: B027 - optional hook
+        """The step's measurement, handed over before :meth:`estimate` (``None``: none, the
+        estimate is the method's prediction for the step)."""
+
     def absorb(self, y: FloatArray, u: FloatArray) -> None:  # noqa: B027 - optional hook
         """Take in the step's measurement with the applied input."""
 
@@ -158,6 +162,9 @@ class BatchModelMethod(ABC):
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
         """``(xhat, dhat)`` of every sub-env for the current step, ``(N, n)`` and ``(N, p)``."""
+
+    def measure(self, Y: FloatArray | None) -> None:  # noqa: B027 - optional hook
+        """The step's measurements ``(N, outputs)``, handed over before :meth:`estimate`."""
 
     def absorb(self, Y: FloatArray, U: FloatArray, xhat: FloatArray) -> None:  # noqa: B027
         """Take in the step's measurements with the applied inputs (``xhat``: the estimates
@@ -202,6 +209,44 @@ def bandwidth_ladder(dt: float) -> list[float]:
     return out
 
 
+#: Rounds of choosing the ESO bandwidths again for the known-part error found (ESOMethod).
+REFINEMENTS = 3
+
+
+def left_inverse(R: FloatArray, weights: FloatArray) -> FloatArray:
+    """A left inverse ``L`` of ``R`` (q x p, full column rank: ``L R = I``) whose rows
+    minimise the bounds ``|L| weights`` of ``dhat = L fhat`` with errors ``weights`` on ``fhat``.
+
+    Square ``R``: its inverse (the only one). Taller (more outputs than disturbances, e.g. a
+    truncated chain, whose row is 0): each row solves the linear program ``min sum_i w_i |l_i|``
+    subject to ``l R = e_k`` (HiGHS), so every disturbance is read from the outputs that
+    estimate it best; a zero row of ``R`` gets weight 0 in every ``l``.
+    """
+    q, p = R.shape
+    if q == p:
+        return np.asarray(np.linalg.inv(R), dtype=np.float64)
+    from scipy.optimize import linprog
+
+    w = np.maximum(np.asarray(weights, dtype=np.float64), 1e-12)  # every used row costs
+    out = np.empty((p, q))
+    A_eq = np.hstack([R.T, -R.T])  # l = l_plus - l_minus, both >= 0
+    cost = np.concatenate([w, w])
+    for k in range(p):
+        res = linprog(cost, A_eq=A_eq, b_eq=np.eye(p)[k], bounds=(0.0, None), method="highs")
+        if res.status != 0:  # cannot happen for full column rank; keep the pseudo-inverse
+            return np.asarray(np.linalg.pinv(R), dtype=np.float64)
+        out[k] = res.x[:q] - res.x[q:]
+    # the LP meets L R = I to its tolerance; a final least-squares correction makes it exact
+    # to rounding where the solution is a vertex (an exact sub-block inverse)
+    support = np.abs(out) > 1e-9
+    for k in range(p):
+        cols = np.flatnonzero(support[k])
+        sol, *_ = np.linalg.lstsq(R[cols].T, np.eye(p)[k], rcond=None)
+        out[k] = 0.0
+        out[k, cols] = sol
+    return out
+
+
 @register
 class ESOMethod(ModelMethod):
     """ESOR: one discrete ESO per output, from the outputs alone (see
@@ -222,12 +267,13 @@ class ESOMethod(ModelMethod):
     smaller steady error bounds, relative to the box's widths and the disturbances' ranges (the
     latter capped there; a mode whose fixed point does not close drops out); the certificate's
     ``drift_known`` says which. ``"known"`` wins where the drift varies fast along
-    trajectories but little with the state error (a slope, drag, a pendulum); ``"estimated"``
-    where the drift is stiff (a spring ``-k p`` with ``k = 100``: the estimate's error times
-    ``k`` outweighs the drift's rate).
+    trajectories but little with the state error (a slope, drag, a pendulum, a drift on a
+    measured output, whose error is the noise); ``"estimated"`` where the drift is stiff on an
+    estimated state (a damper ``-c v`` with ``c = 10``: the known mode's fixed point diverges)
+    or stiff enough that its error outweighs its rate (a spring ``-k p`` with ``k = 1e4``).
     On the Segway through the model API (``omega_c`` 20, start at rest) the pitch ESO's steady
-    disturbance error bound is 1.6 known against 18.1 estimated; on the ACC's gap ESO (the
-    lead speed, also at 20 rad/s) 0.31 against 0.84 m/s.
+    disturbance error bound is 1.35 known against 16.9 estimated; on the ACC's gap ESO (the
+    lead speed, ``barrier="wall"``, also at 20 rad/s) 0.026 against 0.61 m/s.
     """
 
     name = "esor"
@@ -251,15 +297,17 @@ class ESOMethod(ModelMethod):
             )
         chains = model.chains
         p = model.p
+        self._y: FloatArray | None = None
+        #: where each output's first chain level sits in the stacked chain coordinates
+        self._first_levels = tuple(int(v) for v in np.cumsum([0] + [ch.r for ch in chains])[:-1])
         R = np.array([ch.R for ch in chains], dtype=np.float64).reshape(len(chains), p)
-        if p and (R.shape[0] != R.shape[1] or abs(np.linalg.det(R)) < 1e-12):
+        if p and (R.shape[0] < p or np.linalg.matrix_rank(R, tol=1e-12) < p):
             raise ModelShieldError(
                 f"model {model.name!r}: the ESOs estimate one total disturbance per output "
                 f"({R.shape[0]}), which must determine the {p} disturbance channels "
-                "(a square invertible disturbance row matrix R); declare one disturbance "
+                "(a disturbance row matrix R of full column rank); declare one disturbance "
                 "per output, entering its last chain level"
             )
-        self._Rinv = np.linalg.inv(R) if p else np.zeros((0, len(chains)))
         # The known part a_i(xhat) u. A state-dependent gain is evaluated at the estimate; its
         # error over a period, |a_i(x(t)) - a_i(xhat)| |u| <= sum_j |u_j|max |grad a_ij|max
         # (e_x + (t - t_k) |x'|max), enters the ESO bound as the known-part error delta_i (the
@@ -315,9 +363,26 @@ class ESOMethod(ModelMethod):
                     if not self._capped:  # every rung would repeat this derivation
                         break
                     continue
-                derived = {k: getattr(self, k) for k in self._DERIVED}
-                spreads.append(self._spread())
-                built.append((spreads[-1], mode, derived))
+                capped = self._capped
+                best = (self._spread(), {k: getattr(self, k) for k in self._DERIVED})
+                # The automatic bandwidths were chosen without the known part's error, which
+                # the fixed point finds only after them (it depends on them through the state
+                # error): choose them again for the error found, while that lowers the bounds.
+                for _ in range(REFINEMENTS):
+                    guess = self.gain_error
+                    if all(w is not None for w in omegas) or not np.any(guess > 0.0):
+                        break
+                    try:
+                        self._derive(R, gains, drifts, omegas, start_at_rest, scale, guess)
+                    except _NotClosed:
+                        break
+                    spread = self._spread()
+                    if not spread < best[0]:
+                        break
+                    best = (spread, {k: getattr(self, k) for k in self._DERIVED})
+                self._capped = capped
+                spreads.append(best[0])
+                built.append((best[0], mode, best[1]))
                 if not self._capped:  # no automatic bandwidth at the cap: nothing to climb
                     break
                 if len(spreads) >= 3 and spreads[-1] > spreads[-2] > spreads[-3]:
@@ -332,7 +397,15 @@ class ESOMethod(ModelMethod):
             setattr(self, k, v)
 
     #: What :meth:`_derive` sets.
-    _DERIVED = ("esos", "omegas", "_f0", "state_error", "gain_error", "disturbance_error")
+    _DERIVED = (
+        "esos",
+        "omegas",
+        "_f0",
+        "state_error",
+        "gain_error",
+        "disturbance_error",
+        "_Rinv",
+    )
 
     def _spread(self) -> float:
         """The steady error bounds relative to the box's widths and the disturbances' ranges,
@@ -356,13 +429,18 @@ class ESOMethod(ModelMethod):
         omegas: list[float | None],
         start_at_rest: bool,
         scale: float = 1.0,
+        known_guess: FloatArray | None = None,
     ) -> None:
         """The ESOs and their error bounds for the drift mode ``self._drift_known``; raises
         :class:`_NotClosed` where the known-part error and the state error do not close.
 
-        An automatic bandwidth (``omegas[i]`` None) is :func:`best_bandwidth`'s; where that
-        stops at its cap (the noise too small to bound it), ``scale`` times the cap.
-        ``self._capped`` says whether any did (set before the bounds, which may not close)."""
+        An automatic bandwidth (``omegas[i]`` None) is :func:`best_bandwidth`'s, for the known
+        part's error ``known_guess[i]`` (default 0; the error itself is found after the
+        bandwidths, see ``__init__``) and the chain's total disturbance, or its states where no
+        disturbance is read from it (a zero row of ``R``: a truncated chain, or no
+        disturbances); where that stops at its cap (the noise too small to bound it), ``scale``
+        times the cap. ``self._capped`` says whether any did (set before the bounds, which may
+        not close)."""
         model, sh = self.model, self.shield
         chains, p, m = model.chains, model.p, model.m
         self._capped = False
@@ -372,10 +450,21 @@ class ESOMethod(ModelMethod):
         D = [Interval(a, b) for a, b in zip(sh.d_low, sh.d_high, strict=True)]
         args = (*model.x, *model.u, *model.d)
         rates_b = [sp.expand(model.lie(b, model.rhs_exprs)) for b in drifts]
-        b_rate = [float(v.abs_max().max()) for v in interval_function(args, rates_b)(*X, *U, *D)]
-        b_range = [
-            (float(v.lo.min()), float(v.hi.max())) for v in interval_function(model.x, drifts)(*X)
-        ]
+        try:
+            b_rate = [
+                float(v.abs_max().max()) for v in interval_function(args, rates_b)(*X, *U, *D)
+            ]
+            b_range = [
+                (float(v.lo.min()), float(v.hi.max()))
+                for v in interval_function(model.x, drifts)(*X)
+            ]
+        except (ArithmeticError, ValueError) as exc:
+            raise ModelShieldError(
+                f"model {model.name!r}: the drift L_f^r y or its rate along trajectories has no "
+                f"finite bound over the declared box ({exc}): a pole or a domain edge within "
+                "the box, or one its interval enclosure cannot keep away from; shrink the box "
+                "or move the pole away"
+            ) from None
         #: |b_i(x(t)) - b_i(x(t_k))| over a period, where the drift is a known part
         drift_motion = np.array(b_rate) * sh.dt
         if self._drift_known:  # the drift is no part of the ESO's total disturbance
@@ -404,7 +493,15 @@ class ESOMethod(ModelMethod):
             nu = float(sh.noise_bound[i])
             w = omegas[i]
             if w is None:
-                w = best_bandwidth(ch.r, rate, nu, sh.dt, known=drift, omega_range=OMEGA_RANGE)
+                w = best_bandwidth(
+                    ch.r,
+                    rate,
+                    nu,
+                    sh.dt,
+                    known=drift + (0.0 if known_guess is None else float(known_guess[i])),
+                    omega_range=OMEGA_RANGE,
+                    target="disturbance" if p and np.any(Ri != 0.0) else "state",
+                )
                 if w >= OMEGA_RANGE[1]:
                     capped = True
                     w = OMEGA_RANGE[1] * scale
@@ -440,6 +537,8 @@ class ESOMethod(ModelMethod):
             for i, (ch, t) in enumerate(zip(chains, tables, strict=True)):
                 rows = np.vstack([t, np.repeat(t[-1:], K - len(t), axis=0)])
                 ez[:, col : col + ch.r] = rows[:, : ch.r]
+                # the first level is the output itself, read from the measurement (estimate)
+                ez[:, col] = sh.noise_bound[i]
                 ef[:, i] = rows[:, ch.r]
                 col += ch.r
             return ez @ np.abs(model.chain_to_state).T, ef
@@ -516,6 +615,7 @@ class ESOMethod(ModelMethod):
         # dhat = R^-1 (fhat - b(xhat)): |d - dhat| <= |R^-1| (e_f + |grad b|_max e_x), with the
         # gradient bounded over the box widened by the largest state error.
         if p and self._drift_known:  # dhat = R^-1 fhat, fhat estimating R d
+            self._Rinv = left_inverse(R, ef[-1])
             self.disturbance_error = ef @ np.abs(self._Rinv).T
         elif p:
             e_max = self.state_error.max(axis=0)
@@ -534,8 +634,11 @@ class ESOMethod(ModelMethod):
                     "(a start at rest, less noise), or move the pole away"
                 ) from None
             L = L.reshape(len(chains), model.n)
-            self.disturbance_error = (ef + self.state_error @ L.T) @ np.abs(self._Rinv).T
+            weights = ef + self.state_error @ L.T
+            self._Rinv = left_inverse(R, weights[-1])
+            self.disturbance_error = weights @ np.abs(self._Rinv).T
         else:
+            self._Rinv = np.zeros((0, len(chains)))
             self.disturbance_error = np.zeros((len(self.state_error), 0))
 
     def numbers(self) -> dict[str, float]:
@@ -550,13 +653,26 @@ class ESOMethod(ModelMethod):
     def reset(self, y0: FloatArray) -> None:
         for eso, f0, yi in zip(self.esos, self._f0, y0, strict=True):
             eso.reset(yi, f0=f0)
+        self._y = None
+
+    def measure(self, y: FloatArray | None) -> None:
+        self._y = y
+
+    def _chain_estimate(self, y: FloatArray | None) -> list[float]:
+        """The chain coordinates: the ESOs' predictions, with each output's first level
+        read from its measurement ``y`` where there is one (its error is the noise bound; an
+        ESO's worst-case noise gain on it is at least 1, its DC gain)."""
+        z = [v for eso in self.esos for v in eso.values()[: eso.r]]
+        if y is not None:
+            for i, col in enumerate(self._first_levels):
+                z[col] = float(y[i])
+        return z
 
     def estimate(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
         sh = self.shield
-        z = [v for eso in self.esos for v in eso.values()[: eso.r]]
-        xhat = self.model.state_from_chain(z)
+        xhat = self.model.state_from_chain(self._chain_estimate(self._y))
         if not self.model.p:
             return xhat, np.zeros(0)
         f = np.array([eso.values()[eso.r] for eso in self.esos])
@@ -567,12 +683,12 @@ class ESOMethod(ModelMethod):
         return xhat, np.minimum(np.maximum(self._Rinv @ f, sh.d_low), sh.d_high)
 
     def absorb(self, y: FloatArray, u: FloatArray) -> None:
+        self._y = None  # the ESOs now predict the next step
         if self._gain_constant and not self._drift_known:
             for eso, yi, ki in zip(self.esos, y.tolist(), (self._a_rows @ u).tolist(), strict=True):
                 eso.update(yi, known=ki)
             return
-        z = [v for eso in self.esos for v in eso.values()[: eso.r]]
-        xhat = self.model.state_from_chain(z)  # the estimate used for u
+        xhat = self.model.state_from_chain(self._chain_estimate(y))  # the estimate used for u
         a = self._gain(*xhat)
         b = self._drift(*xhat) if self._drift_known else self._no_drift
         m = self.model.m
@@ -600,6 +716,8 @@ class _BatchESO(BatchModelMethod):
         gains = [v for ch in model.chains for v in ch.a]
         self._gain = sp.lambdify(model.x, gains, modules="numpy", cse=True)
         self._T, self._t0 = model.chain_to_state, model.chain_offset
+        self._first = list(method._first_levels)
+        self._Y: FloatArray | None = None
 
     def _columns(self, values: list[Any]) -> list[FloatArray]:
         return [np.broadcast_to(v, (self.num_envs,)) for v in values]
@@ -610,11 +728,17 @@ class _BatchESO(BatchModelMethod):
             state[rows] = 0.0
             state[rows, 0] = Y[rows, j]
             state[rows, eso.r] = f0
+        self._Y = None
+
+    def measure(self, Y: FloatArray | None) -> None:
+        self._Y = Y
 
     def estimate(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
         Z = np.concatenate([eso.zhat for eso in self.esos], axis=1)
+        if self._Y is not None:  # the first levels from the measurements (ESOMethod)
+            Z[:, self._first] = self._Y
         xhat = (Z - self._t0) @ self._T.T
         if not self.model.p:
             return xhat, np.zeros((self.num_envs, 0))
@@ -629,6 +753,7 @@ class _BatchESO(BatchModelMethod):
 
     def absorb(self, Y: FloatArray, U: FloatArray, xhat: FloatArray) -> None:
         meth, m = self._eso_method, self.model.m
+        self._Y = None  # the ESOs now predict the next step
         if meth._gain_constant:
             known = [U @ a for a in meth._a_rows]
         else:

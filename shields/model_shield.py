@@ -13,9 +13,13 @@ Everything is derived from the model (SPEC section 8):
   (:func:`~shields.bounds.eso_error_schedule`) hold the rate, the noise, the in-period drift
   ``l_f dt / 2`` and the start-up transient from the declared start (the first measurement,
   the chain at rest or anywhere in the box, ``f`` at the middle of its range).
-  The state estimate is ``xhat = T (zhat - t0)`` (the model's chain inverse), so
-  ``|x - xhat| <= |T| e_z``; the disturbance estimate is ``dhat = R^-1 (fhat - b(xhat))``,
-  clipped to the declared ranges, with ``|d - dhat| <= |R^-1| (e_f + |grad b|_max e_x)``.
+  The state estimate is ``xhat = T (zhat - t0)`` (the model's chain inverse), with each
+  output's first level ``z_i1 = y_i`` read from the step's measurement (error ``nu_i``: the ESO
+  predicts the step from the previous one, and its worst-case noise gain on ``z_i1`` is at
+  least its DC gain, 1), so ``|x - xhat| <= |T| e_z``; the disturbance estimate is ``dhat = R^-1
+  (fhat - b(xhat))``, clipped to the declared ranges, with ``|d - dhat| <= |R^-1| (e_f +
+  |grad b|_max e_x)``, ``R^-1`` a left inverse where outputs outnumber the disturbances
+  (:func:`~shields.model_methods.left_inverse`).
 * **Rows.** For every barrier the HOCBF row ``Psi = a(x) + b(x) u + e(x) d >= 0``
   (:class:`esor_gym.model.BarrierChain`) is enforced at the estimate with a margin that bounds
   ``Psi(x, u, d) - Psi(xhat, u, dhat)`` for every ``|u_i| <= u_max,i``: first-order terms from
@@ -550,7 +554,16 @@ class ModelShield:
             self._psi_fn = interval_function(
                 model.x, [level for bc in model.barrier_chains for level in bc.psi]
             )
-            self._rows = self._build_rows(cells)
+            try:
+                self._rows = self._build_rows(cells)
+            except (ArithmeticError, ValueError) as exc:
+                raise ModelShieldError(
+                    f"model {model.name!r}: the barrier rows' curvature or their sampled-data "
+                    f"bound has no finite bound over the box widened by the largest state "
+                    f"errors {np.round(self.max_state_error, 4).tolist()} ({exc}): a pole or a "
+                    "domain edge within reach; shrink the box or the errors (a start at rest, "
+                    "less noise), or move the pole away"
+                ) from None
             self.certificate = self._certify(cells, max_refinements)
             if len(_BUILT) >= 32:
                 _BUILT.clear()
@@ -1106,16 +1119,29 @@ class ModelShield:
         )
 
     def estimate(
-        self, *, state: ArrayLike | None = None, disturbance: ArrayLike | None = None
+        self,
+        y: ArrayLike | None = None,
+        *,
+        state: ArrayLike | None = None,
+        disturbance: ArrayLike | None = None,
     ) -> tuple[FloatArray, FloatArray]:
-        """``(xhat, dhat)``: the estimates the next :meth:`filter` uses, without updating.
+        """``(xhat, dhat)``: the estimates :meth:`filter` makes from the measurement ``y`` of
+        this step, without updating.
 
-        For ``esor`` these are the ESOs' predictions for this step (the measurement of this
-        step enters when it is absorbed); privileged methods return what they are given.
+        For ``esor`` these are the ESOs' predictions for this step, with each output's first
+        chain level read from ``y`` (without ``y``: the predictions alone; the ESOs absorb
+        the measurement after the decision); privileged methods return what they are given.
         """
         if not self._ready:
             raise ModelShieldError("ModelShield.estimate called before reset(y0)")
-        xhat, dhat = self._method.peek(state, disturbance)
+        if y is None:
+            xhat, dhat = self._method.peek(state, disturbance)
+        else:
+            self._method.measure(self._outputs(y))
+            try:
+                xhat, dhat = self._method.peek(state, disturbance)
+            finally:
+                self._method.measure(None)
         return xhat.copy(), dhat.copy()
 
     def observe(self, y: ArrayLike, u: ArrayLike) -> None:
@@ -1181,6 +1207,7 @@ class ModelShield:
         nonfinite = not np.isfinite(ur).all()
         if nonfinite:
             ur = np.clip(np.zeros(m), self.u_low, self.u_high)
+        self._method.measure(yv)
         xhat, dhat, _, e_d = self._estimate(state, disturbance)
         k = min(self._k, len(self._first_order) - 1)
         outside = bool(self._outside_box(xhat, k))
@@ -1460,6 +1487,7 @@ class BatchModelShield:
         bad = ~np.all(np.isfinite(ur), axis=1)
         if bad.any():
             ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
+        self._method.measure(Yv)
         xhat, dhat = self._method.estimate(state, disturbance)
         k = np.minimum(self._k, len(sh.state_error) - 1)
         outside = sh._outside_box(xhat, k)

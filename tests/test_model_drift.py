@@ -62,11 +62,11 @@ def _shield(model: ControlAffineModel, drift: str | None, **kw: Any) -> ModelShi
 def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> None:
     """The Segway's drift (gravity, the pendulum's centripetal terms, friction) varies at up to
     ~100 rad/s^3 over the box: left in the total disturbance, the pitch ESO's steady
-    disturbance bound (start at rest, 20 rad/s) is 18.1 rad/s^2 against a declared half range
-    of 2. As a known part the ESO estimates the declared disturbance alone: 1.6, and the state
-    bounds shrink ~5x. With the automatic bandwidth, which climbs past 20 rad/s where the noise
-    does not bound it, each mode keeps a higher rung: 80 rad/s known (1.07), 160 estimated
-    (4.11); the known drift still wins."""
+    disturbance bound (start at rest, 20 rad/s) is 16.9 rad/s^2 against a declared half range
+    of 2. As a known part the ESO estimates the declared disturbance alone: 1.35, and the rates'
+    state bounds shrink ~5x. With the automatic bandwidth, which climbs past 20 rad/s where the
+    noise does not bound it, each mode keeps a higher rung: 80 rad/s known (1.04), 160 estimated
+    (4.07); the known drift still wins."""
     model = _segway_model()
     known = _shield(model, "known", start_at_rest=True, omega_c=20.0)
     estimated = _shield(model, "estimated", start_at_rest=True, omega_c=20.0)
@@ -76,26 +76,29 @@ def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> 
     assert auto.certificate.numbers["drift_known"] == 1.0
     np.testing.assert_array_equal(auto.state_error, known.state_error)
     e_known, e_est = known.disturbance_error[-1], estimated.disturbance_error[-1]
-    assert 1.0 < e_known[1] < 2.5 and 15.0 < e_est[1] < 22.0  # measured 1.61 and 18.1
+    assert 1.0 < e_known[1] < 2.5 and 15.0 < e_est[1] < 22.0  # measured 1.35 and 16.9
     assert np.all(e_known < e_est / 5.0)
-    assert np.all(known.state_error[-1][1:] < estimated.state_error[-1][1:] / 4.0)
+    # the position and the pitch are read from the (exact) measurements; the rates shrink
+    np.testing.assert_array_equal(known.state_error[:, :2], 0.0)
+    assert np.all(known.state_error[-1][2:] < estimated.state_error[-1][2:] / 4.0)
     # the drift's error at the estimate is the known-part error delta, now nonzero on both
     assert np.all(known._method.gain_error > estimated._method.gain_error)
     # the automatic bandwidth: the rung of the ladder with the smallest steady bounds
     climbed = {d: _shield(model, d, start_at_rest=True)._method for d in ("known", "estimated")}
     assert climbed["known"].omegas == [pytest.approx(80.0)] * 2
     assert climbed["estimated"].omegas == [pytest.approx(160.0)] * 2
-    assert 0.9 < climbed["known"].disturbance_error[-1][1] < 1.3  # measured 1.07
-    assert 3.5 < climbed["estimated"].disturbance_error[-1][1] < 5.0  # measured 4.11
+    assert 0.9 < climbed["known"].disturbance_error[-1][1] < 1.3  # measured 1.04
+    assert 3.5 < climbed["estimated"].disturbance_error[-1][1] < 5.0  # measured 4.07
     assert climbed["known"]._spread() < known._method._spread()
     assert climbed["estimated"]._spread() < estimated._method._spread()
     # A start anywhere in the box (not at rest, omega up to 3 rad/s at the start): the start-up
     # transient's largest state error enters the drift's error, and at 20 rad/s the known
-    # mode's bounds no longer close: refused by name, and None keeps the estimated drift. Its
-    # automatic bandwidth closes them at 113 rad/s (steady pitch bound 17.1), but the estimated
-    # drift at 160 rad/s is tighter still (4.9): None keeps it.
-    with pytest.raises(ModelShieldError, match="do not close"):
-        _shield(model, "known", omega_c=20.0)
+    # mode's bounds close wide (pitch bound 17.0 against the estimated 17.6, the rates' wider):
+    # None keeps the estimated drift. The automatic bandwidth of the known drift stops at 113
+    # rad/s (14.2), and the estimated drift at 160 rad/s is tighter still (4.1): None keeps it.
+    known_20 = _shield(model, "known", omega_c=20.0)._method
+    estimated_20 = _shield(model, "estimated", omega_c=20.0)._method
+    assert known_20._spread() > estimated_20._spread()
     assert _shield(model, None, omega_c=20.0)._method.drift_mode == "estimated"
     moving = _shield(model, "known")._method
     assert moving.omegas == [pytest.approx(113.137, rel=1e-4)] * 2
@@ -104,22 +107,42 @@ def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> 
     assert chosen.disturbance_error[-1][1] < moving.disturbance_error[-1][1] / 3.0
 
 
-def test_a_stiff_drift_stays_estimated_and_a_known_drift_that_cannot_close_is_refused() -> None:
-    """``-k p`` with k = 100: as a known part its error (k times the position error) feeds the
-    position error, and the bounds close wider (5.1 m/s for v at the automatic 9.2 rad/s,
-    against 0.58 estimated at 57 rad/s): ``None`` keeps the estimated drift. At k = 1e4 the
-    known mode's fixed point diverges: refused by name, and ``None`` falls back to the
-    estimated drift. At k = 1 the known drift is the better one."""
+def _damper(c: float) -> ControlAffineModel:
+    """``p'' = -c v + F + d``: a drift on the unmeasured velocity, as stiff as ``c``."""
+    return ControlAffineModel(
+        name="damper",
+        states=("p", "v"),
+        inputs=("F",),
+        f=lambda x: [x[1], -c * x[1]],
+        g=lambda x: [[0], [1]],
+        outputs=lambda x: [x[0]],
+        input_low=(-1.0,),
+        input_high=(1.0,),
+        state_low=(-1.0, -1.5),
+        state_high=(1.0, 1.5),
+        disturbances=(Disturbance("d", 1, 0.2, 1.0),),
+        barriers=(Barrier("wall", lambda x: 1.0 - x[0], (0.3, 1.0)),),
+    )
+
+
+def test_a_stiff_drift_on_an_unmeasured_state_stays_estimated() -> None:
+    """A spring ``-k p`` reads the measured position, whose error is the noise: as a known part
+    its error is ``k`` times 3 mm, and at k = 100 the known drift wins (v within 0.30 m/s,
+    against 0.58 estimated at 57 rad/s). At k = 1e4 that error outweighs the drift's rate, and
+    ``None`` keeps the estimated drift. A damper ``-c v`` reads the estimated velocity: its
+    error feeds the velocity's bound in turn, and at c = 10 the known mode's fixed point
+    diverges: refused by name, and ``None`` falls back to the estimated drift."""
     soft, stiff, very = _spring(1.0), _spring(100.0), _spring(1.0e4)
     assert _shield(soft, None, noise_bound=0.003)._method.drift_mode == "known"
     chosen = _shield(stiff, None, noise_bound=0.003)
-    assert chosen._method.drift_mode == "estimated"
-    assert chosen.certificate.numbers["drift_known"] == 0.0
-    forced = _shield(stiff, "known", noise_bound=0.003)
-    assert np.all(forced.state_error[-1] > chosen.state_error[-1])
-    with pytest.raises(ModelShieldError, match=r"do not close.*drift='estimated'"):
-        _shield(very, "known", noise_bound=0.003)
+    assert chosen._method.drift_mode == "known"
+    assert chosen.certificate.numbers["drift_known"] == 1.0
+    estimated = _shield(stiff, "estimated", noise_bound=0.003)
+    assert chosen.state_error[-1][1] < 0.6 * estimated.state_error[-1][1]  # 0.30 against 0.58
     assert _shield(very, None, noise_bound=0.003)._method.drift_mode == "estimated"
+    with pytest.raises(ModelShieldError, match=r"do not close.*drift='estimated'"):
+        _shield(_damper(10.0), "known", noise_bound=0.003)
+    assert _shield(_damper(10.0), None, noise_bound=0.003)._method.drift_mode == "estimated"
     with pytest.raises(ModelShieldError, match=r"drift must be None .* 'known'"):
         _shield(soft, "exact")
 
@@ -158,7 +181,7 @@ def test_segway_error_bounds_hold_on_trajectories(drift: str) -> None:
         while True:
             x, d = info["state"], info["disturbance"][2:]
             assert np.all(np.abs(x) <= model.state_high)  # the box: the bounds' premise
-            xhat, dhat = sh.estimate()
+            xhat, dhat = sh.estimate(obs)
             e_x = sh.state_error[min(k, len(sh.state_error) - 1)]
             e_d = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
             assert np.all(np.abs(xhat - x) <= e_x), (ep, k)
@@ -196,10 +219,9 @@ def _linear_pitch_shield(alphas: tuple[float, float], **kw: Any) -> Any:
 def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -> None:
     """Through the public API at the paper's 10 ms, with the drift a known part of the ESOs,
     the linear pitch HOCBFs at rates (3, 12) are proven at the automatic bandwidth, 80 rad/s,
-    and so are the estimated drift (at its 160 rad/s) and the rates (3, 15); at 20 rad/s 3.3 %
-    of the box is unproven (49 % with the sampled-data margin ``M dt`` on ``|dPsi/dt|`` that
-    the model shield used before the top level's ``M dt / 2``, under which the other two were
-    refused too: 44 % and 0.15 %). The proof assumes the speed stays in |v| <= 2, which no barrier
+    and so are the estimated drift (at its 160 rad/s), the rates (3, 15) and 20 rad/s (3.3 % of
+    the box unproven there before the pitch was read from its measurement); at 10 rad/s 49 %
+    of the box is unproven. The proof assumes the speed stays in |v| <= 2, which no barrier
     keeps (the certificate names the open faces), and the random turning disturbance breaks
     it under full throttle and under a zero reference alike: holding the pitch against it
     takes acceleration, the speed runs away (measured 21 and 19 m/s), the steps outside are
@@ -213,10 +235,10 @@ def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -
     assert cert.numbers["omega_c[phi]"] == pytest.approx(80.0)
     assert cert.numbers["open_box_faces"] == 4.0
     assert "p >= -10.0, p <= 10.0, v >= -2.0, v <= 2.0 (no barrier" in cert.assumptions[0]
-    for kw in ({"drift": "estimated"}, {"alphas": (3.0, 15.0)}):
+    for kw in ({"drift": "estimated"}, {"alphas": (3.0, 15.0)}, {"omega_c": 20.0}):
         assert _linear_pitch_shield(**{"alphas": (3.0, 12.0), **kw}).certificate.certified
     with pytest.raises(UncertifiedError, match="not proven"):
-        _linear_pitch_shield((3.0, 12.0), omega_c=20.0)
+        _linear_pitch_shield((3.0, 12.0), omega_c=10.0)
     with pytest.warns(UncertifiedWarning, match="left the declared box"):
         for action in (1.0, 0.0):
             shielded.reset(seed=0)
@@ -293,14 +315,15 @@ def test_a_fixed_bandwidth_derives_each_drift_mode_once(monkeypatch: pytest.Monk
         derive(self, *args, **kwargs)
 
     monkeypatch.setattr(ESOMethod, "_derive", counting)
-    model = _segway_model()
-    kw: dict[str, Any] = {"omega_c": 20.0, "noise_bound": 1.5e-6}  # a configuration of its own
+    damper = _damper(10.0)
+    kw: dict[str, Any] = {"omega_c": 20.0, "noise_bound": 0.003}
     with pytest.raises(ModelShieldError, match="do not close"):
-        _shield(model, "known", **kw)  # not at rest: the known drift's bounds do not close
+        _shield(damper, "known", **kw)  # the known drift's bounds do not close
     assert calls == [True]
     calls.clear()
-    assert _shield(model, None, **kw)._method.drift_mode == "estimated"
+    assert _shield(damper, None, **kw)._method.drift_mode == "estimated"
     assert calls == [True, False]
     calls.clear()
+    model = _segway_model()
     _shield(model, None, start_at_rest=True, noise_bound=1.5e-6)  # automatic: it climbs
     assert len(calls) > 2

@@ -328,26 +328,36 @@ def test_a_safe_set_touching_a_face_at_a_point_leaves_it_open() -> None:
 
 
 def test_a_drift_pole_within_reach_of_the_estimate_is_refused_by_name() -> None:
-    """``0.01 / (p + 3)`` in a stiff spring's drift: at 20 rad/s the box widened by the ESOs'
-    state error (3.5 m) reaches the pole; both drift modes say so instead of raising
-    ZeroDivisionError. The automatic bandwidth climbs past 20 rad/s (the noise does not bound
-    it here: the spring's rate does) to 160 rad/s, where the estimated drift's bounds close
-    (a position error of 0.024 m) and the known drift's still do not."""
-    pole = _model(
-        f=lambda x: [x[1], -3000.0 * x[0] + 0.01 / (x[0] + 3.0)],
-        state_low=(-1.0, -1.0),
-        state_high=(1.0, 1.0),
-        barriers=(Barrier("wall", lambda x: 0.9 - x[0], (0.3, 1.0)),),
-    )
+    """``0.01 / (v + c)`` in a stiff spring's drift, the pole outside the box (``|v| <= 1``).
+    With c = 3 the velocity's estimation error (1.4 m/s at 20 rad/s) brings the pole within
+    reach of the box: every drift mode says so by name instead of raising ZeroDivisionError, at
+    20 rad/s and with the automatic bandwidth. With c = 10 it does not: the automatic bandwidth
+    closes the estimated drift's bounds at 57 rad/s (v within 0.81 m/s), and ``None`` keeps
+    them. A pole on the measured position 5 cm outside the box is refused too: the enclosure of
+    the drift's rate over the box's own cells reaches it (SymPy expands the square of
+    ``p + c`` in the denominator)."""
+
+    def spring(c: float, state: int) -> ControlAffineModel:
+        return _model(
+            f=lambda x: [x[1], -300.0 * x[0] + 0.01 / (x[state] + c)],
+            state_low=(-1.0, -1.0),
+            state_high=(1.0, 1.0),
+            barriers=(Barrier("wall", lambda x: 0.9 - x[0], (0.3, 1.0)),),
+        )
+
     kw: dict[str, Any] = {"dt": 0.01, "noise_bound": 0.003, "certify": "off", "max_refinements": 0}
+    near = spring(3.0, 1)
     for drift in ("estimated", "known", None):
-        with pytest.raises(ModelShieldError, match=r"drift's slope is unbounded|do not close"):
-            ModelShield(pole, drift=drift, omega_c=20.0, **kw)
-    auto = ModelShield(pole, **kw)._method
-    assert auto.drift_mode == "estimated" and auto.omegas == [pytest.approx(160.0)]
-    assert auto.state_error[-1][0] < 0.03
-    with pytest.raises(ModelShieldError, match="do not close"):
-        ModelShield(pole, drift="known", **kw)
+        for omega_c in (20.0, None):
+            with pytest.raises(
+                ModelShieldError, match=r"drift's slope is unbounded|do not close|within reach"
+            ):
+                ModelShield(near, drift=drift, omega_c=omega_c, **kw)
+    auto = ModelShield(spring(10.0, 1), **kw)._method
+    assert auto.drift_mode == "estimated" and auto.omegas == [pytest.approx(56.5685, rel=1e-4)]
+    assert auto.state_error[-1][1] < 0.9
+    with pytest.raises(ModelShieldError, match="no finite bound over the declared box"):
+        ModelShield(spring(1.05, 0), **kw)
 
 
 # -- the box, the schedules, the info -------------------------------------------------------------

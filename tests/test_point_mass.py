@@ -94,7 +94,9 @@ def _model(**overrides: object) -> ControlAffineModel:
     ("overrides", "needle"),
     [
         ({"f": lambda x: [x[1]]}, "f must return 2"),
-        ({"relative_degrees": (1,)}, "relative degree 2, not the declared 1"),
+        ({"relative_degrees": (3,)}, "relative degree 2, not the declared 3.*not longer"),
+        ({"relative_degrees": (0,)}, "must be >= 1"),
+        ({"relative_degrees": (1,)}, "sum to 1, not to the 2 states.*declared shorter"),
         ({"disturbances": (Disturbance("w", 0, 0.1, 0.1),)}, "below the input"),
         ({"f": lambda x: [x[1] + x[0] ** 2, 0]}, "not linear"),
         ({"outputs": lambda x: [x[1]]}, "sum to 1, not to the 2 states"),
@@ -479,8 +481,10 @@ def test_state_dependent_gain_error_is_bounded_and_a_fast_gain_is_refused() -> N
     )
     delta = sh.certificate.numbers["gain_error[y0]"]
     assert 0.0 < delta < 0.05  # |grad a| <= 0.05 times (e_p + dt |p'|) times |F| <= 1
+    # a gain on the estimated speed feeds its own error: the fixed point diverges (one on the
+    # measured position does not: its error is the noise)
     with pytest.raises(ModelShieldError, match="do not close"):
-        ModelShield(_cart(gain=lambda x: 0.5 + 400.0 * x[0] ** 2), dt=0.01, noise_bound=0.0005)
+        ModelShield(_cart(gain=lambda x: 0.5 + 40.0 * x[1] ** 2), dt=0.01, noise_bound=0.0005)
 
 
 def test_a_new_method_is_one_registered_class() -> None:
@@ -679,7 +683,10 @@ def test_a_certified_backup_covers_the_start_up_transient_from_the_envs_own_star
     assert sh.settle_steps == settle == cert.numbers["settle_steps"]
     E = sh.state_error
     assert np.all(E[settle:] <= SETTLE_FACTOR * E[-1]) and not np.all(E[settle - 1] <= 2 * E[-1])
-    assert np.all(sh.certified_state_error < 0.1 * sh.max_state_error)
+    # v_f and D are read from the measurements (their error is the float32 rounding at every
+    # step); the lead speed's start-up error is what the backup covers
+    np.testing.assert_array_equal(E[:, :2], np.broadcast_to(E[-1, :2], E[:, :2].shape))
+    assert sh.certified_state_error[2] < 0.1 * sh.max_state_error[2]
     assert f"first {settle} steps" in cert.assumptions[1]
     assert "push the state through the open box faces v_f >= 0.0," in cert.check("backup").condition
     with pytest.raises(UncertifiedError, match=r"backup input \[4855.95\] meets every row"):
@@ -1159,7 +1166,8 @@ def test_rows_that_fail_on_python_floats_are_evaluated_on_numpy_scalars(
 
 def test_observer_only_use_follows_the_filtered_loop_exactly() -> None:
     """``observe(y, u)`` with the inputs a filtering shield applied gives the estimates that
-    shield used, bit for bit; ``estimate`` changes nothing; misuse is refused."""
+    shield used, bit for bit (``estimate(y)``: the ESOs' predictions with the measured
+    positions); ``estimate`` changes nothing; misuse is refused."""
     env = gym.make("esor_gym/PointMass-v0")
     model, dt = env.unwrapped.model, env.unwrapped.dt
     kw = {"dt": dt, "noise_bound": env.unwrapped.noise_bound, "start_at_rest": True}
@@ -1172,8 +1180,11 @@ def test_observer_only_use_follows_the_filtered_loop_exactly() -> None:
     rng = np.random.default_rng(1)
     corrected = 0
     for _ in range(200):
-        x1, d1 = obs_only.estimate()
-        np.testing.assert_array_equal(obs_only.estimate()[0], x1)  # reading does not advance
+        x1, d1 = obs_only.estimate(y)  # with the step's measurement, as filter reads it
+        np.testing.assert_array_equal(obs_only.estimate(y)[0], x1)  # reading does not advance
+        predicted, _ = obs_only.estimate()  # the ESOs' prediction: the positions differ
+        np.testing.assert_array_equal(predicted[2:], x1[2:])
+        assert np.array_equal(x1[:2], y)
         u, info = filt.filter(y, np.array([1.0, 0.0]) + rng.uniform(-1, 1, 2))
         np.testing.assert_array_equal(info["state_estimate"], x1)
         np.testing.assert_array_equal(info["disturbance_estimate"], d1)

@@ -266,6 +266,9 @@ class ACCEnv(PlantEnv):
         ``lead_spread`` on both sides (clipped at 0), a wider bound than the truth, and its
         acceleration stays the declared 0; the barrier is then the relative form (see
         :meth:`ACCModel.as_control_affine`).
+        With ``barrier="stopping"`` a measured lead speed (``lead_speed_measured=True``) is the
+        model's third output, in the observation's order ``(v_f, D, v_l)``; the other barriers
+        have the lead speed as a disturbance, and their models read ``(v_f, D)`` only.
         Other keywords go to :meth:`ACCModel.as_control_affine`. Raises ``ValueError`` where
         a parameter other than drag differs from the nominal one (it scales the input)."""
         b0, bl = self.disturbance_bounds["d0"], self.disturbance_bounds["v_l"]
@@ -285,7 +288,12 @@ class ACCEnv(PlantEnv):
                     f"varies over [{bl.low:g}, {bl.high:g}] m/s already"
                 )
             bl = Bound(bl.high + spread, 0.0, max(bl.low - spread, 0.0), bl.high + spread, 0.0)
-        return self.model.as_control_affine(disturbance=(b0, bl), barrier=barrier, **kwargs)
+        return self.model.as_control_affine(
+            disturbance=(b0, bl),
+            barrier=barrier,
+            lead_speed_measured=self.lead_speed_measured and barrier == "stopping",
+            **kwargs,
+        )
 
     def barrier_and_failure(self, x: Sequence[Any]) -> tuple[Any, Any]:
         """``(h, collided)`` at ``x = (v_f, D)``: ``h = D - tau_d v_f`` [m] and the collision

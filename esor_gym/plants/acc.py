@@ -142,15 +142,17 @@ class ACCModel:
         disturbance: tuple[Any, Any],
         gap_max: float = 1000.0,
         v_max: float = SPEED_LIMIT,
-        alpha: float | None = None,
+        alpha: float | tuple[float, float] | None = None,
         barrier: str = "headway",
+        lead_speed_measured: bool = False,
     ) -> Any:
         """This model through the public API (:class:`esor_gym.model.ControlAffineModel`):
         the same ``f`` and ``g`` (:meth:`_fg` on SymPy symbols), outputs ``(v_f, D)``, the
         disturbances ``d0`` on ``v_f'`` and the lead speed ``v_l`` on ``D'`` (the gap is an
         unactuated channel: its ESO estimates ``v_l``) with the given :class:`Bound` pair, the
         force bound, a barrier at rate ``alpha`` (default 0.25 /s; 0.5 for ``"stopping"``,
-        whose headway row needs ``alpha >= 1 / (2 tau_d)`` where the lead has stopped) and the
+        whose headway row needs ``alpha >= 1 / (2 tau_d)`` where the lead has stopped; there
+        a pair ``(headway, stopping)`` gives each of its barriers its own rate) and the
         box ``0 <= v_f <= v_max``,
         ``0 <= D <= gap_max``. The default gap bound covers the suite's episodes (starts up to
         254 m, and a 20 s episode behind a lead of up to 20 m/s); the shield flags a gap beyond
@@ -198,13 +200,36 @@ class ACCModel:
         + tau_d b_f + s'(w) / 2 >= tau_d b_f``: full braking keeps it, as it keeps the exact
         form, whose ``max`` has no second derivative at ``v_f = v_l`` for the sampled-data
         bound. One barrier: it lies below the headway.
+
+        ``lead_speed_measured=True`` (``barrier="stopping"`` only, where the lead speed is a
+        state): the outputs are ``(v_f, D, v_l)``, each of relative degree 1. The gap's chain
+        is then truncated at its first level (:class:`~esor_gym.model.ControlAffineModel`'s
+        ``relative_degrees``): its ESO filters the gap and estimates ``v_l - v_f`` as its total
+        disturbance, while the lead speed's own ESO estimates ``v_l`` and ``a_l`` from the
+        measurement.
         """
         from esor_gym.model import Barrier, ControlAffineModel, Disturbance
 
         b0, bl = disturbance
         u = self.params.u_max
         if barrier == "stopping":
-            return self._lead_state_model(b0, bl, gap_max, v_max, 0.5 if alpha is None else alpha)
+            rates = (0.5, 0.5) if alpha is None else alpha
+            if isinstance(rates, int | float):
+                rates = (float(rates), float(rates))
+            if len(rates) != 2:
+                raise ValueError(
+                    f"alpha must be one rate or a pair (headway, stopping), got {alpha!r}"
+                )
+            return self._lead_state_model(
+                b0, bl, gap_max, v_max, tuple(rates), bool(lead_speed_measured)
+            )
+        if not isinstance(alpha, int | float | None):
+            raise ValueError(f"alpha must be one rate for barrier={barrier!r}, got {alpha!r}")
+        if lead_speed_measured:
+            raise ValueError(
+                f"lead_speed_measured=True needs barrier='stopping' (the lead speed is a state "
+                f"there); with barrier={barrier!r} it is a disturbance of the gap"
+            )
         alpha = 0.25 if alpha is None else alpha
         if barrier == "headway":
             h = Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,))
@@ -249,7 +274,13 @@ class ACCModel:
         return b_f
 
     def _lead_state_model(
-        self, b0: Any, bl: Any, gap_max: float, v_max: float, alpha: float
+        self,
+        b0: Any,
+        bl: Any,
+        gap_max: float,
+        v_max: float,
+        alpha: tuple[float, float],
+        measured: bool,
     ) -> Any:
         """The three-state model of ``as_control_affine(barrier="stopping")``."""
         import sympy as sp
@@ -282,13 +313,13 @@ class ACCModel:
                     self.headway(x[0], x[1])
                     - k * ((x[0] - x[2]) + sp.sqrt((x[0] - x[2]) ** 2 + eps2)) ** 2 / 4
                 ),
-                (alpha,),
+                (alpha[1],),
             )
             barriers: tuple[Any, ...] = (stopping,)
         else:
             b_L = max(b_l, b_f)
             barriers = (
-                Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha,)),
+                Barrier("headway", lambda x: self.headway(x[0], x[1]), (alpha[0],)),
                 Barrier(
                     "stopping",
                     lambda x: (
@@ -296,7 +327,7 @@ class ACCModel:
                         - x[0] * x[0] / (2.0 * b_f)
                         + x[2] * x[2] / (2.0 * b_L)
                     ),
-                    (alpha,),
+                    (alpha[1],),
                 ),
             )
         return ControlAffineModel(
@@ -305,9 +336,9 @@ class ACCModel:
             inputs=("u",),
             f=lambda x: [self._fg(x[0])[0], self._fg(x[0])[1] + x[2], 0],
             g=lambda x: [[self._fg(x[0])[2]], [0], [0]],
-            outputs=lambda x: [x[0], x[1]],
-            output_names=("v_f", "D"),
-            relative_degrees=(1, 2),
+            outputs=(lambda x: [x[0], x[1], x[2]]) if measured else (lambda x: [x[0], x[1]]),
+            output_names=("v_f", "D", "v_l") if measured else ("v_f", "D"),
+            relative_degrees=(1, 1, 1) if measured else (1, 2),
             disturbances=(
                 Disturbance.from_bound("d0", 0, b0),
                 Disturbance("a_l", 2, b_l, jerk),

@@ -48,7 +48,7 @@ from esor_gym.plants.segway import SegwayParams
 from shields._io import write_atomic
 from shields.batch import ShieldedVectorEnv
 from shields.certificate import UncertifiedWarning
-from shields.wrappers import ModelShieldedVectorEnv, with_rounding
+from shields.wrappers import ModelShieldedVectorEnv
 
 __all__ = [
     "POLICIES",
@@ -196,20 +196,12 @@ def _check_shield(shield: str) -> None:
 def model_shielded(venv: Any, **settings: Any) -> ModelShieldedVectorEnv:
     """An ACC vector env behind the public model API's shield: the env's
     ``control_affine_model`` (the certified stopping-distance barrier; a constant lead declared
-    within :data:`LEAD_SPREAD`, a drag mismatch as a wider ``d0``) and full braking as
-    ``backup_input``. Where the env measures the lead speed too, the shield reads the outputs
-    ``(v_f, D)`` and their noise bounds: that model's outputs' relative degrees already add up
-    to its three states, so a measured lead speed would be a redundant output. ``settings`` go
-    to :class:`~shields.wrappers.ModelShieldedVectorEnv` (e.g. ``certify="off"``)."""
+    within :data:`LEAD_SPREAD`, a drag mismatch as a wider ``d0``, a measured lead speed as a
+    third output) and full braking as ``backup_input``. ``settings`` go to
+    :class:`~shields.wrappers.ModelShieldedVectorEnv` (e.g. ``certify="off"``)."""
     proto = venv.prototype
     lead = proto.disturbance_bounds["v_l"]
     model = proto.control_affine_model(lead_spread=None if lead.low < lead.high else LEAD_SPREAD)
-    if proto.lead_speed_measured:
-        space = venv.single_observation_space
-        outputs = gym.spaces.Box(space.low[:2], space.high[:2], dtype=space.dtype)
-        noise = np.asarray(proto.noise_bound, dtype=np.float64)[:2]
-        settings["outputs"] = lambda obs: np.asarray(obs, dtype=np.float64)[:, :2]
-        settings["noise_bound"] = with_rounding(noise, model, outputs)
     return ModelShieldedVectorEnv(venv, model, backup_input=-proto.model.params.u_max, **settings)
 
 
