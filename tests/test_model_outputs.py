@@ -162,12 +162,13 @@ def _simulate(
         worst_d = max(worst_d, float(np.max(np.abs(dhat - w) / e_d)))
         first.append(xhat - np.array([y[0], xhat[1]]))
         u, _ = sh.filter(y, [rng.uniform(-2, 2)])
+        force = float(u[0])
+
+        def rhs(s: np.ndarray, tt: float, force: float = force) -> np.ndarray:
+            return np.array([s[1], force + W_MAX * math.sin(tt + phase)])
+
         h = dt / sub
         for _ in range(sub):  # RK4 with the input held
-
-            def rhs(s: np.ndarray, tt: float) -> np.ndarray:
-                return np.array([s[1], float(u[0]) + W_MAX * math.sin(tt + phase)])
-
             k1 = rhs(x, t)
             k2 = rhs(x + h / 2 * k1, t + h / 2)
             k3 = rhs(x + h / 2 * k2, t + h / 2)
