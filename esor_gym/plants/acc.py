@@ -150,9 +150,11 @@ class ACCModel:
         the same ``f`` and ``g`` (:meth:`_fg` on SymPy symbols), outputs ``(v_f, D)``, the
         disturbances ``d0`` on ``v_f'`` and the lead speed ``v_l`` on ``D'`` (the gap is an
         unactuated channel: its ESO estimates ``v_l``) with the given :class:`Bound` pair, the
-        force bound, a barrier at rate ``alpha`` (default 0.25 /s; 0.5 for ``"stopping"``,
-        whose headway row needs ``alpha >= 1 / (2 tau_d)`` where the lead has stopped; there
-        a pair ``(headway, stopping)`` gives each of its barriers its own rate) and the
+        force bound, a barrier at rate ``alpha`` (default 0.25 /s; for ``"stopping"`` a pair
+        ``(headway, stopping)``, default ``(0.5, 0.3)``: the headway row needs ``alpha >= 1 /
+        (2 tau_d)`` where the lead has stopped, and the stopping barrier's row carries ``alpha
+        |grad h| e_x`` of estimation margin, where its speed slope ``tau_d + v_f / b_f`` is
+        large; one number sets both) and the
         box ``0 <= v_f <= v_max``,
         ``0 <= D <= gap_max``. The default gap bound covers the suite's episodes (starts up to
         254 m, and a 20 s episode behind a lead of up to 20 m/s); the shield flags a gap beyond
@@ -213,7 +215,7 @@ class ACCModel:
         b0, bl = disturbance
         u = self.params.u_max
         if barrier == "stopping":
-            rates = (0.5, 0.5) if alpha is None else alpha
+            rates = (0.5, 0.3) if alpha is None else alpha
             if isinstance(rates, int | float):
                 rates = (float(rates), float(rates))
             if len(rates) != 2:
