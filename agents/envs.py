@@ -569,7 +569,8 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _features(self, y: Any) -> np.ndarray:
         values = [float(v) for v in y]
         if isinstance(self.observer, ModelShield):
-            x_arr, d_arr = self.observer.estimate()
+            # the estimates the shield's next decision reads (this measurement included)
+            x_arr, d_arr = self.observer.estimate(y)
             values += [*x_arr.tolist(), *d_arr.tolist()]
         elif self.observer is not None:
             x_hat, d_hat = self.observer.estimate(y)

@@ -278,6 +278,8 @@ class ESOMethod(ModelMethod):
 
     name = "esor"
     uses_start = True
+    _capped: bool
+    gain_error: FloatArray
 
     def __init__(
         self,

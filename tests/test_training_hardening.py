@@ -61,6 +61,7 @@ def _episodes(run: Path) -> list[dict[str, str]]:
 # -- 6. SIGINT / SIGTERM -----------------------------------------------------------------------
 def test_sigint_saves_a_checkpoint_and_the_run_resumes(tmp_path: Path) -> None:
     cfg = tiny(tmp_path, total_timesteps=600)
+    before = signal.getsignal(signal.SIGINT)  # Python's default, or SIG_IGN in a background job
     with pytest.raises(TrainingInterrupted, match=r"resume with: python scripts/train.py"):
         train(cfg, extra_callback=lambda: _Signal(250))
     run = tmp_path / "run"
@@ -74,7 +75,7 @@ def test_sigint_saves_a_checkpoint_and_the_run_resumes(tmp_path: Path) -> None:
     assert result.num_timesteps == 600
     rows = _episodes(run)
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) is before  # restored
 
 
 def test_sigterm_ends_the_script_with_a_one_line_message(tmp_path: Path) -> None:

@@ -215,16 +215,15 @@ class ACCModel:
         b0, bl = disturbance
         u = self.params.u_max
         if barrier == "stopping":
-            rates = (0.5, 0.3) if alpha is None else alpha
-            if isinstance(rates, int | float):
-                rates = (float(rates), float(rates))
-            if len(rates) != 2:
+            given = (0.5, 0.3) if alpha is None else alpha
+            if isinstance(given, int | float):
+                given = (float(given), float(given))
+            if len(given) != 2:
                 raise ValueError(
                     f"alpha must be one rate or a pair (headway, stopping), got {alpha!r}"
                 )
-            return self._lead_state_model(
-                b0, bl, gap_max, v_max, tuple(rates), bool(lead_speed_measured)
-            )
+            rates = (float(given[0]), float(given[1]))
+            return self._lead_state_model(b0, bl, gap_max, v_max, rates, bool(lead_speed_measured))
         if not isinstance(alpha, int | float | None):
             raise ValueError(f"alpha must be one rate for barrier={barrier!r}, got {alpha!r}")
         if lead_speed_measured:
