@@ -28,13 +28,13 @@ def _segway_model(**box: float) -> ControlAffineModel:
     return SegwayModel().as_control_affine(disturbance=paper_segway_disturbances().bounds, **box)
 
 
-def _spring(k: float) -> ControlAffineModel:
-    """``p'' = -k p + F + d``: a drift ``-k p`` as stiff as ``k``."""
+def _oscillator(name: str, force: Any) -> ControlAffineModel:
+    """``p'' = force(p, v) + F + d`` on ``|p| <= 1``, ``|v| <= 1.5`` (position measured)."""
     return ControlAffineModel(
-        name="spring",
+        name=name,
         states=("p", "v"),
         inputs=("F",),
-        f=lambda x: [x[1], -k * x[0]],
+        f=lambda x: [x[1], force(x[0], x[1])],
         g=lambda x: [[0], [1]],
         outputs=lambda x: [x[0]],
         input_low=(-1.0,),
@@ -44,6 +44,16 @@ def _spring(k: float) -> ControlAffineModel:
         disturbances=(Disturbance("d", 1, 0.2, 1.0),),
         barriers=(Barrier("wall", lambda x: 1.0 - x[0], (0.3, 1.0)),),
     )
+
+
+def _spring(k: float) -> ControlAffineModel:
+    """A drift ``-k p`` on the measured position, as stiff as ``k``."""
+    return _oscillator("spring", lambda p, v: -k * p)
+
+
+def _damper(c: float) -> ControlAffineModel:
+    """A drift ``-c v`` on the unmeasured velocity, as stiff as ``c``."""
+    return _oscillator("damper", lambda p, v: -c * v)
 
 
 def _shield(model: ControlAffineModel, drift: str | None, **kw: Any) -> ModelShield:
@@ -105,24 +115,6 @@ def test_the_segways_drift_as_a_known_part_narrows_its_bounds_several_fold() -> 
     chosen = _shield(model, None)._method
     assert chosen.drift_mode == "estimated" and chosen.omegas == [pytest.approx(160.0)] * 2
     assert chosen.disturbance_error[-1][1] < moving.disturbance_error[-1][1] / 3.0
-
-
-def _damper(c: float) -> ControlAffineModel:
-    """``p'' = -c v + F + d``: a drift on the unmeasured velocity, as stiff as ``c``."""
-    return ControlAffineModel(
-        name="damper",
-        states=("p", "v"),
-        inputs=("F",),
-        f=lambda x: [x[1], -c * x[1]],
-        g=lambda x: [[0], [1]],
-        outputs=lambda x: [x[0]],
-        input_low=(-1.0,),
-        input_high=(1.0,),
-        state_low=(-1.0, -1.5),
-        state_high=(1.0, 1.5),
-        disturbances=(Disturbance("d", 1, 0.2, 1.0),),
-        barriers=(Barrier("wall", lambda x: 1.0 - x[0], (0.3, 1.0)),),
-    )
 
 
 def test_a_stiff_drift_on_an_unmeasured_state_stays_estimated() -> None:
