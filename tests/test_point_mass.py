@@ -667,7 +667,7 @@ def test_a_certified_backup_covers_the_start_up_transient_from_the_envs_own_star
     be met, and the invariance check budgets the errors only from the end of the transient on
     (every state error within ``SETTLE_FACTOR`` of its steady bound: 25 and 17 steps here):
     certified. Under full throttle the backup acts on a few of those first steps only (measured
-    7 and 2), and no step is infeasible. A backup that does not keep the set (full throttle) is
+    5 and 3), and no step is infeasible. A backup that does not keep the set (full throttle) is
     refused by its own check. Single and batched shields apply the backup on the same steps."""
     from shields.certificate import UncertifiedWarning
     from shields.model_shield import SETTLE_FACTOR
