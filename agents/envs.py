@@ -569,8 +569,9 @@ class EstimateObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _features(self, y: Any) -> np.ndarray:
         values = [float(v) for v in y]
         if isinstance(self.observer, ModelShield):
-            # the estimates the shield's next decision reads (this measurement included)
-            x_arr, d_arr = self.observer.estimate(y)
+            # the ESOs' predictions (the observation may not be the model's outputs: a
+            # wrapper's outputs= map reads them from it)
+            x_arr, d_arr = self.observer.estimate()
             values += [*x_arr.tolist(), *d_arr.tolist()]
         elif self.observer is not None:
             x_hat, d_hat = self.observer.estimate(y)

@@ -349,9 +349,10 @@ def best_bandwidth(
     target: str = "disturbance",
 ) -> float:
     """The ``omega_c`` [rad/s] in ``omega_range`` that minimises the bound on ``|f - fhat|``
-    (``target="disturbance"``) or on the chain states, ``sum_j |z_j - zhat_j|`` over the ``r``
-    levels (``target="state"``: for a chain whose total disturbance is read by nobody, such as a
-    truncated one).
+    (``target="disturbance"``) or on the chain states above the first, ``sum_j |z_j - zhat_j|``
+    for ``j = 2 .. r`` (``target="state"``: for a chain whose total disturbance is read by
+    nobody, such as a truncated one, and whose first level is read from its measurement; with
+    ``r = 1`` nothing of its ESO is read, and the upper end is returned, the fastest to settle).
 
     The bound ``rate l_f T + noise nu + known delta`` (:class:`ESOGains`, steady state) has a
     rate term that falls with ``omega_c`` (like ``(r + 1) l_f / omega_c``) and a noise term that
@@ -372,7 +373,9 @@ def best_bandwidth(
 
     if target not in ("disturbance", "state"):
         raise ValueError(f"target must be 'disturbance' or 'state', got {target!r}")
-    levels = slice(r, r + 1) if target == "disturbance" else slice(0, r)
+    if target == "state" and r == 1:
+        return hi
+    levels = slice(r, r + 1) if target == "disturbance" else slice(1, r)
 
     def total(log_w: float) -> float:
         g = eso_gains(r, float(np.exp(log_w)), T, discretization)

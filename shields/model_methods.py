@@ -220,31 +220,44 @@ def left_inverse(R: FloatArray, weights: FloatArray) -> FloatArray:
     Square ``R``: its inverse (the only one). Taller (more outputs than disturbances, e.g. a
     truncated chain, whose row is 0): each row solves the linear program ``min sum_i w_i |l_i|``
     subject to ``l R = e_k`` (HiGHS), so every disturbance is read from the outputs that
-    estimate it best; a zero row of ``R`` gets weight 0 in every ``l``.
+    estimate it best; a zero row of ``R`` gets weight 0 in every ``l``. The program runs on
+    ``R`` with its rows and columns scaled to 1 (outputs and disturbances in any units), and a
+    row that does not meet ``l R = e_k`` to rounding falls back to the scaled pseudo-inverse's.
     """
     q, p = R.shape
     if q == p:
         return np.asarray(np.linalg.inv(R), dtype=np.float64)
     from scipy.optimize import linprog
 
-    w = np.maximum(np.asarray(weights, dtype=np.float64), 1e-12)  # every used row costs
-    out = np.empty((p, q))
-    A_eq = np.hstack([R.T, -R.T])  # l = l_plus - l_minus, both >= 0
+    row_scale = np.abs(R).max(axis=1)
+    row_scale = np.where(row_scale > 0.0, row_scale, 1.0)
+    Rr = R / row_scale[:, None]
+    col_scale = np.abs(Rr).max(axis=0)  # > 0: full column rank
+    Rs = Rr / col_scale[None, :]
+    # L = Ls S_row^-1 / col: the cost of row k is sum_i (w_i / s_i) |Ls_ki| / col_k
+    w = np.maximum(np.asarray(weights, dtype=np.float64), 1e-12) / row_scale
+    A_eq = np.hstack([Rs.T, -Rs.T])  # l = l_plus - l_minus, both >= 0
     cost = np.concatenate([w, w])
+    pinv = np.asarray(np.linalg.pinv(Rs), dtype=np.float64)
+    Ls = np.empty((p, q))
     for k in range(p):
-        res = linprog(cost, A_eq=A_eq, b_eq=np.eye(p)[k], bounds=(0.0, None), method="highs")
-        if res.status != 0:  # cannot happen for full column rank; keep the pseudo-inverse
-            return np.asarray(np.linalg.pinv(R), dtype=np.float64)
-        out[k] = res.x[:q] - res.x[q:]
-    # the LP meets L R = I to its tolerance; a final least-squares correction makes it exact
-    # to rounding where the solution is a vertex (an exact sub-block inverse)
-    support = np.abs(out) > 1e-9
-    for k in range(p):
-        cols = np.flatnonzero(support[k])
-        sol, *_ = np.linalg.lstsq(R[cols].T, np.eye(p)[k], rcond=None)
-        out[k] = 0.0
-        out[k, cols] = sol
-    return out
+        target = np.eye(p)[k]
+        res = linprog(cost, A_eq=A_eq, b_eq=target, bounds=(0.0, None), method="highs")
+        row = pinv[k]
+        if res.status == 0:
+            # the LP meets l R = e_k to its tolerance; least squares on its support makes it
+            # exact to rounding
+            lp = res.x[:q] - res.x[q:]
+            cols = np.flatnonzero(np.abs(lp) > 1e-9 * max(np.abs(lp).max(), 1e-300))
+            sol, *_ = np.linalg.lstsq(Rs[cols].T, target, rcond=None)
+            candidate = np.zeros(q)
+            candidate[cols] = sol
+            if np.abs(candidate @ Rs - target).max() <= 1e-9:
+                row = candidate
+        Ls[k] = row
+    if np.abs(Ls @ Rs - np.eye(p)).max() > 1e-9:
+        raise ValueError("left_inverse: R is not of full column rank to rounding")
+    return Ls / row_scale[None, :] / col_scale[:, None]
 
 
 @register

@@ -111,11 +111,13 @@ _BUILT: dict[Any, Any] = {}
 
 
 def _fingerprint(model: ControlAffineModel) -> tuple[Any, ...]:
-    """Everything of a model that the shield derives from (expressions, bounds, box)."""
+    """Everything of a model that the shield derives from (expressions, the outputs' chain
+    lengths, bounds, box)."""
     return (
         model.name,
         sp.srepr(tuple(model.rhs_exprs)),
         sp.srepr(tuple(model.output_exprs)),
+        tuple(ch.r for ch in model.chains),
         tuple((sp.srepr(bc.psi[0]), bc.alphas) for bc in model.barrier_chains),
         tuple((d.state, d.magnitude, d.rate, d.range) for d in model.disturbances),
         tuple(model.input_low.tolist()),

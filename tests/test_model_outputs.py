@@ -115,6 +115,39 @@ def test_the_left_inverse_reads_each_disturbance_where_its_error_is_smallest() -
     # a zero row (a truncated chain) is never read
     L = left_inverse(np.array([[0.0], [1.0]]), np.array([1e-6, 5.0]))
     np.testing.assert_array_equal(L, [[0.0, 1.0]])
+    # whatever the scale of R (an output in other units): still a left inverse
+    for scale in (1e-12, 2e9, 1e15):
+        R = np.array([[0.0, 1.0], [scale, 0.0], [scale, 1.0]])
+        L = left_inverse(R, np.array([1.0, 1.0, 1.0]))
+        np.testing.assert_allclose(L @ R, np.eye(2), atol=1e-9)
+
+
+def test_shields_of_models_that_differ_in_their_chain_lengths_are_built_apart() -> None:
+    """Built derivations are shared by model fingerprint: two models with the same
+    expressions and the outputs' chains declared differently must not share them."""
+
+    def model(degrees: tuple[int, int]) -> ControlAffineModel:
+        return ControlAffineModel(
+            name="twins",
+            states=("a", "v", "b"),
+            inputs=("u",),
+            f=lambda x: [x[1], 0, x[1]],
+            g=lambda x: [[0], [1], [0]],
+            outputs=lambda x: [x[0], x[2]],
+            relative_degrees=degrees,
+            disturbances=(Disturbance("w", 1, W_MAX, W_RATE),),
+            input_low=(-2.0,),
+            input_high=(2.0,),
+            state_low=(-5.0, -3.0, -5.0),
+            state_high=(5.0, 3.0, 5.0),
+            barriers=(Barrier("wall", lambda x: 4.0 - x[0], (1.0, 1.0)),),
+        )
+
+    first, second = _shield(model((1, 2)), 0.01), _shield(model((2, 1)), 0.01)
+    assert [e.r for e in first._method.esos] == [1, 2]
+    assert [e.r for e in second._method.esos] == [2, 1]
+    np.testing.assert_array_equal(first._method._Rinv, [[0.0, 1.0]])
+    np.testing.assert_array_equal(second._method._Rinv, [[1.0, 0.0]])
 
 
 def test_best_bandwidth_can_target_the_chain_states() -> None:
@@ -122,14 +155,16 @@ def test_best_bandwidth_can_target_the_chain_states() -> None:
     w = best_bandwidth(*args, target="state")
     grid = np.geomspace(0.1, 20.0, 400)
 
-    def states(omega: float) -> float:
+    def states(omega: float) -> float:  # the second level (the first is measured)
         g = eso_gains(2, omega, 0.01, "zoh")
-        return float(np.sum(g.rate[:2] * 3.0 * 0.01 + g.noise[:2] * 0.01))
+        return float(g.rate[1] * 3.0 * 0.01 + g.noise[1] * 0.01)
 
     assert states(w) <= min(states(v) for v in grid) * (1 + 1e-3)
     assert w != pytest.approx(best_bandwidth(*args), rel=1e-3)  # not the disturbance's
     with pytest.raises(ValueError, match="target must be"):
         best_bandwidth(*args, target="gap")
+    # degree 1: nothing of the ESO is read (its level is the measurement): the fastest
+    assert best_bandwidth(1, 3.0, 0.01, 0.01, target="state") == 20.0
 
 
 def _simulate(

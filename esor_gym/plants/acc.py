@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, overload
@@ -215,16 +216,16 @@ class ACCModel:
         b0, bl = disturbance
         u = self.params.u_max
         if barrier == "stopping":
-            given = (0.5, 0.3) if alpha is None else alpha
-            if isinstance(given, int | float):
-                given = (float(given), float(given))
-            if len(given) != 2:
+            given: Any = (0.5, 0.3) if alpha is None else alpha
+            if isinstance(given, numbers.Real):
+                given = (given, given)
+            if not isinstance(given, tuple | list) or len(given) != 2:
                 raise ValueError(
                     f"alpha must be one rate or a pair (headway, stopping), got {alpha!r}"
                 )
             rates = (float(given[0]), float(given[1]))
             return self._lead_state_model(b0, bl, gap_max, v_max, rates, bool(lead_speed_measured))
-        if not isinstance(alpha, int | float | None):
+        if alpha is not None and not isinstance(alpha, numbers.Real):
             raise ValueError(f"alpha must be one rate for barrier={barrier!r}, got {alpha!r}")
         if lead_speed_measured:
             raise ValueError(
