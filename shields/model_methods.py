@@ -673,24 +673,27 @@ class ESOMethod(ModelMethod):
     def measure(self, y: FloatArray | None) -> None:
         self._y = y
 
-    def _chain_estimate(self, y: FloatArray | None) -> list[float]:
-        """The chain coordinates: the ESOs' predictions, with each output's first level
-        read from its measurement ``y`` where there is one (its error is the noise bound; an
-        ESO's worst-case noise gain on it is at least 1, its DC gain)."""
-        z = [v for eso in self.esos for v in eso.values()[: eso.r]]
-        if y is not None:
-            for i, col in enumerate(self._first_levels):
-                z[col] = float(y[i])
-        return z
+    def _chain_estimate(self, y: FloatArray | None, values: list[list[float]]) -> list[float]:
+        """The chain coordinates from the ESOs' ``values``: their predictions, with each
+        output's first level read from its measurement ``y`` where there is one (its error is
+        the noise bound; an ESO's worst-case noise gain on it is at least 1, its DC gain)."""
+        if y is None:
+            return [v for vals, eso in zip(values, self.esos, strict=True) for v in vals[: eso.r]]
+        return [
+            v
+            for yi, vals, eso in zip(y.tolist(), values, self.esos, strict=True)
+            for v in (yi, *vals[1 : eso.r])
+        ]
 
     def estimate(
         self, state: ArrayLike | None, disturbance: ArrayLike | None
     ) -> tuple[FloatArray, FloatArray]:
         sh = self.shield
-        xhat = self.model.state_from_chain(self._chain_estimate(self._y))
+        values = [eso.values() for eso in self.esos]
+        xhat = self.model.state_from_chain(self._chain_estimate(self._y, values))
         if not self.model.p:
             return xhat, np.zeros(0)
-        f = np.array([eso.values()[eso.r] for eso in self.esos])
+        f = np.array([vals[eso.r] for vals, eso in zip(values, self.esos, strict=True)])
         if not (self._drift_free or self._drift_known):  # fhat estimates b(x) + R d
             f -= self._drift(*xhat)
         elif self._drift_offset is not None:
@@ -703,7 +706,8 @@ class ESOMethod(ModelMethod):
             for eso, yi, ki in zip(self.esos, y.tolist(), (self._a_rows @ u).tolist(), strict=True):
                 eso.update(yi, known=ki)
             return
-        xhat = self.model.state_from_chain(self._chain_estimate(y))  # the estimate used for u
+        values = [eso.values() for eso in self.esos]
+        xhat = self.model.state_from_chain(self._chain_estimate(y, values))  # the one used for u
         a = self._gain(*xhat)
         b = self._drift(*xhat) if self._drift_known else self._no_drift
         m = self.model.m
