@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -135,6 +135,10 @@ class BarrierChain:
         a: ``L_f psi_(r-1) + alpha_r psi_(r-1)``.
         b: ``L_g psi_(r-1)`` (length m).
         e: ``L_E psi_(r-1)`` (length p).
+        written: the same chain derived from ``h`` as written, without expanding (None where
+            that is the expanded form). Its expressions equal the others; their interval
+            enclosures are often tighter (a term ``(v - w)^2`` stays one square of one
+            difference), and the shield's bounds and certificate intersect both.
     """
 
     name: str
@@ -144,6 +148,11 @@ class BarrierChain:
     a: sp.Expr
     b: tuple[sp.Expr, ...]
     e: tuple[sp.Expr, ...]
+    written: BarrierChain | None = None
+
+    def forms(self) -> tuple[BarrierChain, ...]:
+        """The chain's equivalent forms: itself, then the written one where it differs."""
+        return (self,) if self.written is None else (self, self.written)
 
 
 def _finite_vector(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
@@ -361,15 +370,18 @@ class ControlAffineModel:
         self._compile()
 
     # -- derivation ------------------------------------------------------------------------------
-    def lie(self, expr: sp.Expr, field: Sequence[sp.Expr]) -> sp.Expr:
-        """``L_field expr = grad(expr) . field``."""
-        return sp.expand(sum(sp.diff(expr, xi) * fi for xi, fi in zip(self.x, field, strict=True)))
+    def lie(self, expr: sp.Expr, field: Sequence[sp.Expr], *, expand: bool = True) -> sp.Expr:
+        """``L_field expr = grad(expr) . field`` (expanded, or as the chain rule writes it)."""
+        out = sum(sp.diff(expr, xi) * fi for xi, fi in zip(self.x, field, strict=True))
+        return sp.expand(out) if expand else sp.sympify(out)
 
-    def _lg(self, expr: sp.Expr) -> tuple[sp.Expr, ...]:
-        return tuple(self.lie(expr, list(self.g_matrix[:, j])) for j in range(self.m))
+    def _lg(self, expr: sp.Expr, expand: bool = True) -> tuple[sp.Expr, ...]:
+        return tuple(
+            self.lie(expr, list(self.g_matrix[:, j]), expand=expand) for j in range(self.m)
+        )
 
-    def _le(self, expr: sp.Expr) -> tuple[sp.Expr, ...]:
-        return tuple(self.lie(expr, list(self.E[:, k])) for k in range(self.p))
+    def _le(self, expr: sp.Expr, expand: bool = True) -> tuple[sp.Expr, ...]:
+        return tuple(self.lie(expr, list(self.E[:, k]), expand=expand) for k in range(self.p))
 
     def _chain(self, i: int, y: sp.Expr, expected: int | None) -> OutputChain:
         name = self.output_names[i]
@@ -491,18 +503,34 @@ class ControlAffineModel:
             )
         if any(not (math.isfinite(a) and a > 0.0) for a in alphas):
             raise ModelError(f"barrier {barrier.name!r}: rates must be finite and > 0")
+        chain = self._hocbf(barrier.name, h, alphas, expand=True)
+        written = sp.sympify(value)
+        if written == h:
+            return chain
+        return replace(chain, written=self._hocbf(barrier.name, written, alphas, expand=False))
+
+    def _hocbf(
+        self, name: str, h: sp.Expr, alphas: tuple[float, ...], expand: bool
+    ) -> BarrierChain:
+        """The HOCBF chain of ``h`` with the rates ``alphas`` (expanded, or as written)."""
+
+        def tidy(e: sp.Expr) -> sp.Expr:
+            return sp.expand(e) if expand else e
+
         psi = [h]
-        for k in range(1, r):
-            psi.append(sp.expand(self.lie(psi[-1], self.f_exprs) + alphas[k - 1] * psi[-1]))
+        for k in range(1, len(alphas)):
+            psi.append(
+                tidy(self.lie(psi[-1], self.f_exprs, expand=expand) + alphas[k - 1] * psi[-1])
+            )
         top = psi[-1]
         return BarrierChain(
-            name=barrier.name,
-            r=r,
+            name=name,
+            r=len(alphas),
             alphas=alphas,
             psi=tuple(psi),
-            a=sp.expand(self.lie(top, self.f_exprs) + alphas[-1] * top),
-            b=self._lg(top),
-            e=self._le(top),
+            a=tidy(self.lie(top, self.f_exprs, expand=expand) + alphas[-1] * top),
+            b=self._lg(top, expand),
+            e=self._le(top, expand),
         )
 
     # -- numbers ---------------------------------------------------------------------------------

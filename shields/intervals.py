@@ -210,27 +210,41 @@ def _factored_bases(expr: Any) -> Any:
 
 
 def interval_function(
-    args: Sequence[sp.Symbol], exprs: Sequence[sp.Expr]
+    args: Sequence[sp.Symbol],
+    exprs: Sequence[sp.Expr],
+    alternatives: Sequence[Sequence[sp.Expr]] = (),
 ) -> Callable[..., list[Interval]]:
     """Compile ``exprs`` to a function of :class:`Interval` arguments returning enclosures.
 
     The arguments may hold arrays (one entry per cell): every expression is evaluated for all
     cells at once. Supported: ``+ - *``, division by intervals away from 0, integer powers,
     ``sin``, ``cos``, ``sqrt`` (of intervals >= 0), ``exp``, ``Abs``, real powers of
-    intervals >= 0. Where the expressions hold real powers, a second form is compiled with the
-    bases of those powers (and of negative powers of sums) factored (:func:`_factored_bases`):
-    SymPy's ``expand`` turns ``sqrt((v - w)^2 + 1)`` into ``sqrt(v^2 - 2 v w + w^2 + 1)``,
-    whose interval reaches below 0 on a cell, where ``(v - w)^2 + 1`` does not. Factoring is not
-    always tighter (``x (x - 1) (x + 1)`` against ``x^3 - x``), so both forms are evaluated and
-    the enclosures intersected where both evaluate (the same function, up to the rounding of
-    float coefficients SymPy's ``factor`` re-divides); where one raises, the other's is taken.
+    intervals >= 0.
+
+    An interval enclosure depends on how the function is written: each occurrence of a
+    variable ranges over its interval independently. ``alternatives`` are other forms of the
+    same functions (lists as long as ``exprs``), e.g. a barrier as the user wrote it beside its
+    expanded form: ``(v - w)^2`` encloses ``w^2 >= 0`` where ``v^2 - 2 v w + w^2`` reaches
+    below 0. Where a form holds real powers, a further form is compiled with the bases of those
+    powers (and of negative powers of sums) factored (:func:`_factored_bases`): SymPy's
+    ``expand`` turns ``sqrt((v - w)^2 + 1)`` into ``sqrt(v^2 - 2 v w + w^2 + 1)``, whose
+    interval reaches below 0 on a cell, where ``(v - w)^2 + 1`` does not. No form is always
+    the tightest (``x (x - 1) (x + 1)`` against ``x^3 - x``), so every form is evaluated and
+    the enclosures intersected, in order, where they evaluate (the same functions, up to the
+    rounding of float coefficients: where two enclosures part, the earlier form's is kept).
+    Where a form raises (a division by an interval holding 0, say) the others' enclosures are
+    taken; where every form raises, the first form's error is raised.
     """
     modules = [_INTERVAL_FUNCS, "numpy"]
-    fn = sp.lambdify(tuple(args), list(exprs), modules=modules)
-    factored = [_factored_bases(e) for e in exprs]
-    alt = None
-    if any(f != sp.sympify(e) for f, e in zip(factored, exprs, strict=True)):
-        alt = sp.lambdify(tuple(args), factored, modules=modules)
+    forms: list[list[Any]] = []
+    for form in (exprs, *alternatives):
+        if len(form) != len(exprs):
+            raise ValueError(f"an alternative form has {len(form)} expressions, not {len(exprs)}")
+        form = [sp.sympify(e) for e in form]
+        for candidate in (form, [_factored_bases(e) for e in form]):
+            if candidate not in forms:
+                forms.append(candidate)
+    fns = [sp.lambdify(tuple(args), form, modules=modules) for form in forms]
 
     def enclose(f: Callable[..., Any], vals: Sequence[Interval], shape: Any) -> list[Interval]:
         res = []
@@ -244,21 +258,26 @@ def interval_function(
 
     def evaluate(*vals: Interval) -> list[Interval]:
         shape = np.broadcast(*(v.lo for v in vals)).shape if vals else ()
-        if alt is None:
-            return enclose(fn, vals, shape)
-        try:
-            first = enclose(fn, vals, shape)
-        except (ValueError, ZeroDivisionError, TypeError):
-            return enclose(alt, vals, shape)
-        try:
-            second = enclose(alt, vals, shape)
-        except (ValueError, ZeroDivisionError, TypeError):
-            return first
-        out = []
-        for a, b in zip(first, second, strict=True):
-            lo, hi = np.maximum(a.lo, b.lo), np.minimum(a.hi, b.hi)
-            apart = lo > hi  # only the coefficients' rounding can part them: the original's
-            out.append(Interval(np.where(apart, a.lo, lo), np.where(apart, a.hi, hi)))
+        out: list[Interval] | None = None
+        error: Exception | None = None
+        for f in fns:
+            try:
+                res = enclose(f, vals, shape)
+            except (ValueError, ZeroDivisionError, TypeError) as exc:
+                error = error or exc
+                continue
+            if out is None:
+                out = res
+                continue
+            merged = []
+            for a, b in zip(out, res, strict=True):
+                lo, hi = np.maximum(a.lo, b.lo), np.minimum(a.hi, b.hi)
+                apart = lo > hi  # only the coefficients' rounding can part them
+                merged.append(Interval(np.where(apart, a.lo, lo), np.where(apart, a.hi, hi)))
+            out = merged
+        if out is None:
+            assert error is not None
+            raise error
         return out
 
     return evaluate

@@ -71,7 +71,7 @@ import sympy as sp
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
-from esor_gym.model import ControlAffineModel
+from esor_gym.model import BarrierChain, ControlAffineModel
 from shields._validation import count, flag, per_entry
 from shields.certificate import Certificate, Check, UncertifiedWarning, enforce
 from shields.intervals import (
@@ -111,14 +111,17 @@ _BUILT: dict[Any, Any] = {}
 
 
 def _fingerprint(model: ControlAffineModel) -> tuple[Any, ...]:
-    """Everything of a model that the shield derives from (expressions, the outputs' chain
-    lengths, bounds, box)."""
+    """Everything of a model that the shield derives from (expressions, the barriers as written
+    too, the outputs' chain lengths, bounds, box)."""
     return (
         model.name,
         sp.srepr(tuple(model.rhs_exprs)),
         sp.srepr(tuple(model.output_exprs)),
         tuple(ch.r for ch in model.chains),
-        tuple((sp.srepr(bc.psi[0]), bc.alphas) for bc in model.barrier_chains),
+        tuple(
+            (sp.srepr(bc.psi[0]), sp.srepr(bc.forms()[-1].psi[0]), bc.alphas)
+            for bc in model.barrier_chains
+        ),
         tuple((d.state, d.magnitude, d.rate, d.range) for d in model.disturbances),
         tuple(model.input_low.tolist()),
         tuple(model.input_high.tolist()),
@@ -398,6 +401,23 @@ def _expanded(expr: Any) -> Any:
     return expr if has_real_power(expr) else sp.expand(expr)
 
 
+def _enclosures(
+    model: ControlAffineModel,
+    args: Sequence[sp.Symbol],
+    build: Callable[[tuple[BarrierChain, ...], bool], list[Any]],
+) -> Callable[..., list[Interval]]:
+    """:func:`~shields.intervals.interval_function` of ``build(chains, written)``, the
+    expressions some bound needs of the model's barrier chains, over every form of the chains:
+    the expanded (``written=False``, the one the shield evaluates at the estimates) and, where
+    the user's ``h`` was not already expanded, as written (``BarrierChain.written``). The
+    enclosures are intersected: the same functions, often much tighter in the written form."""
+    chains = model.barrier_chains
+    forms = [build(chains, False)]
+    if any(bc.written is not None for bc in chains):
+        forms.append(build(tuple(bc.forms()[-1] for bc in chains), True))
+    return interval_function(args, forms[0], alternatives=forms[1:])
+
+
 class ModelShield:
     """The ESOR-QP filter for a :class:`~esor_gym.model.ControlAffineModel` (see module doc).
 
@@ -553,8 +573,8 @@ class ModelShield:
                 ar_gain=ar_gain,
             )
             self._set_errors()
-            self._psi_fn = interval_function(
-                model.x, [level for bc in model.barrier_chains for level in bc.psi]
+            self._psi_fn = _enclosures(
+                model, model.x, lambda chains, _: [level for bc in chains for level in bc.psi]
             )
             try:
                 self._rows = self._build_rows(cells)
@@ -662,8 +682,17 @@ class ModelShield:
         hi = model.state_high + self.max_state_error
         clo, chi = grid_cells(lo, hi, cells_per_dim(n, cells))
         X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
-        hess_exprs = [sp.diff(e, xi, xj) for e in flat_vals for xi in x for xj in x]
-        H = np.array([v.abs_max().max() for v in interval_function(x, hess_exprs)(*X)])
+
+        def hessians(chains: tuple[BarrierChain, ...], _: bool) -> list[Any]:
+            return [
+                sp.diff(e, xi, xj)
+                for bc in chains
+                for e in (bc.a, *bc.b, *bc.e)
+                for xi in x
+                for xj in x
+            ]
+
+        H = np.array([v.abs_max().max() for v in _enclosures(model, x, hessians)(*X)])
         hess = H.reshape(n_rows, 1 + m + p, n, n)
         # Sampled-data bound: |d^2 psi/dt^2| of each barrier's top level psi with u held, over
         # the inputs, ranges and rates, tabulated on the cells of a grid over the box. Between
@@ -685,16 +714,22 @@ class ModelShield:
         ]
         clo, chi = grid_cells(model.state_low, model.state_high, counts)
         X = [Interval(clo[:, j], chi[:, j]) for j in range(n)]
-        rates = []
-        for bc, parts in zip(model.barrier_chains, parts_all, strict=True):
-            # dpsi/dt = L_f psi + L_g psi u + L_E psi d: the row's parts without alpha_r psi
-            psi_dot = model.lie(bc.psi[-1], model.f_exprs)
-            psi_dot += sum(bi * ui for bi, ui in zip(parts[1 : 1 + m], u, strict=True))
-            psi_dot += sum(ek * dk for ek, dk in zip(parts[1 + m :], d, strict=True))
-            ddt = sum(sp.diff(psi_dot, xi) * fi for xi, fi in zip(x, model.rhs_exprs, strict=True))
-            ddt += sum(sp.diff(psi_dot, dk) * ddk for dk, ddk in zip(d, dd, strict=True))
-            rates.append(_expanded(ddt))
-        vals = interval_function((*x, *u, *d, *dd), rates)(*X, *U, *D, *DD)
+
+        def rates(chains: tuple[BarrierChain, ...], written: bool) -> list[Any]:
+            out = []
+            for bc in chains:
+                # dpsi/dt = L_f psi + L_g psi u + L_E psi d: the row's parts without alpha_r psi
+                psi_dot = model.lie(bc.psi[-1], model.f_exprs, expand=not written)
+                psi_dot += sum(bi * ui for bi, ui in zip(bc.b, u, strict=True))
+                psi_dot += sum(ek * dk for ek, dk in zip(bc.e, d, strict=True))
+                ddt = sum(
+                    sp.diff(psi_dot, xi) * fi for xi, fi in zip(x, model.rhs_exprs, strict=True)
+                )
+                ddt += sum(sp.diff(psi_dot, dk) * ddk for dk, ddk in zip(d, dd, strict=True))
+                out.append(ddt if written else _expanded(ddt))
+            return out
+
+        vals = _enclosures(model, (*x, *u, *d, *dd), rates)(*X, *U, *D, *DD)
         table = np.stack([v.abs_max().reshape(counts) for v in vals])
         near = np.stack([ndimage.maximum_filter(t, size=3, mode="nearest") for t in table])
         far = np.stack([ndimage.maximum_filter(t, size=5, mode="nearest") for t in table])
@@ -757,24 +792,27 @@ class ModelShield:
             )
         )
         # Invariance on cells of the box.
-        psi_all = [ps for bc in model.barrier_chains for ps in bc.psi]
-        psi_fn = interval_function(model.x, psi_all)
-        parts_exprs = []
-        for bc in model.barrier_chains:
-            parts_exprs += [bc.a, *bc.b, *bc.e]
-        grad_exprs = [sp.diff(e, xi) for e in parts_exprs for xi in model.x]
-        parts_fn = interval_function(model.x, parts_exprs + grad_exprs)
+        psi_fn = self._psi_fn
+
+        def parts_and_gradients(chains: tuple[BarrierChain, ...], _: bool) -> list[Any]:
+            parts = [e for bc in chains for e in (bc.a, *bc.b, *bc.e)]
+            return parts + [sp.diff(e, xi) for e in parts for xi in model.x]
+
+        parts_fn = _enclosures(model, model.x, parts_and_gradients)
         # Row j's value splits into L_f psi + alpha_r psi; on the safe set psi >= 0, so at an
         # estimate within e_x of a safe state psi(xhat) >= -|grad psi| e_x. Using that lower
         # bound (instead of psi's enclosure over the whole cell) lets cells that straddle the
         # boundary of the set pass where the rows hold on their safe part.
-        tops = [bc.psi[-1] for bc in model.barrier_chains]
-        drift = [
-            _expanded(bc.a - bc.alphas[-1] * top)
-            for bc, top in zip(model.barrier_chains, tops, strict=True)
-        ]
-        top_grads = [sp.diff(t, xi) for t in tops for xi in model.x]
-        top_fn = interval_function(model.x, drift + tops + top_grads)
+
+        def drift_and_tops(chains: tuple[BarrierChain, ...], written: bool) -> list[Any]:
+            tops = [bc.psi[-1] for bc in chains]
+            drift = [
+                bc.a - bc.alphas[-1] * top if written else _expanded(bc.a - bc.alphas[-1] * top)
+                for bc, top in zip(chains, tops, strict=True)
+            ]
+            return drift + tops + [sp.diff(t, xi) for t in tops for xi in model.x]
+
+        top_fn = _enclosures(model, model.x, drift_and_tops)
         # Candidate witnesses: a grid of the input box (5 levels per input for m <= 2, 3 up to
         # m = 4, the vertices beyond), and u = 0 where it is admissible.
         levels = 5 if m <= 2 else (3 if m <= 4 else 2)
@@ -791,8 +829,10 @@ class ModelShield:
         grid_lo, grid_hi = grid_cells(box_lo, box_hi, [int(c) for c in self._rows.counts])
         width = box_hi - box_lo
         total_volume = float(np.prod(width))
-        level_grads = interval_function(
-            model.x, [sp.diff(ps, xi) for ps in psi_all for xi in model.x]
+        level_grads = _enclosures(
+            model,
+            model.x,
+            lambda chains, _: [sp.diff(ps, xi) for bc in chains for ps in bc.psi for xi in model.x],
         )
         open_faces = _open_faces(model, psi_fn, level_grads, grid_lo, grid_hi)
 
