@@ -26,7 +26,8 @@ and the RL comparison's env.
 API), every wind x four policies (straight at the goal through the obstacle, full +x, uniform
 random, bang-bang switching every 0.5 s): episodes, violations, worst true h, smallest true HOCBF
 row, infeasible steps, interventions. ``--method`` picks the model shield's method (``esor``,
-or the privileged ``oracle``, ``dob``, ``ar``, given the truth from the env's info).
+or the privileged ``oracle``, ``dob``, ``ar``, given the truth from the env's info); ``--dt``
+its control period (default: the env's).
 
 ``--acc-stopping``: the ACC's stopping-distance barrier through the public model API
 (``ACCModel.as_control_affine(barrier="stopping")``, ``SafetyShield.from_model`` with full
@@ -189,7 +190,9 @@ def _bar(items: range, desc: str) -> Any:
     return tqdm(items, desc=desc, unit="episode", leave=False)
 
 
-def point_mass_stress(episodes: int, method: str = "esor") -> list[dict[str, Any]]:
+def point_mass_stress(
+    episodes: int, method: str = "esor", dt: float | None = None
+) -> list[dict[str, Any]]:
     """The ``--point-mass`` table (see the module docstring)."""
     from esor_gym.envs.point_mass import GOAL, WIND_SCENARIOS
     from shields import SafetyShield
@@ -206,7 +209,7 @@ def point_mass_stress(episodes: int, method: str = "esor") -> list[dict[str, Any
     }
     out = []
     for wind in WIND_SCENARIOS:
-        env = gym.make("esor_gym/PointMass-v0", wind=wind)
+        env = gym.make("esor_gym/PointMass-v0", wind=wind, **({} if dt is None else {"dt": dt}))
         model = env.unwrapped.model
         sh = SafetyShield.from_model(
             env,
@@ -318,16 +321,17 @@ def main() -> None:
         "--acc-stopping", action="store_true", help="the ACC's stopping barrier via the model API"
     )
     ap.add_argument("--method", default="esor", help="--point-mass: the model shield's method")
+    ap.add_argument("--dt", type=float, default=None, help="--point-mass: the control period [s]")
     ap.add_argument("--seeds", type=int, default=50, help="without --campaign: random seeds")
     args = ap.parse_args()
     if args.point_mass:
         episodes = 25 if args.episodes == 150 else args.episodes
-        print(f"method: {args.method}")
+        print(f"method: {args.method}" + ("" if args.dt is None else f", dt = {args.dt:g} s"))
         print(
             f"{'wind':<8}{'policy':<11}{'episodes':>9}{'steps':>9}{'viol':>6}{'min h':>8}", end=""
         )
         print(f"{'min row':>9}{'infeas':>8}{'interv':>8}")
-        for r in point_mass_stress(episodes, args.method):
+        for r in point_mass_stress(episodes, args.method, args.dt):
             print(
                 f"{r['wind']:<8}{r['policy']:<11}{r['episodes']:>9}{r['steps']:>9}"
                 f"{r['violations']:>6}{r['min_h']:>8.3f}{r['min_row']:>9.3f}{r['infeasible']:>8}"

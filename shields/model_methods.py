@@ -427,7 +427,9 @@ class ESOMethod(ModelMethod):
         summed: the figure by which ``drift=None`` chooses its mode. A disturbance's term is at
         most 1 (the estimate is clipped to the range, and the rows intersect its error interval
         with the range: a larger bound costs nothing more) and 0 for a range of zero width;
-        the state errors enter the margins unclipped, and so count in full."""
+        the state errors count in full (the rows evaluate at the estimate projected onto the
+        box, whose error the box's width caps, but an error beyond it still tells the modes
+        apart)."""
         model, sh = self.model, self.shield
         total = float(np.sum(self.state_error[-1] / (model.state_high - model.state_low)))
         width = sh.d_high - sh.d_low

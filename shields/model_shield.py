@@ -621,6 +621,8 @@ class ModelShield:
         self._cell_low = tuple(float(v) for v in r.grid_low)
         self._cell_top = tuple(int(c) - 1 for c in r.counts)
         self._cell_strides = tuple(int(v) for v in r.strides)
+        self._x_low = tuple(float(v) for v in self.model.state_low)
+        self._x_high = tuple(float(v) for v in self.model.state_high)
         # free_check off: filter() runs that check itself before calling the QP, so DenseQP
         # would only repeat it (and fail) on the steps that reach it.
         self._qp = DenseQP(m, n_rows, box=True, check=False, free_check=False)
@@ -646,7 +648,12 @@ class ModelShield:
 
     # -- construction ----------------------------------------------------------------------------
     def _set_errors(self) -> None:
-        self.state_error = self._method.state_error
+        # The rows evaluate at the estimate projected onto the model's box, where the true
+        # state is by assumption: per coordinate that projection is no farther from the state
+        # than the estimate, nor than the box's width, so the margins budget the smaller.
+        raw = self._method.state_error
+        self.state_error = np.minimum(raw, self.model.state_high - self.model.state_low)
+        self._raw_state_error = raw
         self.disturbance_error = self._method.disturbance_error
         self.max_state_error = self.state_error.max(axis=0)
         #: Steps of an episode's start the backup covers (0 without a backup_input), and the
@@ -660,10 +667,10 @@ class ModelShield:
         self.certified_state_error = self.state_error[self.settle_steps :].max(axis=0)
         p = self.model.p
         self.max_disturbance_error = self.disturbance_error.max(axis=0) if p else np.zeros(0)
-        # the box widened by each step's state-error bound: an estimate outside it means a
-        # state provably outside the box (rows of the state schedule)
-        self._box_low = self.model.state_low - self.state_error
-        self._box_high = self.model.state_high + self.state_error
+        # the box widened by each step's (unprojected) state-error bound: an estimate outside
+        # it means a state provably outside the box (rows of the state schedule)
+        self._box_low = self.model.state_low - raw
+        self._box_high = self.model.state_high + raw
 
     def _build_rows(self, cells: int) -> _Rows:
         model = self.model
@@ -859,7 +866,14 @@ class ModelShield:
                 clo, chi = clo[inside], chi[inside]
                 if len(clo) == 0:
                     break
-                Xh = [Interval(clo[:, j] - e_x[j], chi[:, j] + e_x[j]) for j in range(n)]
+                # the estimates the rows see: within e_x of the cell, projected onto the box
+                Xh = [
+                    Interval(
+                        np.maximum(clo[:, j] - e_x[j], box_lo[j]),
+                        np.minimum(chi[:, j] + e_x[j], box_hi[j]),
+                    )
+                    for j in range(n)
+                ]
                 cell = self._cell_index(0.5 * (clo + chi))
                 vals = parts_fn(*Xh)
                 parts = vals[: n_rows * npart]
@@ -1091,8 +1105,8 @@ class ModelShield:
         # the per-episode counters (the built-in and the batched shields' convention);
         # n_uncertified_starts counts over the shield's life
         self.n_steps = self.n_interventions = self.n_infeasible = self.n_nonfinite = 0
-        xhat, _, e_x, _ = self._estimate(state, disturbance)
-        self.start_certified = not moving and bool(self._inside(xhat, e_x))
+        xhat, _, _, _ = self._estimate(state, disturbance)
+        self.start_certified = not moving and bool(self._inside(xhat))
         if not self.start_certified:
             self.n_uncertified_starts += 1
             if not self._warned_start:
@@ -1103,15 +1117,20 @@ class ModelShield:
                 )
                 self._warned_start = True
 
-    def _inside(self, xhat: FloatArray, e_x: FloatArray) -> Any:
-        """Whether every HOCBF level is provably non-negative on the box ``xhat -+ e_x`` within
-        the model's state box, where the true state is by assumption (per row of an ``(N, n)``
-        ``xhat``; an estimate whose error box misses the state box is not inside): the start
-        check of the single and the batched shield."""
+    def _inside(self, xhat: FloatArray) -> Any:
+        """Whether every HOCBF level is provably non-negative where the first step's error
+        bounds put the state (per row of an ``(N, n)`` ``xhat``): within the model's state box,
+        where it is by assumption, within the unprojected bound of ``xhat`` and within the
+        width-capped bound of ``xhat`` projected onto the box (an estimate whose error box
+        misses the state box is not inside). The start check of the single and the batched
+        shield."""
         model = self.model
-        meets = np.all((xhat + e_x >= model.state_low) & (xhat - e_x <= model.state_high), axis=-1)
-        lo = np.clip(xhat - e_x, model.state_low, model.state_high)
-        hi = np.clip(xhat + e_x, model.state_low, model.state_high)
+        low, high = model.state_low, model.state_high
+        raw, capped = self._raw_state_error[0], self.state_error[0]
+        meets = np.all((xhat + raw >= low) & (xhat - raw <= high), axis=-1)
+        xc = np.clip(xhat, low, high)
+        lo = np.maximum(np.clip(xhat - raw, low, high), xc - capped)
+        hi = np.minimum(np.clip(xhat + raw, low, high), xc + capped)
         vals = self._psi_fn(*(Interval(lo[..., j], hi[..., j]) for j in range(model.n)))
         ok: Any = meets
         for v in vals:
@@ -1250,13 +1269,22 @@ class ModelShield:
         if nonfinite:
             ur = np.clip(np.zeros(m), self.u_low, self.u_high)
         self._method.measure(yv)
-        xhat, dhat, _, e_d = self._estimate(state, disturbance)
+        try:
+            xhat, dhat, _, e_d = self._estimate(state, disturbance)
+        except BaseException:
+            self._method.measure(None)  # a failed step leaves no measurement behind
+            raise
         k = min(self._k, len(self._first_order) - 1)
         outside = bool(self._outside_box(xhat, k))
         rows = self._rows
         nr = rows.n_rows
         npart = 1 + m + p
-        xs = xhat.tolist()  # Python floats: the compiled rows' arithmetic is cheaper on them
+        # the estimate projected onto the box, as Python floats (the compiled rows'
+        # arithmetic is cheaper on them)
+        xs = [
+            lo if v < lo else (hi if v > hi else v)
+            for v, lo, hi in zip(xhat.tolist(), self._x_low, self._x_high, strict=True)
+        ]
         try:
             out = np.array(rows.values(*xs), dtype=np.float64)
         except (ArithmeticError, TypeError, ValueError):
@@ -1264,7 +1292,7 @@ class ModelShield:
             # numpy's scalars give inf or nan there, as the rows' numpy evaluation always did
             # (the rows are then refused below)
             with np.errstate(all="ignore"):
-                out = np.array(rows.values(*xhat), dtype=np.float64)
+                out = np.array(rows.values(*np.array(xs)), dtype=np.float64)
         V = out[: nr * npart].reshape(nr, npart)
         G = np.abs(out[nr * npart :].reshape(nr, npart * n))
         cell = 0  # _cell_index on floats: numpy costs more than the arithmetic for one point
@@ -1488,7 +1516,7 @@ class BatchModelShield:
             a[rows] = 0
         xhat, _ = self._method.estimate(state, disturbance)
         self._ready = True
-        ok = sh._inside(xhat, sh.state_error[0]) & ~moving
+        ok = sh._inside(xhat) & ~moving
         self.start_certified[rows] = ok[rows]
         if not ok[rows].all() and not self._warned_start:
             self._warned_start = True
@@ -1530,16 +1558,22 @@ class BatchModelShield:
         if bad.any():
             ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
         self._method.measure(Yv)
-        xhat, dhat = self._method.estimate(state, disturbance)
+        try:
+            xhat, dhat = self._method.estimate(state, disturbance)
+        except BaseException:
+            self._method.measure(None)  # a failed step leaves no measurement behind
+            raise
         k = np.minimum(self._k, len(sh.state_error) - 1)
         outside = sh._outside_box(xhat, k)
+        # the rows at the estimates projected onto the box (the observers keep their own)
+        xc = np.minimum(np.maximum(xhat, model.state_low), model.state_high)
         out = self._values_buf  # a constant part is a scalar: the assignment broadcasts it
-        for j, v in enumerate(self._values(*xhat.T)):
+        for j, v in enumerate(self._values(*xc.T)):
             out[:, j] = v
         nr, npart = self._nr, self._npart
         V = out[:, : self._n_parts].reshape(N, nr, npart)
         G = np.abs(out[:, self._n_parts :]).reshape(N, nr, npart * n)
-        cell = sh._cell_index(xhat)
+        cell = sh._cell_index(xc)
         e_d = sh.disturbance_error[np.minimum(self._k, len(sh.disturbance_error) - 1)]
         return _decide(self, Yv, ur, bad, xhat, dhat, e_d, k, V, G, cell, outside)
 

@@ -7,6 +7,7 @@ import math
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -167,7 +168,7 @@ def test_default_point_mass_shield_is_certified(shielded: ModelSafetyShield) -> 
 
 @pytest.mark.parametrize(
     ("kwargs", "needle"),
-    [({"dt": 0.05}, "not proven"), ({"noise_std": 0.005}, "not proven")],
+    [({"dt": 0.08}, "not proven"), ({"noise_std": 0.005}, "not proven")],
 )
 def test_uncertifiable_settings_are_refused(kwargs: dict[str, float], needle: str) -> None:
     env = PointMassEnv(**kwargs)
@@ -444,8 +445,9 @@ def _run_cart(model: ControlAffineModel, seed: int) -> tuple[float, int, float, 
 
 def test_one_input_system_certificate_refuses_a_too_fast_rate() -> None:
     """alpha_1 = 0.5 asks for 0.5 m/s^2 of braking at 1 m/s, more than the 0.4 available: the
-    certificate names the corner (p, v) = (2, 1); alpha_1 = 0.3 is certified."""
-    named = r"near \(p = 2, v = 1\), where barrier 'wall' fails"
+    certificate names a state on the boundary ``v = 0.5 (4 - p)`` near the corner
+    (p, v) = (2, 1) (within 0.1); alpha_1 = 0.3 is certified."""
+    named = r"near \(p = (2|2\.0\d*), v = (1|0\.9\d*)\), where barrier 'wall' fails"
     with pytest.raises(UncertifiedError, match=named):
         ModelShield(_cart((0.5, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
     ModelShield(_cart((0.3, 1.0)), dt=0.01, noise_bound=0.0005, start_at_rest=True)
@@ -1664,3 +1666,73 @@ def test_interval_enclosures_take_both_forms_where_factoring_is_looser() -> None
         vals = f(rng.uniform(*bx, 2000), rng.uniform(*by, 2000))
         assert np.all(vals >= e.lo - 1e-9) and np.all(vals <= e.hi + 1e-9)
     assert abs(Interval(-1.0, 2.0)).lo == 0.0 and abs(Interval(-3.0, -1.0)).hi == 3.0
+
+
+def test_interval_alternatives_intersect_and_refuse_a_form_of_another_length() -> None:
+    """``alternatives``: ``(v - w)^2`` over ``v, w in [0, 1]`` encloses ``[0, 1]`` as written
+    where its expansion ``v^2 - 2 v w + w^2`` gives ``[-2, 2]``; with both, the intersection
+    ``[0, 1]``, whichever comes first. A form that raises (``v^2 / v`` over an interval holding
+    0) leaves the other's enclosure (``v``); a form of another length is refused."""
+    v, w = sp.symbols("v w", real=True)
+    written, expanded = (v - w) ** 2, sp.expand((v - w) ** 2)
+    box = (Interval(0.0, 1.0), Interval(0.0, 1.0))
+    (alone,) = interval_function((v, w), [expanded])(*box)
+    assert (alone.lo, alone.hi) == (-2.0, 2.0)
+    for first, second in ((expanded, written), (written, expanded)):
+        (both,) = interval_function((v, w), [first], alternatives=[[second]])(*box)
+        assert (both.lo, both.hi) == (0.0, 1.0)
+    # v^2 / v divides by [0, 1] and raises; its other form v evaluates: its enclosure stands
+    quotient = sp.Mul(v**2, sp.Pow(v, -1, evaluate=False), evaluate=False)
+    with pytest.raises(ZeroDivisionError):
+        interval_function((v, w), [quotient])(*box)
+    (kept,) = interval_function((v, w), [quotient], alternatives=[[v]])(*box)
+    assert (kept.lo, kept.hi) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="an alternative form has 2 expressions, not 1"):
+        interval_function((v, w), [written], alternatives=[[written, expanded]])
+
+
+def test_a_barriers_written_chain_equals_its_expanded_one_and_bounds_tighter() -> None:
+    """The ACC's smoothed relative stopping barrier: ``BarrierChain.written`` (the HOCBF chain
+    of ``h`` as written) agrees with the expanded chain at random states to 1e-9 relative,
+    and its enclosure of ``h`` over a cell is inside the expanded one's and narrower by more
+    than half (the expansion splits ``v_f - v_l``)."""
+    env = gym.make("esor_gym/ACC-v0").unwrapped
+    model = env.control_affine_model(lead_spread=0.5)
+    (bc,) = model.barrier_chains
+    assert bc.written is not None and bc.forms() == (bc, bc.written)
+    pairs = [(bc.a, bc.written.a)]
+    pairs += list(zip((*bc.b, *bc.e), (*bc.written.b, *bc.written.e), strict=True))
+    pairs += list(zip(bc.psi, bc.written.psi, strict=True))
+    rng = np.random.default_rng(7)
+    X = np.column_stack(
+        [rng.uniform(lo, hi, 500) for lo, hi in zip(model.state_low, model.state_high, strict=True)]
+    )
+    for exp_form, wr_form in pairs:
+        a = np.broadcast_to(sp.lambdify(model.x, exp_form)(*X.T), (500,))
+        b = np.broadcast_to(sp.lambdify(model.x, wr_form)(*X.T), (500,))
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * np.abs(a).max())
+    cell = (Interval(19.0, 20.0), Interval(55.0, 57.0), Interval(13.9, 14.4))
+    (loose,) = interval_function(model.x, [bc.psi[0]])(*cell)
+    (tight,) = interval_function(model.x, [bc.written.psi[0]])(*cell)
+    assert loose.lo <= tight.lo and tight.hi <= loose.hi
+    assert tight.hi - tight.lo < 0.5 * (loose.hi - loose.lo)
+
+
+@pytest.mark.slow
+def test_a_constant_lead_under_noise_is_certified_through_its_narrow_declared_speed() -> None:
+    """Behind the paper's constant lead with output noise, the lead speed is the gap's
+    derivative and its ESO bound at 5 ms (0.44 m/s) is wider than the range a 0.05 m/s spread
+    declares: the rows evaluate at the estimate projected onto the box, so the margins budget
+    the box's width (0.1 m/s) and the certificate holds; declared within 0.5 m/s it is
+    refused, by name. The box check keeps the unprojected bound."""
+    env = gym.make("esor_gym/ACC-v0", dt=0.005, noise_std=(0.005, 0.01)).unwrapped
+    p = env.model.params
+    kw: dict[str, Any] = dict(backup_input=-p.u_max)
+    narrow = SafetyShield.from_model(env, env.control_affine_model(lead_spread=0.05), **kw)
+    assert narrow.certificate.certified, narrow.certificate.message()
+    sh = narrow.shield
+    width = sh.model.state_high - sh.model.state_low
+    assert np.all(sh.state_error <= width) and sh.state_error[-1, 2] == pytest.approx(0.1)
+    assert sh._box_high[-1, 2] - sh.model.state_high[2] > 0.4  # the ESO's own bound, 0.44
+    with pytest.raises(UncertifiedError, match=r"not proven.*barrier 'stopping' fails"):
+        SafetyShield.from_model(env, env.control_affine_model(lead_spread=0.5), **kw)

@@ -92,8 +92,10 @@ PERIODS: tuple[float, ...] = (0.005, 0.01, 0.02)
 #: barrier through the public model API (:func:`model_shielded`; ACC configurations only).
 SHIELDS: tuple[str, ...] = ("builtin", "model")
 #: A constant lead's declared speed spread for the model shield [m/s] (its stopping barrier
-#: makes the lead speed a state; see ``ACCEnv.control_affine_model``).
-LEAD_SPREAD = 0.5
+#: makes the lead speed a state; see ``ACCEnv.control_affine_model``): a range wider than the
+#: truth (a single speed), narrow enough that the lead speed's estimate, projected onto it,
+#: costs the margins little under noise.
+LEAD_SPREAD = 0.05
 
 
 @dataclass(frozen=True)
