@@ -622,3 +622,35 @@ def test_a_failed_filter_step_leaves_no_measurement_behind() -> None:
     with pytest.raises(RuntimeError, match="estimate failed"):
         batch.filter(np.full((2, 1), 0.7), np.zeros((2, 1)))
     assert batch._method._Y is None
+
+
+def test_the_rows_read_the_estimate_projected_onto_the_box() -> None:
+    """The cart pushed out of ``|v| <= 1`` (single and batched shield): where the estimate has
+    left the box, the reported rows plus their margin are the model's rows at the estimate
+    clipped to the box (to 1e-9), not at the estimate itself, and the margins budget each
+    state error capped at the box's width; the box check keeps the uncapped bound."""
+    model = _cart()
+    sh = ModelShield(model, dt=0.01, noise_bound=0.0005, start_at_rest=True)
+    batch = BatchModelShield(ModelShield(model, dt=0.01, noise_bound=0.0005, start_at_rest=True), 1)
+    width = model.state_high - model.state_low
+    assert np.all(sh.state_error <= width)
+    sh.reset(np.array([0.0]))
+    batch.reset(np.zeros((1, 1)))
+    p, v, checked = 0.0, 0.0, 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UncertifiedWarning)
+        for _ in range(300):
+            u, info = sh.filter(np.array([p]), np.array([-1.0]))
+            U, binfo = batch.filter(np.array([[p]]), np.array([[-1.0]]))
+            np.testing.assert_allclose(U[0], u, atol=1e-12)
+            xhat, dhat = info["state_estimate"], info["disturbance_estimate"]
+            if xhat[1] < -1.01:  # out of the box by more than rounding
+                xc = np.clip(xhat, model.state_low, model.state_high)
+                rows = np.array(model.row_values(xc, u, dhat))
+                np.testing.assert_allclose(info["row_values"] + info["margin"], rows, atol=1e-9)
+                np.testing.assert_allclose(binfo["row_values"][0], info["row_values"], atol=1e-9)
+                unclipped = np.array(model.row_values(xhat, u, dhat))
+                assert np.abs(unclipped - rows).max() > 1e-3
+                checked += 1
+            p, v = p + 0.01 * v + 0.5e-4 * float(u[0]), v + 0.01 * float(u[0])
+    assert checked > 100
