@@ -1443,6 +1443,21 @@ def test_point_mass_stress_compares_the_model_methods_one_flag_apart() -> None:
         assert sum(r["interventions"] for r in rows) > 0
 
 
+def test_the_point_mass_at_a_50_ms_period_is_certified_and_stays_safe() -> None:
+    """``scripts/stress.py --point-mass --dt 0.05``: at five times the default period the
+    certificate holds (the shield is built with ``certify="raise"``; the estimates' cells are
+    projected onto the box), and one episode per wind and policy keeps every true h and HOCBF
+    row >= 0 with feasible QPs, every episode run at that period (20 s, 400 steps)."""
+    from stress import point_mass_stress
+
+    rows = point_mass_stress(1, "esor", dt=0.05)
+    assert len(rows) == 12
+    assert sum(r["violations"] for r in rows) == 0
+    assert sum(r["infeasible"] for r in rows) == 0
+    assert min(r["min_h"] for r in rows) >= 0.0 and min(r["min_row"] for r in rows) >= 0.0
+    assert max(r["steps"] for r in rows) == 400  # the to-goal episodes run the full 20 s
+
+
 @pytest.mark.parametrize("method", ["dob", "ar"])
 def test_model_baselines_on_a_cart_with_drag_and_slope(method: str) -> None:
     """On the cart with drag and a slope, ``v' = -0.2 v - 0.1 sin p + 0.5 F + w``, the known part
