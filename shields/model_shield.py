@@ -652,8 +652,12 @@ class ModelShield:
         # state is by assumption: per coordinate that projection is no farther from the state
         # than the estimate, nor than the box's width, so the margins budget the smaller.
         raw = self._method.state_error
+        #: The method's bounds of ``|x - xhat|`` per step (rows) and state: what
+        #: ``info["state_estimate"]`` is within, and what the box check reads.
+        self.observer_state_error = raw
+        #: The bounds the margins budget: those of the estimate projected onto the box, each
+        #: capped at the box's width.
         self.state_error = np.minimum(raw, self.model.state_high - self.model.state_low)
-        self._raw_state_error = raw
         self.disturbance_error = self._method.disturbance_error
         self.max_state_error = self.state_error.max(axis=0)
         #: Steps of an episode's start the backup covers (0 without a backup_input), and the
@@ -862,7 +866,7 @@ class ModelShield:
                 psis = psi_fn(*X)
                 inside = np.ones(len(clo), dtype=bool)
                 for v in psis:
-                    inside &= v.hi >= 0.0
+                    inside &= ~(v.hi < 0.0)  # a nan enclosure proves nothing: the cell stays
                 clo, chi = clo[inside], chi[inside]
                 if len(clo) == 0:
                     break
@@ -1126,7 +1130,7 @@ class ModelShield:
         shield."""
         model = self.model
         low, high = model.state_low, model.state_high
-        raw, capped = self._raw_state_error[0], self.state_error[0]
+        raw, capped = self.observer_state_error[0], self.state_error[0]
         meets = np.all((xhat + raw >= low) & (xhat - raw <= high), axis=-1)
         xc = np.clip(xhat, low, high)
         lo = np.maximum(np.clip(xhat - raw, low, high), xc - capped)
@@ -1259,8 +1263,7 @@ class ModelShield:
         """
         if not self._ready:
             raise ModelShieldError("ModelShield.filter called before reset(y0)")
-        model = self.model
-        n, m, p = model.n, model.m, model.p
+        m = self.model.m
         yv = self._outputs(y)
         ur = np.array(u_ref, dtype=np.float64).reshape(-1)  # a copy: the info keeps it
         if ur.shape != (m,):
@@ -1270,10 +1273,23 @@ class ModelShield:
             ur = np.clip(np.zeros(m), self.u_low, self.u_high)
         self._method.measure(yv)
         try:
-            xhat, dhat, _, e_d = self._estimate(state, disturbance)
+            return self._step(yv, ur, nonfinite, state, disturbance)
         except BaseException:
             self._method.measure(None)  # a failed step leaves no measurement behind
             raise
+
+    def _step(
+        self,
+        yv: FloatArray,
+        ur: FloatArray,
+        nonfinite: bool,
+        state: ArrayLike | None,
+        disturbance: ArrayLike | None,
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        """:meth:`filter` after the checks and the measurement's hand-over."""
+        model = self.model
+        n, m, p = model.n, model.m, model.p
+        xhat, dhat, _, e_d = self._estimate(state, disturbance)
         k = min(self._k, len(self._first_order) - 1)
         outside = bool(self._outside_box(xhat, k))
         rows = self._rows
@@ -1548,8 +1564,8 @@ class BatchModelShield:
         (``state``, ``disturbance``: the true values, privileged methods only)."""
         if not self._ready:
             raise ModelShieldError("BatchModelShield.filter called before reset(Y0)")
-        sh, model = self.single, self.model
-        N, n, m = self.num_envs, model.n, model.m
+        sh = self.single
+        N, m = self.num_envs, self.model.m
         Yv = self._outputs(Y)
         ur = np.array(U_ref, dtype=np.float64)  # a copy: the info keeps it
         if ur.shape != (N, m):
@@ -1559,10 +1575,23 @@ class BatchModelShield:
             ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
         self._method.measure(Yv)
         try:
-            xhat, dhat = self._method.estimate(state, disturbance)
+            return self._step(Yv, ur, bad, state, disturbance)
         except BaseException:
             self._method.measure(None)  # a failed step leaves no measurement behind
             raise
+
+    def _step(
+        self,
+        Yv: FloatArray,
+        ur: FloatArray,
+        bad: Any,
+        state: ArrayLike | None,
+        disturbance: ArrayLike | None,
+    ) -> tuple[FloatArray, dict[str, Any]]:
+        """:meth:`filter` after the checks and the measurements' hand-over."""
+        sh, model = self.single, self.model
+        N, n = self.num_envs, model.n
+        xhat, dhat = self._method.estimate(state, disturbance)
         k = np.minimum(self._k, len(sh.state_error) - 1)
         outside = sh._outside_box(xhat, k)
         # the rows at the estimates projected onto the box (the observers keep their own)

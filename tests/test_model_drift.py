@@ -174,7 +174,7 @@ def test_segway_error_bounds_hold_on_trajectories(drift: str) -> None:
             x, d = info["state"], info["disturbance"][2:]
             assert np.all(np.abs(x) <= model.state_high)  # the box: the bounds' premise
             xhat, dhat = sh.estimate(obs)
-            e_x = sh.state_error[min(k, len(sh.state_error) - 1)]
+            e_x = sh.observer_state_error[min(k, len(sh.observer_state_error) - 1)]
             e_d = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
             assert np.all(np.abs(xhat - x) <= e_x), (ep, k)
             assert np.all(np.abs(dhat - d) <= e_d), (ep, k)

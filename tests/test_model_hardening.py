@@ -593,33 +593,37 @@ def test_the_batched_shields_requested_starts_are_checked_like_the_single_ones()
             batch.reset(y, initial_state=bad)
 
 
-def test_a_failed_filter_step_leaves_no_measurement_behind() -> None:
-    """A step that raises after the measurement was handed over (here the method's estimate)
-    must not leave it set: ``estimate()`` without ``y`` is then the ESOs' prediction, as on a
-    twin shield that never saw the failed step (it returned the failed step's 0.7 before)."""
-    sh = ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
-    twin = ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
-    for s in (sh, twin):
-        s.reset(np.array([0.0]))
-    original = sh._method.estimate
+@pytest.mark.parametrize("where", ["estimate", "box check"])
+def test_a_failed_filter_step_leaves_no_measurement_behind(where: str) -> None:
+    """A step that raises after the measurement was handed over (in the method's estimate, or
+    later, in the box check, as warnings turned into errors would) must not leave it set:
+    ``estimate()`` without ``y`` is then the ESOs' prediction, as on a twin shield that never
+    saw the failed step (it returned the failed step's 0.7 before). The batched shield too."""
 
     def broken(*args: Any) -> Any:
-        raise RuntimeError("estimate failed")
+        raise RuntimeError("step failed")
 
-    sh._method.estimate = broken  # type: ignore[method-assign]
-    with pytest.raises(RuntimeError, match="estimate failed"):
+    def shield() -> ModelShield:
+        return ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True)
+
+    sh, twin = shield(), shield()
+    for s in (sh, twin):
+        s.reset(np.array([0.0]))
+    target = sh._method if where == "estimate" else sh
+    name = "estimate" if where == "estimate" else "_outside_box"
+    setattr(target, name, broken)
+    with pytest.raises(RuntimeError, match="step failed"):
         sh.filter(np.array([0.7]), np.array([0.0]))
-    sh._method.estimate = original  # type: ignore[method-assign]
+    delattr(target, name)  # the class's method again
     xhat, _ = sh.estimate()
     expected, _ = twin.estimate()
     np.testing.assert_array_equal(xhat, expected)
     assert xhat[0] != pytest.approx(0.7)
-    batch = BatchModelShield(
-        ModelShield(_cart(), dt=0.01, noise_bound=0.0005, start_at_rest=True), 2
-    )
+    batch = BatchModelShield(shield(), 2)
     batch.reset(np.zeros((2, 1)))
-    batch._method.estimate = broken  # type: ignore[method-assign]
-    with pytest.raises(RuntimeError, match="estimate failed"):
+    target = batch._method if where == "estimate" else batch.single
+    setattr(target, name, broken)
+    with pytest.raises(RuntimeError, match="step failed"):
         batch.filter(np.full((2, 1), 0.7), np.zeros((2, 1)))
     assert batch._method._Y is None
 

@@ -190,7 +190,7 @@ def _simulate(
     for k in range(steps):
         y = measure()
         xhat, dhat = sh.estimate(y)
-        e_x = sh.state_error[min(k, len(sh.state_error) - 1)]
+        e_x = sh.observer_state_error[min(k, len(sh.observer_state_error) - 1)]
         e_d = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
         w = W_MAX * math.sin(t + phase)
         worst_x = max(worst_x, float(np.max(np.abs(xhat - x) / e_x)))

@@ -202,7 +202,7 @@ def test_eso_error_bounds_hold_on_trajectories(shielded: ModelSafetyShield) -> N
         obs, info = shielded.reset(seed=seed)
         for _ in range(1500):
             k = min(sh._k, len(sh.state_error) - 1)
-            ex, ed = sh.state_error[k], sh.disturbance_error[k]
+            ex, ed = sh.observer_state_error[k], sh.disturbance_error[k]
             x_true, d_true = info["state"], info["disturbance"]
             a = _greedy(obs) if seed % 2 else rng.uniform(-1, 1, 2).astype(np.float32)
             obs, _, term, trunc, info = shielded.step(a)
@@ -429,7 +429,7 @@ def _run_cart(model: ControlAffineModel, seed: int) -> tuple[float, int, float, 
         sh.reset([x[0] + rng.uniform(-5e-4, 5e-4)])
         for k in range(1500):
             y = [x[0] + rng.uniform(-5e-4, 5e-4)]
-            ex = sh.state_error[min(k, len(sh.state_error) - 1)]
+            ex = sh.observer_state_error[min(k, len(sh.observer_state_error) - 1)]
             ed = sh.disturbance_error[min(k, len(sh.disturbance_error) - 1)]
             u, info = sh.filter(y, [1.0 if k < 1200 else -rng.uniform(0, 1)])
             worst_x = max(worst_x, float(np.max(np.abs(info["state_estimate"] - x) / ex)))
@@ -1748,6 +1748,7 @@ def test_a_constant_lead_under_noise_is_certified_through_its_narrow_declared_sp
     sh = narrow.shield
     width = sh.model.state_high - sh.model.state_low
     assert np.all(sh.state_error <= width) and sh.state_error[-1, 2] == pytest.approx(0.1)
-    assert sh._box_high[-1, 2] - sh.model.state_high[2] > 0.4  # the ESO's own bound, 0.44
+    assert sh.observer_state_error[-1, 2] > 0.4  # the ESO's own bound, 0.44
+    np.testing.assert_array_equal(sh._box_high, sh.model.state_high + sh.observer_state_error)
     with pytest.raises(UncertifiedError, match=r"not proven.*barrier 'stopping' fails"):
         SafetyShield.from_model(env, env.control_affine_model(lead_spread=0.5), **kw)
