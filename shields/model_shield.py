@@ -393,6 +393,24 @@ def _decide(
     return U, info
 
 
+def _handed_over(
+    sh: ModelShield | BatchModelShield,
+    y: FloatArray,
+    ur: FloatArray,
+    nonfinite: Any,
+    state: ArrayLike | None,
+    disturbance: ArrayLike | None,
+) -> tuple[FloatArray, dict[str, Any]]:
+    """Hand the step's measurement ``y`` to the method, then take the step (``sh._step``): a
+    step that fails anywhere leaves no measurement behind, for a later ``estimate()``."""
+    sh._method.measure(y)
+    try:
+        return sh._step(y, ur, nonfinite, state, disturbance)
+    except BaseException:
+        sh._method.measure(None)
+        raise
+
+
 def _expanded(expr: Any) -> Any:
     """``sympy.expand(expr)`` for the interval tables, except where ``expr`` holds a
     non-integer power (a square root): expanding splits ``(v - w) A(v - w)`` into ``v A - w
@@ -1271,12 +1289,7 @@ class ModelShield:
         nonfinite = not np.isfinite(ur).all()
         if nonfinite:
             ur = np.clip(np.zeros(m), self.u_low, self.u_high)
-        self._method.measure(yv)
-        try:
-            return self._step(yv, ur, nonfinite, state, disturbance)
-        except BaseException:
-            self._method.measure(None)  # a failed step leaves no measurement behind
-            raise
+        return _handed_over(self, yv, ur, nonfinite, state, disturbance)
 
     def _step(
         self,
@@ -1573,12 +1586,7 @@ class BatchModelShield:
         bad = ~np.all(np.isfinite(ur), axis=1)
         if bad.any():
             ur = np.where(bad[:, None], np.clip(0.0, sh.u_low, sh.u_high), ur)
-        self._method.measure(Yv)
-        try:
-            return self._step(Yv, ur, bad, state, disturbance)
-        except BaseException:
-            self._method.measure(None)  # a failed step leaves no measurement behind
-            raise
+        return _handed_over(self, Yv, ur, bad, state, disturbance)
 
     def _step(
         self,
