@@ -639,8 +639,7 @@ class ModelShield:
         self._cell_low = tuple(float(v) for v in r.grid_low)
         self._cell_top = tuple(int(c) - 1 for c in r.counts)
         self._cell_strides = tuple(int(v) for v in r.strides)
-        self._x_low = tuple(float(v) for v in self.model.state_low)
-        self._x_high = tuple(float(v) for v in self.model.state_high)
+        self._x_high = tuple(float(v) for v in self.model.state_high)  # low: _cell_low
         # free_check off: filter() runs that check itself before calling the QP, so DenseQP
         # would only repeat it (and fail) on the steps that reach it.
         self._qp = DenseQP(m, n_rows, box=True, check=False, free_check=False)
@@ -1312,7 +1311,7 @@ class ModelShield:
         # arithmetic is cheaper on them)
         xs = [
             lo if v < lo else (hi if v > hi else v)
-            for v, lo, hi in zip(xhat.tolist(), self._x_low, self._x_high, strict=True)
+            for v, lo, hi in zip(xhat.tolist(), self._cell_low, self._x_high, strict=True)
         ]
         try:
             out = np.array(rows.values(*xs), dtype=np.float64)
@@ -1479,6 +1478,7 @@ class BatchModelShield:
         grads = [sp.diff(e, xi) for e in parts for xi in x]
         self._values = sp.lambdify(x, parts + grads, modules="numpy", cse=True)
         self._values_buf = np.empty((N, len(parts) + len(grads)))  # filled column by column
+        self._xc_buf = np.empty((N, model.n))  # the estimates projected onto the box, per step
         self._n_parts = len(parts)
         self._nr, self._npart = rows.n_rows, 1 + m + p
         self._k = np.zeros(N, dtype=np.int64)
@@ -1603,7 +1603,7 @@ class BatchModelShield:
         k = np.minimum(self._k, len(sh.state_error) - 1)
         outside = sh._outside_box(xhat, k)
         # the rows at the estimates projected onto the box (the observers keep their own)
-        xc = np.minimum(np.maximum(xhat, model.state_low), model.state_high)
+        xc = np.clip(xhat, model.state_low, model.state_high, out=self._xc_buf)
         out = self._values_buf  # a constant part is a scalar: the assignment broadcasts it
         for j, v in enumerate(self._values(*xc.T)):
             out[:, j] = v
