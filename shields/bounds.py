@@ -173,12 +173,17 @@ def discrete_error_bounds(
     Mb = np.linalg.matrix_power(M, block)
     powers = np.empty((block, n, n))
     powers[0] = np.eye(n)
-    for k in range(1, block):
-        powers[k] = M @ powers[k - 1]
+    # M^k for k < block by doubling: M^j @ M^f = M^(j + f) fills the next f entries at once
+    filled, Mf = 1, M
+    while filled < block:
+        m = min(filled, block - filled)
+        powers[filled : filled + m] = _times(powers[:m], Mf)
+        Mf = Mf @ Mf
+        filled += m
     start = eso.D.copy()
     total = np.zeros(n)
     while True:
-        chunk = np.abs(powers @ start).sum(axis=0)
+        chunk = np.abs(_times(powers, start[:, None])[:, :, 0]).sum(axis=0)
         total += chunk
         start = Mb @ start
         if np.all(chunk <= SERIES_RTOL * np.maximum(total, 1e-300)):
@@ -223,6 +228,13 @@ class ESOGains:
     transient: NDArray[np.float64]
 
 
+def _times(stack: NDArray[np.float64], B: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``stack @ B`` for a stack of matrices (K, n, n) and one (n, q) as a single matrix
+    product: numpy's batched matmul of tiny matrices is an order of magnitude slower."""
+    K, n, _ = stack.shape
+    return (stack.reshape(K * n, n) @ B).reshape(K, n, B.shape[1])
+
+
 def eso_gains(r: int, omega_c: float, T: float, discretization: str = "zoh") -> ESOGains:
     """The :class:`ESOGains` of :class:`~shields.observers.eso.DiscreteESO` ``(r, omega_c, T)``."""
     from shields.observers.eso import DiscreteESO
@@ -234,8 +246,13 @@ def eso_gains(r: int, omega_c: float, T: float, discretization: str = "zoh") -> 
     block = max(64, int(np.ceil(4.0 * n / max(1.0 - eso.omega_o, 1e-300))))
     powers = np.empty((block, n, n))
     powers[0] = np.eye(n)
-    for k in range(1, block):
-        powers[k] = M @ powers[k - 1]
+    # M^k for k < block by doubling: M^j @ M^f = M^(j + f) fills the next f entries at once
+    filled, Mf = 1, M
+    while filled < block:
+        m = min(filled, block - filled)
+        powers[filled : filled + m] = _times(powers[:m], Mf)
+        Mf = Mf @ Mf
+        filled += m
     Mb = powers[-1] @ M
     inputs = np.column_stack([eso.D, eso.L])
     total = np.zeros((n, 2))
@@ -245,8 +262,8 @@ def eso_gains(r: int, omega_c: float, T: float, discretization: str = "zoh") -> 
     start_abs = np.eye(n)
     chunks = [first]
     while True:
-        chunk = np.abs(powers @ start).sum(axis=0)
-        chunk_abs = np.abs(powers @ start_abs).sum(axis=0)
+        chunk = np.abs(_times(powers, start)).sum(axis=0)
+        chunk_abs = np.abs(_times(powers, start_abs)).sum(axis=0)
         total += chunk
         abs_total += chunk_abs
         start = Mb @ start
@@ -256,7 +273,7 @@ def eso_gains(r: int, omega_c: float, T: float, discretization: str = "zoh") -> 
         )
         if done:
             break
-        chunks.append(np.abs(powers @ start_abs))
+        chunks.append(np.abs(_times(powers, start_abs)))
     transient = np.concatenate(chunks)
     peak = transient.max()
     alive = np.flatnonzero(transient.reshape(len(transient), -1).max(axis=1) > SERIES_RTOL * peak)

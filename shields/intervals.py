@@ -235,6 +235,33 @@ def interval_function(
     Where a form raises (a division by an interval holding 0, say) the others' enclosures are
     taken; where every form raises, the first form's error is raised.
     """
+    key = (
+        tuple(args),
+        tuple(sp.sympify(e) for e in exprs),
+        tuple(tuple(sp.sympify(e) for e in form) for form in alternatives),
+    )
+    cached = _COMPILED.get(key)
+    if cached is None:
+        cached = _compile(args, exprs, alternatives)
+        if len(_COMPILED) >= _COMPILED_MAX:
+            _COMPILED.pop(next(iter(_COMPILED)))  # the oldest entry
+        _COMPILED[key] = cached
+    return cached
+
+
+#: interval_function's compiled functions by (args, exprs, alternatives): shields of one model
+#: compile the same expressions (pure functions of their arguments), and lambdify dominates
+#: a shield's construction.
+_COMPILED: dict[tuple[Any, ...], Callable[..., list[Interval]]] = {}
+_COMPILED_MAX = 1024
+
+
+def _compile(
+    args: Sequence[sp.Symbol],
+    exprs: Sequence[sp.Expr],
+    alternatives: Sequence[Sequence[sp.Expr]],
+) -> Callable[..., list[Interval]]:
+    """:func:`interval_function` without the cache."""
     modules = [_INTERVAL_FUNCS, "numpy"]
     forms: list[list[Any]] = []
     for form in (exprs, *alternatives):
@@ -244,7 +271,7 @@ def interval_function(
         for candidate in (form, [_factored_bases(e) for e in form]):
             if candidate not in forms:
                 forms.append(candidate)
-    fns = [sp.lambdify(tuple(args), form, modules=modules) for form in forms]
+    fns = [sp.lambdify(tuple(args), form, modules=modules, cse=True) for form in forms]
 
     def enclose(f: Callable[..., Any], vals: Sequence[Interval], shape: Any) -> list[Interval]:
         res = []

@@ -29,7 +29,9 @@ from __future__ import annotations
 import copy
 import math
 import numbers
+import weakref
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -46,6 +48,7 @@ from shields.observers.dob import CBFDisturbanceObserver, dob_error_bound
 from shields.observers.eso import DiscreteESO
 
 if TYPE_CHECKING:
+    from esor_gym.model import ControlAffineModel
     from shields.model_shield import ModelShield
 
 __all__ = [
@@ -74,6 +77,47 @@ class _NotClosed(Exception):
 
 class ModelShieldError(ValueError):
     """A model shield was given bad settings or bad data."""
+
+
+#: Symbolic derivations per model (see :func:`derive_once`), released with the model.
+_DERIVED: weakref.WeakKeyDictionary[ControlAffineModel, dict[Any, Any]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def derive_once(model: ControlAffineModel, key: Any, derive: Callable[[], Any]) -> Any:
+    """``derive()``, computed once per model and ``key``: the SymPy expressions a shield derives
+    from its model's own expressions alone (the Hessians, the sampled-data rates, ...), so that
+    the shields of one model (other methods, bandwidths, periods) differentiate it once. A
+    model's expressions are fixed at its construction. ``key`` names the derivation (the code
+    of the function that builds it, and its arguments)."""
+    table = _DERIVED.setdefault(model, {})
+    if key not in table:
+        table[key] = derive()
+    return table[key]
+
+
+def _gradients(model: ControlAffineModel, name: str, exprs: list[Any]) -> list[Any]:
+    """The gradients of ``exprs`` (flat, expression-major), once per model and ``name``."""
+    return derive_once(
+        model, ("gradients", name), lambda: [sp.diff(e, xi) for e in exprs for xi in model.x]
+    )
+
+
+def _batch_fns(model: ControlAffineModel) -> tuple[Any, Any]:
+    """numpy forms of the chains' drifts and input gains (the batched ESO's)."""
+    drifts = [sp.expand(ch.b) for ch in model.chains]
+    gains = [v for ch in model.chains for v in ch.a]
+    return (
+        sp.lambdify(model.x, drifts, modules="numpy", cse=True),
+        sp.lambdify(model.x, gains, modules="numpy", cse=True),
+    )
+
+
+def _nominal_fn(model: ControlAffineModel) -> tuple[list[Any], Any]:
+    """The right-hand side without disturbances and its compiled ``(x, u) -> x'``."""
+    nominal = [sp.expand(e.subs(dict.fromkeys(model.d, 0))) for e in model.rhs_exprs]
+    return nominal, sp.lambdify((*model.x, *model.u), nominal, modules="math", cse=True)
 
 
 class ModelMethod(ABC):
@@ -328,12 +372,14 @@ class ESOMethod(ModelMethod):
         # (e_x + (t - t_k) |x'|max), enters the ESO bound as the known-part error delta_i (the
         # growing part at half its largest value, see gain_error). The bound
         # on e_x depends on delta in turn: the two are solved by a fixed-point iteration.
-        gains = [sp.simplify(v) for ch in chains for v in ch.a]
+        gains = derive_once(model, "gains", lambda: [sp.simplify(v) for ch in chains for v in ch.a])
         self._gain_constant = all(not v.free_symbols for v in gains)
         self._a_rows = np.array(
             [[float(v) if not v.free_symbols else np.nan for v in ch.a] for ch in chains]
         ).reshape(len(chains), model.m)
-        self._gain = sp.lambdify(model.x, gains, modules="math")
+        self._gain = derive_once(
+            model, "gain fn", lambda: sp.lambdify(model.x, gains, modules="math")
+        )
         if omega_c is None:
             omegas: list[float | None] = [None] * len(chains)
         else:
@@ -349,9 +395,11 @@ class ESOMethod(ModelMethod):
         # "estimated": the drift b_i = L_f^r y_i joins the total disturbance, f_i = b_i(x) +
         # R_i d, with |f_i'| <= sup |grad b_i . x'| + sum_k |R_ik| rate_k over the box, the
         # inputs and the ranges (interval arithmetic on cells); the known part is a_i u only.
-        drifts = [sp.expand(ch.b) for ch in chains]
+        drifts = derive_once(model, "drifts", lambda: [sp.expand(ch.b) for ch in chains])
         self._drift_free = all(not b.free_symbols for b in drifts)
-        self._drift = sp.lambdify(model.x, drifts, modules="math")
+        self._drift = derive_once(
+            model, "drift fn", lambda: sp.lambdify(model.x, drifts, modules="math")
+        )
         constant = np.array([float(b) for b in drifts]) if self._drift_free else None
         self._drift_offset = constant if constant is not None and np.any(constant != 0.0) else None
         self._no_drift = (0.0,) * len(chains)  # absorb's drift where it is not a known part
@@ -466,7 +514,11 @@ class ESOMethod(ModelMethod):
         U = [Interval(a, b) for a, b in zip(sh.u_low, sh.u_high, strict=True)]
         D = [Interval(a, b) for a, b in zip(sh.d_low, sh.d_high, strict=True)]
         args = (*model.x, *model.u, *model.d)
-        rates_b = [sp.expand(model.lie(b, model.rhs_exprs)) for b in drifts]
+        rates_b = derive_once(
+            model,
+            ("drift rates", tuple(drifts)),
+            lambda: [sp.expand(model.lie(b, model.rhs_exprs)) for b in drifts],
+        )
         try:
             b_rate = [
                 float(v.abs_max().max()) for v in interval_function(args, rates_b)(*X, *U, *D)
@@ -563,10 +615,8 @@ class ESOMethod(ModelMethod):
         delta = np.zeros(len(chains))
         self.state_error, ef = bounds(delta)
         if not self._gain_constant or self._drift_known:
-            grad_fn = interval_function(model.x, [sp.diff(v, xi) for v in gains for xi in model.x])
-            drift_grad = interval_function(
-                model.x, [sp.diff(b, xi) for b in drifts for xi in model.x]
-            )
+            grad_fn = interval_function(model.x, _gradients(model, "gains", gains))
+            drift_grad = interval_function(model.x, _gradients(model, "drifts", drifts))
 
             def gain_error(e_max: FloatArray) -> FloatArray:
                 """The known-part error delta allowed by the state error bound ``e_max``: the
@@ -640,7 +690,7 @@ class ESOMethod(ModelMethod):
                 Interval(a - e, b + e)
                 for a, b, e in zip(model.state_low, model.state_high, e_max, strict=True)
             ]
-            grads = [sp.diff(b, xi) for b in drifts for xi in model.x]
+            grads = _gradients(model, "drifts", drifts)
             try:
                 L = np.array([v.abs_max().max() for v in interval_function(model.x, grads)(*wide)])
             except (ArithmeticError, ValueError):
@@ -732,10 +782,7 @@ class _BatchESO(BatchModelMethod):
         model = self.model
         self._eso_method = method
         # numpy forms of the drift and the gain (the single method's run on floats)
-        drifts = [sp.expand(ch.b) for ch in model.chains]
-        self._drift = sp.lambdify(model.x, drifts, modules="numpy", cse=True)
-        gains = [v for ch in model.chains for v in ch.a]
-        self._gain = sp.lambdify(model.x, gains, modules="numpy", cse=True)
+        self._drift, self._gain = derive_once(model, "batch fns", lambda: _batch_fns(model))
         self._T, self._t0 = model.chain_to_state, model.chain_offset
         self._first = list(method._first_levels)
         self._Y: FloatArray | None = None
@@ -973,9 +1020,7 @@ class _DisturbedStates(_Privileged):
                 "state (their sum is one channel)"
             )
         self._states = np.array(states, dtype=np.int64)
-        nominal = [sp.expand(e.subs(dict.fromkeys(model.d, 0))) for e in model.rhs_exprs]
-        self._nominal = nominal
-        self._F = sp.lambdify((*model.x, *model.u), nominal, modules="math", cse=True)
+        self._nominal, self._F = derive_once(model, "nominal", lambda: _nominal_fn(model))
         self._mid = 0.5 * (sh.d_low + sh.d_high)
         self._half = 0.5 * (sh.d_high - sh.d_low)
 
@@ -1185,9 +1230,12 @@ class DOBMethod(_DisturbedStates):
         model, sh = self.model, shield
         self.k_b = _positive_setting("k_b", k_b)
         p = model.p
-        rates = [
-            sp.expand(model.lie(self._nominal[s], model.rhs_exprs)) for s in self._states.tolist()
-        ]
+        states = tuple(self._states.tolist())
+        rates = derive_once(
+            model,
+            ("nominal rates", states),
+            lambda: [sp.expand(model.lie(self._nominal[s], model.rhs_exprs)) for s in states],
+        )
         self.hold_error = self._max(rates) * sh.dt / 2.0 if p else np.zeros(0)
         self.steady = np.array(
             [
@@ -1230,7 +1278,7 @@ class ARMethod(_DisturbedStates):
         model, sh = self.model, shield
         self.gain = _positive_setting("ar_gain", ar_gain)
         n = model.n
-        jac = [sp.diff(e, xi) for e in self._nominal for xi in model.x]
+        jac = _gradients(model, "nominal", self._nominal)
         self.l_known = float(np.sqrt((self._max(jac) ** 2).sum()))
         # |x'| <= the norm of the entry-wise bounds over the box
         self.phi = float(np.sqrt((self._max(list(model.rhs_exprs)) ** 2).sum()))

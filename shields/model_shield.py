@@ -87,6 +87,7 @@ from shields.model_methods import (
     ModelMethod,
     ModelShieldError,
     _positive_setting,
+    derive_once,
 )
 from shields.qp import DenseQP, solve_small_qp_batch
 
@@ -430,9 +431,14 @@ def _enclosures(
     the user's ``h`` was not already expanded, as written (``BarrierChain.written``). The
     enclosures are intersected: the same functions, often much tighter in the written form."""
     chains = model.barrier_chains
-    forms = [build(chains, False)]
-    if any(bc.written is not None for bc in chains):
-        forms.append(build(tuple(bc.forms()[-1] for bc in chains), True))
+
+    def derive() -> list[list[Any]]:
+        forms = [build(chains, False)]
+        if any(bc.written is not None for bc in chains):
+            forms.append(build(tuple(bc.forms()[-1] for bc in chains), True))
+        return forms
+
+    forms = derive_once(model, (build.__code__, tuple(args)), derive)
     return interval_function(args, forms[0], alternatives=forms[1:])
 
 
@@ -702,8 +708,12 @@ class ModelShield:
         for bc in model.barrier_chains:
             parts_all.append([bc.a, *bc.b, *bc.e])
         flat_vals = [e for parts in parts_all for e in parts]
-        flat_grads = [sp.diff(e, xi) for e in flat_vals for xi in x]
-        values = sp.lambdify(x, flat_vals + flat_grads, modules="math", cse=True)
+
+        def compiled_rows() -> Callable[..., Any]:
+            flat_grads = [sp.diff(e, xi) for e in flat_vals for xi in x]
+            return sp.lambdify(x, flat_vals + flat_grads, modules="math", cse=True)
+
+        values = derive_once(model, "rows", compiled_rows)
         n_rows = len(parts_all)
         # Hessian bounds over the box widened by the largest state error.
         lo = model.state_low - self.max_state_error
@@ -1168,8 +1178,14 @@ class ModelShield:
                 f"initial_state must be {n} or (N, {n}) finite numbers, got shape {x.shape}"
             )
         if self._rates_fn is None:
-            rates = [c for ch in self.model.chains for c in ch.coords[1:]]
-            self._rates_fn = sp.lambdify(self.model.x, rates, modules="numpy")
+            model = self.model
+            self._rates_fn = derive_once(
+                model,
+                "chain rates",
+                lambda: sp.lambdify(
+                    model.x, [c for ch in model.chains for c in ch.coords[1:]], modules="numpy"
+                ),
+            )
         X = np.atleast_2d(x)
         z = np.array([np.broadcast_to(v, len(X)) for v in self._rates_fn(*X.T)], dtype=float)
         out = np.abs(z).max(axis=0) if len(z) else np.zeros(len(X))
@@ -1475,9 +1491,13 @@ class BatchModelShield:
         x, m, p = model.x, model.m, model.p
         rows = shield._rows
         parts = [e for bc in model.barrier_chains for e in (bc.a, *bc.b, *bc.e)]
-        grads = [sp.diff(e, xi) for e in parts for xi in x]
-        self._values = sp.lambdify(x, parts + grads, modules="numpy", cse=True)
-        self._values_buf = np.empty((N, len(parts) + len(grads)))  # filled column by column
+
+        def compiled_rows() -> Callable[..., Any]:
+            grads = [sp.diff(e, xi) for e in parts for xi in x]
+            return sp.lambdify(x, parts + grads, modules="numpy", cse=True)
+
+        self._values = derive_once(model, "batch rows", compiled_rows)
+        self._values_buf = np.empty((N, len(parts) * (1 + model.n)))  # filled column by column
         self._xc_buf = np.empty((N, model.n))  # the estimates projected onto the box, per step
         self._n_parts = len(parts)
         self._nr, self._npart = rows.n_rows, 1 + m + p

@@ -210,9 +210,8 @@ def _linear_pitch_shield(alphas: tuple[float, float], **kw: Any) -> Any:
 
 def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -> None:
     """Through the public API at the paper's 10 ms, with the drift a known part of the ESOs,
-    the linear pitch HOCBFs at rates (3, 12) are proven at the automatic bandwidth, 80 rad/s,
-    and so are the estimated drift (at its 160 rad/s), the rates (3, 15) and 20 rad/s (3.3 % of
-    the box unproven there before the pitch was read from its measurement); at 10 rad/s 49 %
+    the linear pitch HOCBFs at rates (3, 12) are proven at the automatic bandwidth, 80 rad/s
+    (other rates, bandwidths and the estimated drift: the slow test below); at 10 rad/s 49 %
     of the box is unproven. The proof assumes the speed stays in |v| <= 2, which no barrier
     keeps (the certificate names the open faces), and the random turning disturbance breaks
     it under full throttle and under a zero reference alike: holding the pitch against it
@@ -227,8 +226,6 @@ def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -
     assert cert.numbers["omega_c[phi]"] == pytest.approx(80.0)
     assert cert.numbers["open_box_faces"] == 4.0
     assert "p >= -10.0, p <= 10.0, v >= -2.0, v <= 2.0 (no barrier" in cert.assumptions[0]
-    for kw in ({"drift": "estimated"}, {"alphas": (3.0, 15.0)}, {"omega_c": 20.0}):
-        assert _linear_pitch_shield(**{"alphas": (3.0, 12.0), **kw}).certificate.certified
     with pytest.raises(UncertifiedError, match="not proven"):
         _linear_pitch_shield((3.0, 12.0), omega_c=10.0)
     with pytest.warns(UncertifiedWarning, match="left the declared box"):
@@ -247,6 +244,17 @@ def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -
                     break
             assert v_max > 5.0 and outside > 100  # the speed leaves the box, flagged
             assert falls > 0 and terminated and steps < 2000  # then it falls
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "kw", [{"drift": "estimated"}, {"alphas": (3.0, 15.0)}, {"omega_c": 20.0}], ids=str
+)
+def test_the_segways_linear_pitch_certificate_holds_for_other_settings(kw: dict[str, Any]) -> None:
+    """The linear pitch HOCBFs are proven too with the drift estimated (at its 160 rad/s), at
+    the rates (3, 15), and at 20 rad/s (3.3 % of the box unproven there before the pitch was
+    read from its measurement)."""
+    assert _linear_pitch_shield(**{"alphas": (3.0, 12.0), **kw}).certificate.certified
 
 
 def test_no_bounded_speed_segway_holds_its_pitch_against_every_disturbance_of_the_box() -> None:

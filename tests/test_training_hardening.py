@@ -188,22 +188,28 @@ def test_train_script_reports_bad_input_in_one_line(tmp_path: Path) -> None:
     run.mkdir()
     (run / "config.yaml").write_text("env: [unclosed\n")
     (run / "checkpoints").mkdir()
-    for args in (
+    cases = (
         ["--resume", str(run)],
         ["--env", "acc", "--out", str(tmp_path / "x"), "--set", "eval_env_kwargs.bogus=1"],
         ["--env", "acc", "--out", str(tmp_path / "y"), "--set", "policy_kwargs.net_arch=big"],
-    ):
-        proc = subprocess.run(
+    )
+    # the three scripts at once: each spends its seconds importing torch
+    procs = [
+        subprocess.Popen(
             [sys.executable, str(REPO / "scripts" / "train.py"), "--no-progress", *args],
-            capture_output=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
             text=True,
             cwd=REPO,
-            timeout=120,
         )
-        lines = proc.stderr.strip().splitlines()
+        for args in cases
+    ]
+    for args, proc in zip(cases, procs, strict=True):
+        _, stderr = proc.communicate(timeout=120)
+        lines = stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), (
             args,
-            proc.stderr,
+            stderr,
         )
 
 
