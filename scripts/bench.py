@@ -237,6 +237,51 @@ def shield_ratios(n_steps: int, repeats: int) -> list[tuple[str, Result, Result,
     return out
 
 
+_BUILD_SCRIPT = """
+import json, sys, time, warnings
+import gymnasium as gym
+import esor_gym
+import shields.model_shield as ms
+from esor_gym.disturbances import paper_segway_disturbances
+from esor_gym.plants.segway import SegwayModel
+
+warnings.simplefilter("ignore")
+env = gym.make("esor_gym/ACC-v0", dt=0.005, noise_std=(0.005, 0.01)).unwrapped
+segway = SegwayModel().as_control_affine(
+    disturbance=paper_segway_disturbances().bounds, barrier="pitch_linear", alphas=(3.0, 12.0),
+    omega_max=3.6,
+)
+out = {}
+for name, model, kw in (
+    ("ACC stopping, constant lead", env.control_affine_model(lead_spread=0.05),
+     {"dt": 0.005, "noise_bound": [0.015, 0.03], "backup_input": [-env.model.params.u_max]}),
+    ("Segway linear pitch", segway, {"dt": 0.01, "start_at_rest": True}),
+):
+    times = []
+    for _ in range(2):
+        ms._BUILT.clear()  # the whole-shield cache: the second build redoes every number
+        t = time.perf_counter()
+        ms.ModelShield(model, certify="off", **kw)
+        times.append(time.perf_counter() - t)
+    out[name] = times
+json.dump(out, sys.stdout)
+"""
+
+
+def construction_times() -> dict[str, list[float]]:
+    """Seconds to build a model shield in a fresh interpreter: the first shield of a model and
+    the same shield again with the whole-shield cache emptied, which reuses the model's
+    derivations and compiled functions and redoes every number (bounds, tables, certificate)."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-c", _BUILD_SCRIPT], capture_output=True, text=True, check=True
+    )
+    return dict(json.loads(proc.stdout))
+
+
 def _median_per_item(fn: Callable[[], int], repeats: int) -> float:
     """Median over ``repeats`` of ``fn``'s wall time divided by the item count it returns."""
     fn()
@@ -604,6 +649,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     print("\nPPO on the vector ACC (N = 16, MLP 16x16), with and without the batched ESOR shield")
     print(f"{'plain [steps/s]':>16} {'shielded [steps/s]':>19} {'ratio':>7}  goal >= 0.7")
     print(f"{plain:16.0f} {shielded:19.0f} {shielded / plain:7.2f}")
+    print("\nModel shield construction in a fresh interpreter [s]; second = the same shield")
+    print("again, its numbers redone, the model's derivations and compiled functions reused")
+    print(f"{'model':<28} {'first':>7} {'second':>7} {'ratio':>7}")
+    for name, (first, second) in construction_times().items():
+        print(f"{name:<28} {first:7.2f} {second:7.2f} {first / second:7.1f}")
     print("\nWhere a shielded step spends its time")
     print("single ACC + SafetyShield (cProfile, by own time):")
     print(profile_shielded_step(2000 if args.quick else 10_000))
