@@ -199,11 +199,8 @@ def _linear_pitch_shield(alphas: tuple[float, float], **kw: Any) -> Any:
     from shields import SafetyShield
 
     env = gym.make("esor_gym/Segway-v0", disturbance="random")
-    model = SegwayModel().as_control_affine(
-        disturbance=paper_segway_disturbances().bounds,
-        barrier="pitch_linear",
-        alphas=alphas,
-        omega_max=3.6,
+    model = env.unwrapped.control_affine_model(  # type: ignore[attr-defined]
+        barrier="pitch_linear", alphas=alphas, omega_max=3.6
     )
     return SafetyShield.from_model(env, model, start_at_rest=True, max_refinements=6, **kw)
 

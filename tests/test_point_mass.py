@@ -527,24 +527,36 @@ def test_a_new_method_is_one_registered_class() -> None:
 
 
 def test_segway_through_the_model_api_is_refused_like_the_builtin() -> None:
-    """The Segway re-expressed through the public API (same f and g): chains of relative degree
-    2 with a state-dependent gain and drift, accepted by the model; the generic certificate
-    refuses it, as the built-in one does (the pitch HOCBF set is not control invariant)."""
-    from esor_gym.disturbances import paper_segway_disturbances
-    from esor_gym.plants.segway import SegwayModel
+    """The Segway re-expressed through the public API (same f and g), from the env's own
+    declarations (``SegwayEnv.control_affine_model``): chains of relative degree 2 with a
+    state-dependent gain and drift, accepted by the model; the generic certificate refuses it,
+    as the built-in one does (the pitch HOCBF set is not control invariant). A mass mismatch,
+    which scales the input, is refused by name."""
+    from esor_gym.plants.segway import SegwayParams
 
-    seg = SegwayModel()
-    model = seg.as_control_affine(disturbance=paper_segway_disturbances().bounds)
+    env = gym.make("esor_gym/Segway-v0", disturbance="random")
+    base: Any = env.unwrapped
+    model = base.control_affine_model()
     assert [c.r for c in model.chains] == [2, 2]
+    assert [(d.magnitude, d.rate) for d in model.disturbances] == [
+        (b.magnitude, b.rate)
+        for b in (base.disturbance_bounds["d1"], base.disturbance_bounds["d2"])
+    ]
     rng = np.random.default_rng(7)
-    for _ in range(5):  # the same right-hand side as the built-in model
-        x = (0.0, *rng.uniform(-0.5, 0.5, 3))
-        u, d = float(rng.uniform(-24, 24)), tuple(rng.uniform(-2, 2, 2))
+    for _ in range(50):  # the env's own right-hand side
+        x = rng.uniform((-10, -0.6, -2, -3), (10, 0.6, 2, 3))
+        u, d = float(rng.uniform(-24, 24)), rng.uniform(-2, 2, 2)
         np.testing.assert_allclose(
-            model.rhs(x, (u,), d), seg.rhs_function()(*x, u, d), rtol=1e-12, atol=1e-12
+            model.rhs(x, (u,), d),
+            base.true_model.dynamics(x, u, np.r_[0.0, 0.0, d]),
+            rtol=1e-12,
+            atol=1e-12,
         )
+    heavier = gym.make("esor_gym/Segway-v0", params=SegwayParams(m=1.05 * 44.798))
+    with pytest.raises(ValueError, match=r"differ from the nominal ones \(m\)"):
+        heavier.unwrapped.control_affine_model()  # type: ignore[attr-defined]
     with pytest.raises(UncertifiedError, match="not proven"):
-        ModelShield(model, dt=0.01, start_at_rest=True, max_refinements=2)
+        SafetyShield.from_model(env, model, start_at_rest=True, max_refinements=2)
 
 
 def test_acc_through_the_model_api_is_refused_like_the_builtin_headway_barrier() -> None:

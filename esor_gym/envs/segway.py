@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -232,6 +233,36 @@ class SegwayEnv(PlantEnv):
         h, cost, terminated, truncated = self.outcome(self._x, self._k, self.max_episode_steps)
         reward = self.reward(self._x[0], self._x[1], a, terminated)
         return self._observation(self._x[:2]), reward, terminated, truncated, self._info(h, cost)
+
+    def control_affine_model(self, *, barrier: str = "pitch", **kwargs: Any) -> Any:
+        """This env's plant through the public model API, with the env's declarations:
+        :meth:`SegwayModel.as_control_affine` of the nominal model with the declared bounds of
+        ``(d1, d2)`` and ``barrier`` (``"pitch"``, the paper's HOCBF, which the generic
+        certificate refuses as it refuses the built-in one, or ``"pitch_linear"``, proven at
+        the paper's 10 ms under the assumption that the speed stays in its box; see there).
+        Other keywords (``alphas``, ``v_max``, ``omega_max``, ``p_max``) go to
+        :meth:`SegwayModel.as_control_affine`. The model's state is the env's ``(p, phi, v,
+        omega)``, ``info["state"]``, and its outputs the observation ``(p, phi)``.
+
+        Raises ``ValueError`` where the true parameters differ from the nominal ones: a mass or
+        inertia mismatch scales the input inside both velocity channels, which no bounded
+        disturbance of the model covers (its rate follows the input's jumps)."""
+        true, nominal = self.true_model.params, self.model.params
+        others = [
+            f.name
+            for f in dataclasses.fields(nominal)
+            if getattr(nominal, f.name) != getattr(true, f.name)
+        ]
+        if others:
+            raise ValueError(
+                f"true parameters differ from the nominal ones ({', '.join(others)}): the "
+                "Segway's model covers the declared disturbances d1, d2 only (a parameter that "
+                "scales the input puts (g - g_nominal) u into them); use nominal_params=params"
+            )
+        b = self.disturbance_bounds
+        return self.model.as_control_affine(
+            disturbance=(b["d1"], b["d2"]), barrier=barrier, **kwargs
+        )
 
     def barrier_and_failure(self, x: Sequence[Any]) -> tuple[Any, Any]:
         """``(h, fallen)`` at ``x = (p, phi, v, omega)``: ``h = pi/10 - phi^2`` [rad^2] and the
