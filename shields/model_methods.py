@@ -90,17 +90,20 @@ def derive_once(model: ControlAffineModel, key: Any, derive: Callable[[], Any]) 
     from its model's own expressions alone (the Hessians, the sampled-data rates, ...), so that
     the shields of one model (other methods, bandwidths, periods) differentiate it once. A
     model's expressions are fixed at its construction. ``key`` names the derivation (the code
-    of the function that builds it, and its arguments)."""
+    of the function that builds it, and its arguments): ``derive`` must read nothing but the
+    model and what ``key`` holds, or a later shield gets an earlier one's result."""
     table = _DERIVED.setdefault(model, {})
     if key not in table:
         table[key] = derive()
     return table[key]
 
 
-def _gradients(model: ControlAffineModel, name: str, exprs: list[Any]) -> list[Any]:
-    """The gradients of ``exprs`` (flat, expression-major), once per model and ``name``."""
+def _gradients(model: ControlAffineModel, exprs: list[Any]) -> list[Any]:
+    """The gradients of ``exprs`` (flat, expression-major), once per model and expressions."""
     return derive_once(
-        model, ("gradients", name), lambda: [sp.diff(e, xi) for e in exprs for xi in model.x]
+        model,
+        ("gradients", tuple(exprs)),
+        lambda: [sp.diff(e, xi) for e in exprs for xi in model.x],
     )
 
 
@@ -615,8 +618,8 @@ class ESOMethod(ModelMethod):
         delta = np.zeros(len(chains))
         self.state_error, ef = bounds(delta)
         if not self._gain_constant or self._drift_known:
-            grad_fn = interval_function(model.x, _gradients(model, "gains", gains))
-            drift_grad = interval_function(model.x, _gradients(model, "drifts", drifts))
+            grad_fn = interval_function(model.x, _gradients(model, gains))
+            drift_grad = interval_function(model.x, _gradients(model, drifts))
 
             def gain_error(e_max: FloatArray) -> FloatArray:
                 """The known-part error delta allowed by the state error bound ``e_max``: the
@@ -690,7 +693,7 @@ class ESOMethod(ModelMethod):
                 Interval(a - e, b + e)
                 for a, b, e in zip(model.state_low, model.state_high, e_max, strict=True)
             ]
-            grads = _gradients(model, "drifts", drifts)
+            grads = _gradients(model, drifts)
             try:
                 L = np.array([v.abs_max().max() for v in interval_function(model.x, grads)(*wide)])
             except (ArithmeticError, ValueError):
@@ -1278,7 +1281,7 @@ class ARMethod(_DisturbedStates):
         model, sh = self.model, shield
         self.gain = _positive_setting("ar_gain", ar_gain)
         n = model.n
-        jac = _gradients(model, "nominal", self._nominal)
+        jac = _gradients(model, self._nominal)
         self.l_known = float(np.sqrt((self._max(jac) ** 2).sum()))
         # |x'| <= the norm of the entry-wise bounds over the box
         self.phi = float(np.sqrt((self._max(list(model.rhs_exprs)) ** 2).sum()))

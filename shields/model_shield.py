@@ -429,7 +429,9 @@ def _enclosures(
     expressions some bound needs of the model's barrier chains, over every form of the chains:
     the expanded (``written=False``, the one the shield evaluates at the estimates) and, where
     the user's ``h`` was not already expanded, as written (``BarrierChain.written``). The
-    enclosures are intersected: the same functions, often much tighter in the written form."""
+    enclosures are intersected: the same functions, often much tighter in the written form.
+    The expressions are derived once per model and ``build``'s code (:func:`derive_once`):
+    ``build`` must read nothing but the model (no setting of the shield)."""
     chains = model.barrier_chains
 
     def derive() -> list[list[Any]]:
