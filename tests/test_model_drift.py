@@ -208,7 +208,7 @@ def _linear_pitch_shield(alphas: tuple[float, float], **kw: Any) -> Any:
 def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -> None:
     """Through the public API at the paper's 10 ms, with the drift a known part of the ESOs,
     the linear pitch HOCBFs at rates (3, 12) are proven at the automatic bandwidth, 80 rad/s
-    (other rates, bandwidths and the estimated drift: the slow test below); at 10 rad/s 49 %
+    (other rates, bandwidths and the estimated drift: the test below); at 10 rad/s 49 %
     of the box is unproven. The proof assumes the speed stays in |v| <= 2, which no barrier
     keeps (the certificate names the open faces), and the random turning disturbance breaks
     it under full throttle and under a zero reference alike: holding the pitch against it
@@ -243,7 +243,6 @@ def test_the_segway_with_linear_pitch_barriers_is_certified_in_its_speed_box() -
             assert falls > 0 and terminated and steps < 2000  # then it falls
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize(
     "kw", [{"drift": "estimated"}, {"alphas": (3.0, 15.0)}, {"omega_c": 20.0}], ids=str
 )
