@@ -235,11 +235,11 @@ def interval_function(
     Where a form raises (a division by an interval holding 0, say) the others' enclosures are
     taken; where every form raises, the first form's error is raised.
     """
-    key = (
-        tuple(args),
-        tuple(sp.sympify(e) for e in exprs),
-        tuple(tuple(sp.sympify(e) for e in form) for form in alternatives),
-    )
+    # tuples once: the key and the compile read the same expressions (generators too)
+    args = tuple(args)
+    exprs = tuple(sp.sympify(e) for e in exprs)
+    alternatives = tuple(tuple(sp.sympify(e) for e in form) for form in alternatives)
+    key = (args, exprs, alternatives)
     cached = _COMPILED.get(key)
     if cached is None:
         cached = _compile(args, exprs, alternatives)

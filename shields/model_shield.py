@@ -430,8 +430,8 @@ def _enclosures(
     the expanded (``written=False``, the one the shield evaluates at the estimates) and, where
     the user's ``h`` was not already expanded, as written (``BarrierChain.written``). The
     enclosures are intersected: the same functions, often much tighter in the written form.
-    The expressions are derived once per model and ``build``'s code (:func:`derive_once`):
-    ``build`` must read nothing but the model (no setting of the shield)."""
+    The expressions are derived once per model, ``build``'s code and the values it closes over
+    (:func:`derive_once`): ``build`` must read nothing but the model and those values."""
     chains = model.barrier_chains
 
     def derive() -> list[list[Any]]:
@@ -440,8 +440,20 @@ def _enclosures(
             forms.append(build(tuple(bc.forms()[-1] for bc in chains), True))
         return forms
 
-    forms = derive_once(model, (build.__code__, tuple(args)), derive)
+    # the key: build's code and what it closes over (the model's symbols), by value where
+    # hashable, so that two closures of one code over different values do not share a result
+    captured = tuple(_hashable(c.cell_contents) for c in build.__closure__ or ())
+    forms = derive_once(model, (build.__code__, captured, tuple(args)), derive)
     return interval_function(args, forms[0], alternatives=forms[1:])
+
+
+def _hashable(value: Any) -> Any:
+    """``value`` where it can be a dictionary key, else its identity."""
+    try:
+        hash(value)
+    except TypeError:
+        return ("id", id(value))
+    return value
 
 
 class ModelShield:

@@ -6,13 +6,17 @@ error matrix, which must equal the step-by-step sums."""
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import sympy as sp
 
+import esor_gym  # noqa: F401  (registers the envs)
 import shields.intervals as intervals
+import shields.model_shield as model_shield
 from esor_gym.disturbances import paper_segway_disturbances
 from esor_gym.envs.point_mass import point_mass_model
 from esor_gym.plants.segway import SegwayModel
@@ -31,6 +35,15 @@ def test_interval_function_compiles_each_expression_set_once() -> None:
     assert interval_function((y, x), exprs) is not f
     assert interval_function((x, y), exprs, alternatives=[[e.expand() for e in exprs]]) is not f
     assert interval_function((x, y), exprs[:1]) is not f
+    # a generator is read once, for the key and the compile alike: the as-written form
+    # (w - 1)^2 keeps the enclosure of w^2 - 2 w + 1 on [-1, 1] at [0, 4], not [-1, 4]
+    w = sp.Symbol("w", real=True)
+    W = Interval(-1.0, 1.0)
+    expanded = [w**2 - 2 * w + 1]
+    first = interval_function((w,), expanded, alternatives=([(w - 1) ** 2] for _ in range(1)))
+    assert (first(W)[0].lo, first(W)[0].hi) == (0.0, 4.0)
+    assert interval_function((w,), expanded, alternatives=[[(w - 1) ** 2]])(W)[0].lo == 0.0
+    assert interval_function((w,), expanded)(W)[0].lo == -1.0
     # the cached function is the one a fresh compile gives
     X, Y = Interval(np.array([-0.5, 1.0]), np.array([0.5, 2.0])), Interval(-1.0, 0.25)
     fresh = intervals._compile((x, y), exprs, ())
@@ -71,16 +84,57 @@ _QUICK: dict[str, Any] = {
 }
 
 
+def test_enclosures_of_one_builder_over_different_values_are_kept_apart() -> None:
+    """The derivations of ``_enclosures`` are keyed by the builder's code and the values it
+    closes over: two closures of one code must not share a result."""
+    model = point_mass_model()
+
+    def scaled(scale: float) -> Callable[..., list[Any]]:
+        return lambda chains, _: [scale * chains[0].psi[0]]
+
+    X = [Interval(v, v) for v in (0.5, 0.25, 0.0, 0.0)]
+    one = model_shield._enclosures(model, model.x, scaled(1.0))(*X)[0]
+    hundred = model_shield._enclosures(model, model.x, scaled(100.0))(*X)[0]
+    assert one.lo != 0.0
+    assert hundred.lo == pytest.approx(100.0 * one.lo) and hundred.hi == pytest.approx(
+        100.0 * one.hi
+    )
+
+
+def _point_mass() -> Any:
+    return point_mass_model()
+
+
+def _segway() -> Any:
+    """State-dependent gains and drifts (trigonometric), two HOCBFs."""
+    env = gym.make("esor_gym/Segway-v0")
+    return env.unwrapped.control_affine_model(  # type: ignore[attr-defined]
+        barrier="pitch_linear", alphas=(3.0, 12.0), omega_max=3.6
+    )
+
+
+def _acc() -> Any:
+    """A barrier with a square root whose as-written form differs from the expanded one."""
+    return gym.make("esor_gym/ACC-v0").unwrapped.control_affine_model(  # type: ignore[attr-defined]
+        lead_spread=0.05
+    )
+
+
 @pytest.mark.filterwarnings("ignore")  # certify="off": the derivations are under test
+@pytest.mark.parametrize(
+    ("make", "methods"),
+    [(_point_mass, MODEL_METHODS), (_segway, ("esor",)), (_acc, ("esor",))],
+    ids=["point_mass", "segway", "acc"],
+)
 def test_a_second_shield_of_a_model_differentiates_and_compiles_nothing(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, make: Callable[[], Any], methods: tuple[str, ...]
 ) -> None:
     """The shields of one model (other periods, bandwidths; each method after its first)
     share its derivations: no ``sympy.diff``, ``lambdify`` or ``simplify`` call, and the same
-    certificate as a shield built from nothing shared (a fresh model, the compile cache
-    emptied)."""
-    model = point_mass_model()
-    for method in MODEL_METHODS:
+    numbers as a shield built from nothing shared (a fresh model, the compile cache and the
+    whole-shield cache emptied)."""
+    model = make()
+    for method in methods:
         ModelShield(model, dt=0.01, method=method, **_QUICK)
     calls: Counter[str] = Counter()
 
@@ -93,18 +147,20 @@ def test_a_second_shield_of_a_model_differentiates_and_compiles_nothing(
 
     for name in ("diff", "lambdify", "simplify"):
         monkeypatch.setattr(sp, name, counting(name, getattr(sp, name)))
-    second = {
-        method: ModelShield(model, dt=0.02, method=method, **_QUICK) for method in MODEL_METHODS
-    }
+    second = {method: ModelShield(model, dt=0.02, method=method, **_QUICK) for method in methods}
     again = ModelShield(model, dt=0.01, omega_c=15.0, **_QUICK)
     assert calls == Counter()
-    assert again._method.omegas == [15.0, 15.0]
+    assert again._method.omegas == [15.0] * len(model.chains)
     monkeypatch.undo()
     monkeypatch.setattr(intervals, "_COMPILED", {})
+    monkeypatch.setattr(model_shield, "_BUILT", {})
     for method, shield in second.items():
-        fresh = ModelShield(point_mass_model(), dt=0.02, method=method, **_QUICK)
+        fresh = ModelShield(make(), dt=0.02, method=method, **_QUICK)
+        assert fresh._rows is not shield._rows
         assert fresh.certificate.numbers == shield.certificate.numbers, method
         np.testing.assert_array_equal(fresh.state_error, shield.state_error)
+        np.testing.assert_array_equal(fresh._rows.hess, shield._rows.hess)
+        np.testing.assert_array_equal(fresh._rows.sd_table, shield._rows.sd_table)
 
 
 def _gains_step_by_step(r: int, omega_c: float, T: float) -> tuple[Any, Any, Any]:

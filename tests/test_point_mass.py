@@ -553,8 +553,16 @@ def test_segway_through_the_model_api_is_refused_like_the_builtin() -> None:
             atol=1e-12,
         )
     heavier = gym.make("esor_gym/Segway-v0", params=SegwayParams(m=1.05 * 44.798))
-    with pytest.raises(ValueError, match=r"differ from the nominal ones \(m\)"):
+    with pytest.raises(ValueError, match=r"physical parameters differ from the nominal ones \(m\)"):
         heavier.unwrapped.control_affine_model()  # type: ignore[attr-defined]
+    heavier.close()
+    # design constants are the nominal ones' to choose: the voltage bound, the nominal law
+    stronger = gym.make(
+        "esor_gym/Segway-v0", params=SegwayParams(Kp=5.0), nominal_params=SegwayParams(u_max=30.0)
+    )
+    bounded = stronger.unwrapped.control_affine_model()  # type: ignore[attr-defined]
+    assert bounded.input_high.tolist() == [30.0]
+    stronger.close()
     with pytest.raises(UncertifiedError, match="not proven"):
         SafetyShield.from_model(env, model, start_at_rest=True, max_refinements=2)
 

@@ -204,13 +204,19 @@ def test_train_script_reports_bad_input_in_one_line(tmp_path: Path) -> None:
         )
         for args in cases
     ]
-    for args, proc in zip(cases, procs, strict=True):
-        _, stderr = proc.communicate(timeout=120)
-        lines = stderr.strip().splitlines()
-        assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), (
-            args,
-            stderr,
-        )
+    try:
+        for args, proc in zip(cases, procs, strict=True):
+            _, stderr = proc.communicate(timeout=120)
+            lines = stderr.strip().splitlines()
+            assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), (
+                args,
+                stderr,
+            )
+    finally:  # none left running after a failure
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
 
 
 # -- 11. results files get the user's mode ------------------------------------------------------

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -34,6 +33,10 @@ _BODY = (40, 110, 220)
 _BODY_UNSAFE = (230, 40, 40)
 _LIMIT = (240, 150, 30)
 _TARGET = (40, 170, 80)
+
+
+#: The fields of :class:`SegwayParams` the dynamics read (the others are design constants).
+PHYSICAL_PARAMS = ("m0", "m", "J0", "L", "R", "Km", "bt", "g")
 
 
 class SegwayEnv(PlantEnv):
@@ -244,20 +247,19 @@ class SegwayEnv(PlantEnv):
         :meth:`SegwayModel.as_control_affine`. The model's state is the env's ``(p, phi, v,
         omega)``, ``info["state"]``, and its outputs the observation ``(p, phi)``.
 
-        Raises ``ValueError`` where the true parameters differ from the nominal ones: a mass or
-        inertia mismatch scales the input inside both velocity channels, which no bounded
-        disturbance of the model covers (its rate follows the input's jumps)."""
+        Raises ``ValueError`` where a physical parameter of the truth (``params``) differs from
+        the nominal one: the model covers the declared disturbances ``d1``, ``d2`` only, and a
+        mass, inertia or motor mismatch changes ``f`` and the input gain ``g`` (whose error,
+        ``(g - g_nominal) u``, follows the input's jumps: no rate bound covers it). The voltage
+        bound and the nominal law's gains are design constants, taken from ``nominal_params``."""
         true, nominal = self.true_model.params, self.model.params
-        others = [
-            f.name
-            for f in dataclasses.fields(nominal)
-            if getattr(nominal, f.name) != getattr(true, f.name)
-        ]
+        others = [name for name in PHYSICAL_PARAMS if getattr(nominal, name) != getattr(true, name)]
         if others:
             raise ValueError(
-                f"true parameters differ from the nominal ones ({', '.join(others)}): the "
-                "Segway's model covers the declared disturbances d1, d2 only (a parameter that "
-                "scales the input puts (g - g_nominal) u into them); use nominal_params=params"
+                f"true physical parameters differ from the nominal ones ({', '.join(others)}): "
+                "the Segway's model covers the declared disturbances d1, d2 only (a mismatch "
+                "changes f and the input gain g, whose error (g - g_nominal) u follows the "
+                "input's jumps); use nominal_params=params"
             )
         b = self.disturbance_bounds
         return self.model.as_control_affine(
