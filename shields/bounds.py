@@ -171,15 +171,7 @@ def discrete_error_bounds(
     # The responses decay like k^r omega_o^k; propagate the n columns in blocks of steps.
     block = max(64, int(np.ceil(4.0 * n / max(1.0 - eso.omega_o, 1e-300))))
     Mb = np.linalg.matrix_power(M, block)
-    powers = np.empty((block, n, n))
-    powers[0] = np.eye(n)
-    # M^k for k < block by doubling: M^j @ M^f = M^(j + f) fills the next f entries at once
-    filled, Mf = 1, M
-    while filled < block:
-        m = min(filled, block - filled)
-        powers[filled : filled + m] = _times(powers[:m], Mf)
-        Mf = Mf @ Mf
-        filled += m
+    powers = _matrix_powers(M, block)
     start = eso.D.copy()
     total = np.zeros(n)
     while True:
@@ -228,6 +220,21 @@ class ESOGains:
     transient: NDArray[np.float64]
 
 
+def _matrix_powers(M: NDArray[np.float64], count: int) -> NDArray[np.float64]:
+    """``M^k`` for ``k = 0 .. count - 1``, shape (count, n, n), by doubling: ``M^j M^f =
+    M^(j + f)`` fills the next ``f`` entries at once."""
+    n = M.shape[0]
+    powers = np.empty((count, n, n))
+    powers[0] = np.eye(n)
+    filled, Mf = 1, M
+    while filled < count:
+        m = min(filled, count - filled)
+        powers[filled : filled + m] = _times(powers[:m], Mf)
+        Mf = Mf @ Mf
+        filled += m
+    return powers
+
+
 def _times(stack: NDArray[np.float64], B: NDArray[np.float64]) -> NDArray[np.float64]:
     """``stack @ B`` for a stack of matrices (K, n, n) and one (n, q) as a single matrix
     product: numpy's batched matmul of tiny matrices is an order of magnitude slower."""
@@ -244,15 +251,7 @@ def eso_gains(r: int, omega_c: float, T: float, discretization: str = "zoh") -> 
     M = eso.error_matrix
     n = r + 1
     block = max(64, int(np.ceil(4.0 * n / max(1.0 - eso.omega_o, 1e-300))))
-    powers = np.empty((block, n, n))
-    powers[0] = np.eye(n)
-    # M^k for k < block by doubling: M^j @ M^f = M^(j + f) fills the next f entries at once
-    filled, Mf = 1, M
-    while filled < block:
-        m = min(filled, block - filled)
-        powers[filled : filled + m] = _times(powers[:m], Mf)
-        Mf = Mf @ Mf
-        filled += m
+    powers = _matrix_powers(M, block)
     Mb = powers[-1] @ M
     inputs = np.column_stack([eso.D, eso.L])
     total = np.zeros((n, 2))
