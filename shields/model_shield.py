@@ -42,11 +42,10 @@ Everything is derived from the model (SPEC section 8):
   fails names the region. The guarantee also assumes the state stays in the box: the model's
   barriers have to keep it there (the point mass's speed barriers do), or the episode has to end
   when it leaves (the point mass's arena).
-* **QP.** ``min ||u - u_ref||^2`` over the input box and the rows. With one input the rows
-  bound ``u`` to an interval, and the reference clipped to it is the exact optimum; with two,
-  the exact active-set solver :class:`~shields.qp.SmallQP` (the batched shield's); with more,
-  one warm-started proxsuite :class:`~shields.qp.DenseQP` built once. When it is infeasible the
-  least-violating input is applied (exact for ``m <= 2``) and flagged.
+* **QP.** ``min ||u - u_ref||^2`` over the input box and the rows, solved by one warm-started
+  proxsuite :class:`~shields.qp.DenseQP` built once (any number of inputs); with one input the
+  rows bound ``u`` to an interval, and the reference clipped to it is the exact optimum. When it
+  is infeasible the least-violating input is applied (exact for ``m <= 2``) and flagged.
 
 Methods are objects in a registry (:mod:`shields.model_methods`; a new one is one class there or
 in a file of its own, added with ``register``): ``esor`` (outputs only), ``oracle`` (privileged:
@@ -90,7 +89,7 @@ from shields.model_methods import (
     _positive_setting,
     derive_once,
 )
-from shields.qp import DenseQP, SmallQP, solve_small_qp_batch
+from shields.qp import DenseQP, solve_small_qp_batch
 
 __all__ = [
     "MODEL_METHODS",
@@ -663,13 +662,7 @@ class ModelShield:
         self._x_high = tuple(float(v) for v in self.model.state_high)  # low: _cell_low
         # free_check off: filter() runs that check itself before calling the QP, so DenseQP
         # would only repeat it (and fail) on the steps that reach it.
-        # Up to two inputs the exact active-set solver, the batched shield's (the single and
-        # the batched shield then decide alike, to the last bit); more, proxsuite.
-        self._qp: DenseQP | SmallQP = (
-            SmallQP(m, n_rows, box=True, check=False)
-            if m <= 2
-            else DenseQP(m, n_rows, box=True, check=False, free_check=False)
-        )
+        self._qp = DenseQP(m, n_rows, box=True, check=False, free_check=False)
         self._P = np.eye(m)
         self._q = np.zeros(m)
         self._C = np.zeros((n_rows, m))
@@ -1387,7 +1380,7 @@ class ModelShield:
         reference clipped to it (exact, and about 50 times cheaper than an iterative solve of
         these rows, which in physical units are badly scaled: the ACC's 1e-3 N^-1 against
         4856 N). Otherwise, and for an empty interval (whose least-violating input is the
-        exact backend's), the QP built once: exact for two inputs, proxsuite beyond."""
+        exact backend's), proxsuite, built once and warm-started."""
         if not need:
             return None, True, 0.0
         if self.model.m == 1:
@@ -1477,7 +1470,7 @@ class BatchModelShield:
     (:func:`robust_rows`), the single shield's free check (the reference clipped to the box
     wherever it meets every row), and the other exact QPs at once
     (:func:`shields.qp.solve_small_qp_batch`, so ``m <= 2``; it gives the same solutions as
-    the single shield's QP: exactly, for one input and for two).
+    the single shield's QP: exactly for one input, to proxsuite's tolerance for two).
 
     The step after the rows' values is the single shield's (:func:`_decide`, on ``(N, m)``
     rows): the same free check, the same handling of rows the model cannot evaluate, the same

@@ -836,8 +836,7 @@ def test_a_start_the_model_state_does_not_match_needs_an_explicit_map() -> None:
 def test_batched_model_shield_makes_the_single_shields_decisions(method: str) -> None:
     """ModelShieldedVectorEnv on PointMassVectorEnv against N SafetyShield.from_model envs, for
     every method (the privileged ones given the true states through ``true_state``): the same
-    safe actions (bit for bit: both shells solve the same exact QP), estimates and states,
-    across autoresets."""
+    safe actions (to the QP tolerance and float32), estimates and states, across autoresets."""
     import warnings
 
     from shields.wrappers import ModelShieldedVectorEnv
@@ -890,8 +889,9 @@ def test_batched_model_shield_makes_the_single_shields_decisions(method: str) ->
         interventions += int(info["shield"]["intervened"].sum())
         for i, s in enumerate(singles):
             _, _, te, tr, inf = s.step(a[i])
-            # the same exact QP on both shells: bit for bit (the float32 action of the env)
-            np.testing.assert_array_equal(inf["shield"]["u_safe"], info["shield"]["u_safe"][i])
+            np.testing.assert_allclose(
+                inf["shield"]["u_safe"], info["shield"]["u_safe"][i], atol=1e-5
+            )
             # one step function writes both info records: the same entries, the same rows
             one, many = inf["shield"], info["shield"]
             assert set(one) - {"steps", "nonfinite", "uncertified_starts"} <= set(many)
