@@ -107,9 +107,14 @@ def _gradients(model: ControlAffineModel, exprs: list[Any]) -> list[Any]:
     )
 
 
+def _drifts(model: ControlAffineModel) -> list[Any]:
+    """The chains' drifts ``L_f^r y``, expanded, once per model."""
+    return derive_once(model, "drifts", lambda: [sp.expand(ch.b) for ch in model.chains])
+
+
 def _batch_fns(model: ControlAffineModel) -> tuple[Any, Any]:
     """numpy forms of the chains' drifts and input gains (the batched ESO's)."""
-    drifts = [sp.expand(ch.b) for ch in model.chains]
+    drifts = _drifts(model)
     gains = [v for ch in model.chains for v in ch.a]
     return (
         sp.lambdify(model.x, drifts, modules="numpy", cse=True),
@@ -398,7 +403,7 @@ class ESOMethod(ModelMethod):
         # "estimated": the drift b_i = L_f^r y_i joins the total disturbance, f_i = b_i(x) +
         # R_i d, with |f_i'| <= sup |grad b_i . x'| + sum_k |R_ik| rate_k over the box, the
         # inputs and the ranges (interval arithmetic on cells); the known part is a_i u only.
-        drifts = derive_once(model, "drifts", lambda: [sp.expand(ch.b) for ch in chains])
+        drifts = _drifts(model)
         self._drift_free = all(not b.free_symbols for b in drifts)
         self._drift = derive_once(
             model, "drift fn", lambda: sp.lambdify(model.x, drifts, modules="math")

@@ -86,6 +86,7 @@ from shields.model_methods import (
     BatchModelMethod,
     ModelMethod,
     ModelShieldError,
+    _gradients,
     _positive_setting,
     derive_once,
 )
@@ -723,11 +724,13 @@ class ModelShield:
             parts_all.append([bc.a, *bc.b, *bc.e])
         flat_vals = [e for parts in parts_all for e in parts]
 
-        def compiled_rows() -> Callable[..., Any]:
-            flat_grads = [sp.diff(e, xi) for e in flat_vals for xi in x]
-            return sp.lambdify(x, flat_vals + flat_grads, modules="math", cse=True)
-
-        values = derive_once(model, "rows", compiled_rows)
+        values = derive_once(
+            model,
+            "rows",
+            lambda: sp.lambdify(
+                x, flat_vals + _gradients(model, flat_vals), modules="math", cse=True
+            ),
+        )
         n_rows = len(parts_all)
         # Hessian bounds over the box widened by the largest state error.
         lo = model.state_low - self.max_state_error
@@ -1506,11 +1509,11 @@ class BatchModelShield:
         rows = shield._rows
         parts = [e for bc in model.barrier_chains for e in (bc.a, *bc.b, *bc.e)]
 
-        def compiled_rows() -> Callable[..., Any]:
-            grads = [sp.diff(e, xi) for e in parts for xi in x]
-            return sp.lambdify(x, parts + grads, modules="numpy", cse=True)
-
-        self._values = derive_once(model, "batch rows", compiled_rows)
+        self._values = derive_once(
+            model,
+            "batch rows",
+            lambda: sp.lambdify(x, parts + _gradients(model, parts), modules="numpy", cse=True),
+        )
         self._values_buf = np.empty((N, len(parts) * (1 + model.n)))  # filled column by column
         self._xc_buf = np.empty((N, model.n))  # the estimates projected onto the box, per step
         self._n_parts = len(parts)
